@@ -2,8 +2,9 @@
 
 The embedded default behind ``make demo``: synthetic scenes of the paper's five fruit (apple,
 avocado, banana, lemon, orange) rendered from real YCB meshes at 120x160, generated on first use
-under ``data/fruit_synthetic``. A reduced model (ResNet-18 at half width, a 2 + 2 layer
-transformer of width 128) so that generation, detector and depth training, fusion-weight
+under ``data/fruit_synthetic``. A reduced model (ResNet-18 at half width with a dilated
+last stage, a 2 + 2 layer pre-norm transformer of width 128, queries selected from the encoder's
+token proposals) so that generation, detector and depth training, fusion-weight
 calibration and evaluation fit in about 20 minutes of a laptop CPU. Then
 ``bin/evaluate --config configs/fruit_synthetic.py --workdir runs/fruit_synthetic`` writes the
 paper's tables and plots.
@@ -14,9 +15,14 @@ from transpose_jax.config import default_config
 
 def get_config():
     c = default_config()
+    # From scratch in minutes: queries chosen from the encoder's token proposals, DC5 (80 tokens at
+    # 120x160) and pre-norm layers. With DETR's learned queries and post-norm the decoder's outputs
+    # collapse to one vector for every query and the class loss stalls at 1.75-1.8 (400-step
+    # ablations in BENCHMARKS.md, "Detector convergence").
     c.model.update(
         num_classes=5, num_queries=10, backbone_depth=18, backbone_width=32, d_model=128,
         num_heads=4, num_encoder_layers=2, num_decoder_layers=2, ffn_dim=512, dropout=0.0,
+        dilation=True, pre_norm=True, query_selection="encoder",
     )  # fmt: skip
     c.depth.update(
         backbone_depth=18, backbone_width=32, fpn_dim=64, compressed_channels=32, max_depth=2.0

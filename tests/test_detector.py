@@ -109,6 +109,50 @@ def test_options_keep_the_output_contract(options):
         assert variables["params"]["rotation_embed"]["layers_2"]["bias"].shape == (4,)
 
 
+def test_encoder_query_selection_contract_and_padding():
+    """Queries from the encoder's proposals: token anchors, enc outputs, padding invariance."""
+    model = TransPose(**{**TINY, "num_queries": 3, "query_selection": "encoder"})
+    rng = np.random.default_rng(1)
+    image = rng.normal(size=(2, 64, 96, 3)).astype(np.float32)
+    mask = np.ones((2, 64, 96), bool)
+    mask[0, :, 64:] = False  # image 0: 2x2 real tokens of the 2x3 map
+    variables = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 64, 64, 3)))
+    assert {"enc_output", "enc_class_embed", "enc_bbox_embed", "query_pos_embed"} <= set(
+        variables["params"]
+    )
+    assert "query_embed" not in variables["params"]
+    apply = jax.jit(model.apply)
+    out = apply(variables, image, mask)
+    enc = out["enc"]
+    assert enc["logits"].shape == (2, 6, 4) and enc["boxes"].shape == (2, 6, 4)
+    np.testing.assert_array_equal(enc["valid"][0], [True, True, False, True, True, False])
+    assert out["boxes"].shape == (2, 3, 4) and out["aux"]["logits"].shape == (1, 2, 3, 4)
+    anchors = np.asarray(detector.token_anchors(jnp.asarray(mask[:, ::32, ::32])))
+    np.testing.assert_allclose(anchors[0, 3], [0.25, 0.75, 1.0, 1.0])  # row 1, col 0 of 2x2
+    np.testing.assert_allclose(anchors[1, 5], [5 / 6, 0.75, 2 / 3, 1.0])  # row 1, col 2 of 2x3
+    alone = apply(variables, image[:1, :, :64], np.ones((1, 64, 64), bool))
+    for k in KEYS:
+        np.testing.assert_allclose(out[k][0], alone[k][0], rtol=1e-4, atol=1e-5, err_msg=k)
+    np.testing.assert_allclose(enc["boxes"][0][enc["valid"][0]], alone["enc"]["boxes"][0],
+                               rtol=1e-4, atol=1e-5)  # fmt: skip
+    with pytest.raises(ValueError, match="num_queries=5 exceeds the 4 feature tokens"):
+        jax.eval_shape(
+            TransPose(**{**TINY, "query_selection": "encoder"}).init, jax.random.key(0),
+            jnp.zeros((1, 64, 64, 3)),
+        )  # fmt: skip
+
+
+def test_selection_takes_local_maxima_first():
+    fmask = np.ones((1, 3, 4), bool)
+    fmask[0, :, 3] = False  # last column padded
+    score = np.array([[0.9, 0.8, 0.1, 0.99], [0.7, 0.2, 0.3, 0.99], [0.1, 0.1, 0.6, 0.99]])
+    key = np.asarray(detector._peaks_first(jnp.asarray(score.reshape(1, 12)), fmask))[0]
+    order = np.argsort(-key)
+    # peaks 0.9 (0, 0) and 0.6 (2, 2) first; then 0.8, 0.7, ...; padded tokens last
+    assert list(order[:4]) == [0, 10, 1, 4]
+    assert set(order[-3:]) == {3, 7, 11} and np.all(key[[3, 7, 11]] == -1)
+
+
 def test_centre_depth_backprojects_the_predicted_centre():
     raw = jnp.asarray(np.random.default_rng(3).normal(size=(2, 2, 4, 3)), jnp.float32)
     K = jnp.asarray([[[500.0, 0, 30], [0, 480, 20], [0, 0, 1]], [[300.0, 0, 50], [0, 310, 40],
@@ -146,6 +190,13 @@ def test_train_mode_needs_a_dropout_rng():
         (dict(translation="centre_depth"), (1, 64, 64, 3), {}, "needs K"),
         (dict(rotation="euler"), (1, 64, 64, 3), {}, "rotation='euler'"),
         (dict(num_heads=5), (1, 64, 64, 3), {}, "num_heads=5"),
+        (dict(query_selection="anchors"), (1, 64, 64, 3), {}, "query_selection='anchors'"),
+        (
+            dict(query_selection="encoder", d_model=36, num_heads=4),
+            (1, 64, 64, 3),
+            {},
+            "multiple of 8",
+        ),
     ],
 )
 def test_bad_input_raises(options, image_shape, kwargs, match):

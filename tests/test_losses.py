@@ -280,6 +280,30 @@ def test_aux_layers_have_their_own_matching_and_names(data):
     assert sorted(logs_final) == sorted(names)
 
 
+def test_encoder_proposals_have_their_own_matching_and_skip_padded_tokens(data):
+    outputs, targets, models = data
+    final = {k: v for k, v in outputs.items() if k != "aux"}
+    # Proposals: the final layer's queries, then two padded tokens holding the exact targets
+    # (and ruled out), so the proposals' patch term equals the final layer's.
+    logits = np.concatenate([final["logits"], np.zeros((B, 2, C + 1), np.float32)], 1)
+    boxes = np.concatenate([final["boxes"], targets["boxes"][:, :2]], 1)
+    valid = np.arange(Q + 2) < Q
+    enc = dict(logits=logits, boxes=boxes, valid=np.broadcast_to(valid, (B, Q + 2)))
+    total, logs = DETECTION_LOSS["scipy"](dict(outputs, enc=enc), targets, models)
+    base_total, base_logs = DETECTION_LOSS["scipy"](outputs, targets, models)
+    assert sorted(set(logs) - set(base_logs)) == sorted(
+        f"{n}_enc" for n in ("class", "patch", "giou", "l1", "class_weighted", "patch_weighted")
+    )
+    for n in ("patch", "giou", "l1"):
+        np.testing.assert_allclose(logs[f"{n}_enc"], logs[n], rtol=1e-5, err_msg=n)
+    np.testing.assert_allclose(
+        total, base_total + logs["class_weighted_enc"] + logs["patch_weighted_enc"], rtol=1e-5
+    )
+    enc["valid"] = np.ones((B, Q + 2), bool)  # now the exact boxes are matched
+    _, logs = DETECTION_LOSS["scipy"](dict(outputs, enc=enc), targets, models)
+    assert logs["l1_enc"] < 0.5 * base_logs["l1"]
+
+
 def test_detection_loss_jits_and_vmaps_over_a_data_parallel_axis(data):
     """The scipy callback inside jit and vmap (the jax backend's vmap is in test_matching.py)."""
     outputs, targets, models = data

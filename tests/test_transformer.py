@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from transpose_jax import convert
-from transpose_jax.models.position import sine_position_encoding
+from transpose_jax.models.position import box_sine_encoding, sine_position_encoding
 from transpose_jax.models.transformer import (
     DecoderLayer,
     EncoderLayer,
@@ -159,6 +159,23 @@ def test_sine_position_rejects_bad_input():
         sine_position_encoding(jnp.ones((1, 2, 2), bool), 7)
     with pytest.raises(ValueError, match=r"\[B, h, w\]"):
         sine_position_encoding(jnp.ones((2, 2), bool), 8)
+
+
+def test_box_sine_encoding_agrees_with_the_feature_map_encoding():
+    """A box centred where the map encodes (y, x) gets that map position's y and x features."""
+    h, w, f = 4, 6, 8
+    pos = np.asarray(sine_position_encoding(jnp.ones((1, h, w), bool), f))[0]  # [h, w, 2f]
+    i, j = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    half = np.full(i.shape, 0.5)
+    boxes = np.stack([(j + 1) / w, (i + 1) / h, half, half], -1).astype(np.float32)
+    enc = np.asarray(box_sine_encoding(jnp.asarray(boxes), f))
+    assert enc.shape == (h, w, 4 * f)
+    np.testing.assert_allclose(enc[..., : 2 * f], pos, atol=1e-5)
+    # the size part, (h, w) = (0.5, 0.5): the y features of row 1 (2/4) and x of column 2 (3/6)
+    np.testing.assert_allclose(enc[0, 0, 2 * f : 3 * f], pos[1, 0, :f], atol=1e-5)
+    np.testing.assert_allclose(enc[0, 0, 3 * f :], pos[0, 2, f:], atol=1e-5)
+    with pytest.raises(ValueError, match="even"):
+        box_sine_encoding(jnp.zeros((1, 4)), 7)
 
 
 # ----------------------------------------------------------------------------- layers vs torch

@@ -412,7 +412,7 @@ def _check_keys(given: Mapping[str, Any], valid: Mapping[str, Any], section: str
 
 def _stack_layers(outputs: Arrays, use_aux: bool) -> dict[str, jax.Array]:
     """The auxiliary decoder layers (in order) then the final one, stacked: ``[L, B, Q, ...]``."""
-    final = {k: jnp.asarray(v) for k, v in outputs.items() if k != "aux"}
+    final = {k: jnp.asarray(v) for k, v in outputs.items() if k not in ("aux", "enc")}
     if not use_aux or "aux" not in outputs:
         return {k: v[None] for k, v in final.items()}
     aux = outputs["aux"]
@@ -452,7 +452,13 @@ def detection_loss(
       terms: extra term functions, see :func:`hungarian_loss`.
     Returns:
       ``(total, logs)``: the final layer's terms as in :func:`hungarian_loss`, auxiliary layer i's
-      as ``<name>_aux_<i>`` (e.g. ``class_aux_0``, ``pose_weighted_aux_4``).
+      as ``<name>_aux_<i>`` (e.g. ``class_aux_0``, ``pose_weighted_aux_4``), the encoder
+      proposals' as ``<name>_enc``.
+
+    With ``outputs["enc"]`` (``logits [B, L, C+1]``, ``boxes [B, L, 4]``, ``valid bool[B, L]``:
+    the token proposals of ``TransPose(query_selection="encoder")``) the proposals get their own
+    matching and the ``class`` and ``patch`` terms (two-stage Deformable DETR's encoder loss);
+    padded tokens are never matched.
     """
     _check_keys(matcher, DEFAULT_MATCHER, "matcher")
     defaults = default_loss_config()
@@ -488,4 +494,21 @@ def detection_loss(
     for i in range(num_aux + 1):
         suffix = "" if i == num_aux else f"_aux_{i}"
         logs.update({f"{k}{suffix}": v[i] for k, v in stacked_logs.items()})
-    return totals.sum(), logs
+    total = totals.sum()
+    if "enc" in outputs:
+        enc = outputs["enc"]
+        cost = matching.match_cost(
+            jax.lax.stop_gradient({k: enc[k] for k in ("logits", "boxes")}),
+            targets,
+            weights=cost_weights | {"cost_pose": 0.0},
+        )
+        cost = jnp.where(jnp.asarray(enc["valid"], bool)[..., None], cost, matching.PAD_COST)
+        idx = matching.hungarian_match(cost, targets["valid"], backend=matcher["backend"])
+        enc_weights = {k: v for k, v in options["weights"].items() if k in ("class", "patch")}
+        enc_total, enc_logs = hungarian_loss(
+            enc, targets, idx, weights=enc_weights, eos_coef=options["eos_coef"],
+            sigma_giou=options["sigma_giou"], sigma_l1=options["sigma_l1"], axis_name=axis_name,
+        )  # fmt: skip
+        logs.update({f"{k}_enc": v for k, v in enc_logs.items()})
+        total = total + enc_total
+    return total, logs

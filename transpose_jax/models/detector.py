@@ -19,6 +19,22 @@ layer (the last gives the prediction, the others the auxiliary outputs):
   it needs ``K [B, 3, 3]`` of the network input passed to ``__call__``, and the unpadded size,
   which it reads from ``mask``.
 
+Queries (``query_selection``):
+
+- ``"learned"`` (default; DETR and the paper): ``num_queries`` learned embeddings are the query
+  positions, the decoder input starts at 0;
+- ``"encoder"`` (two-stage selection of Deformable DETR / Efficient DETR, for training from
+  scratch on small data): every encoder token proposes a class (``enc_class_embed``) and a box,
+  ``sigmoid(enc_bbox_embed(f) + logit(anchor))`` around its cell's anchor (:func:`token_anchors`),
+  from ``f = LayerNorm(enc_output(memory))``. The ``num_queries`` highest-scoring real tokens,
+  local maxima of the score first (:func:`_peaks_first`, so the queries spread over distinct
+  objects), become the queries: their features ``f`` the decoder input, their proposed boxes
+  (gradient stopped) the reference boxes whose sine encoding
+  (:func:`~transpose_jax.models.position.box_sine_encoding`) through ``query_pos_embed`` gives the
+  query positions, and every layer's box is ``sigmoid(bbox_embed(h) + logit(reference))``. The
+  proposals are returned as ``enc`` and trained by their own matching
+  (:func:`transpose_jax.losses.detection_loss`). It needs ``num_queries`` ≤ the feature tokens.
+
 Parameter names mirror DETR's (``backbone``, ``input_proj``, ``query_embed``, ``transformer``,
 ``class_embed``, ``bbox_embed/layers_{i}``), so :mod:`transpose_jax.convert` loads a DETR checkpoint
 by name and re-initialises only the heads whose shapes differ and the pose heads.
@@ -35,12 +51,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from transpose_jax import geometry
-from transpose_jax.models.position import sine_position_encoding
+from transpose_jax.models.position import box_sine_encoding, sine_position_encoding
 from transpose_jax.models.resnet import ResNet, check_image, feature_mask, output_stride
 from transpose_jax.models.transformer import Transformer
 
 ROTATION_SIZES = {"6d": 6, "quaternion": 4}
 TRANSLATIONS = ("xyz", "centre_depth")
+QUERY_SELECTIONS = ("learned", "encoder")
+#: Side of a token's anchor box in feature cells (``query_selection="encoder"``).
+ANCHOR_CELLS = 2.0
+_LOGIT_EPS = 1e-4
 _IDENTITY = {"6d": (1.0, 0.0, 0.0, 0.0, 1.0, 0.0), "quaternion": (1.0, 0.0, 0.0, 0.0)}
 _T_BIAS = {"xyz": (0.0, 0.0, 1.0), "centre_depth": (0.0, 0.0, 0.0)}
 _LOG_DEPTH_CLIP = 6.0
@@ -82,6 +102,8 @@ class TransPose(nn.Module):
       backbone_depth, backbone_width, dilation: the :class:`~transpose_jax.models.resnet.ResNet`.
       d_model, num_heads, num_encoder_layers, num_decoder_layers, ffn_dim, dropout, pre_norm: the
         :class:`~transpose_jax.models.transformer.Transformer` (DETR defaults).
+      query_selection: ``"learned"`` (DETR, the paper) or ``"encoder"`` (queries chosen from the
+        encoder's token proposals, see the module doc).
       rotation: ``"6d"`` or ``"quaternion"`` head parametrisation.
       translation: ``"xyz"`` (K-free) or ``"centre_depth"`` (needs ``K``, see the module doc).
       dtype: compute dtype (``"float32"``/``"bfloat16"``); parameters and outputs stay float32.
@@ -99,6 +121,7 @@ class TransPose(nn.Module):
     ffn_dim: int = 2048
     dropout: float = 0.1
     pre_norm: bool = False
+    query_selection: str = "learned"
     rotation: str = "6d"
     translation: str = "xyz"
     dtype: str = "float32"
@@ -111,6 +134,16 @@ class TransPose(nn.Module):
         if self.translation not in TRANSLATIONS:
             raise ValueError(
                 f"TransPose.translation={self.translation!r}: choose one of {list(TRANSLATIONS)}"
+            )
+        if self.query_selection not in QUERY_SELECTIONS:
+            raise ValueError(
+                f"TransPose.query_selection={self.query_selection!r}: choose one of "
+                f"{list(QUERY_SELECTIONS)}"
+            )
+        if self.query_selection == "encoder" and self.d_model % 8:
+            raise ValueError(
+                f"TransPose.d_model={self.d_model}: query_selection='encoder' needs a multiple "
+                "of 8 (the four box coordinates' sine encodings)"
             )
         if self.d_model % 2 or self.d_model % self.num_heads:
             raise ValueError(
@@ -166,20 +199,28 @@ class TransPose(nn.Module):
             valid = fmask.reshape(b, h * w)
         pos = sine_position_encoding(fmask, self.d_model // 2).astype(dt)
         src = nn.Dense(self.d_model, dtype=dt, name="input_proj")(src)
-        queries = nn.Embed(self.num_queries, self.d_model, name="query_embed")(
-            jnp.arange(self.num_queries)
-        )
-        hs, _ = Transformer(
+        transformer = Transformer(
             self.d_model, self.num_heads, self.num_encoder_layers, self.num_decoder_layers,
             self.ffn_dim, self.dropout, self.pre_norm, dt, name="transformer",
-        )(
-            src.reshape(b, h * w, self.d_model), pos.reshape(b, h * w, self.d_model),
-            queries.astype(dt), valid, train=train,
-        )  # fmt: skip  # hs [L, B, Q, d]
-
+        )  # fmt: skip
+        tokens = (src.reshape(b, h * w, self.d_model), pos.reshape(b, h * w, self.d_model))
         f32 = jnp.float32
+        extra: dict[str, Any] = {}
+        if self.query_selection == "learned":
+            queries = nn.Embed(self.num_queries, self.d_model, name="query_embed")(
+                jnp.arange(self.num_queries)
+            )
+            hs, _ = transformer(*tokens, queries.astype(dt), valid, train=train)  # [L, B, Q, d]
+            box_logits = MLP(self.d_model, 4, 3, dtype=dt, name="bbox_embed")(hs).astype(f32)
+        else:
+            memory = transformer.encode(*tokens, valid, train=train)
+            tgt, query_pos, ref, extra["enc"] = self._select_queries(memory, fmask, dt)
+            hs = transformer.decode(tgt, memory, tokens[1], query_pos, valid, train=train)
+            delta = MLP(self.d_model, 4, 3, dtype=dt, name="bbox_embed")(hs).astype(f32)
+            box_logits = delta + _inverse_sigmoid(ref)
+
         logits = nn.Dense(self.num_classes + 1, dtype=dt, name="class_embed")(hs).astype(f32)
-        boxes = jax.nn.sigmoid(MLP(self.d_model, 4, 3, dtype=dt, name="bbox_embed")(hs).astype(f32))
+        boxes = jax.nn.sigmoid(box_logits)
         rot = MLP(
             self.d_model, ROTATION_SIZES[self.rotation], 3, _IDENTITY[self.rotation], dt,
             name="rotation_embed",
@@ -196,7 +237,75 @@ class TransPose(nn.Module):
         out = dict(logits=logits, boxes=boxes, R=R, t=t)
         final = {k: v[-1] for k, v in out.items()}
         final["aux"] = {k: v[:-1] for k, v in out.items()}
-        return final
+        return {**final, **extra}
+
+    def _select_queries(
+        self, memory: jax.Array, fmask: jax.Array, dt: Any
+    ) -> tuple[jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+        """Token proposals and the top-scoring ones as decoder queries (``"encoder"`` mode).
+
+        ``memory [B, L, d]``, ``fmask bool[B, h, w]`` → ``(tgt [B, Q, d], query_pos [B, Q, d],
+        ref [B, Q, 4], enc)``; ``enc`` = ``logits [B, L, C+1]``, ``boxes [B, L, 4]``,
+        ``valid bool[B, L]`` of every token's proposal.
+        """
+        b, length, _ = memory.shape
+        if self.num_queries > length:
+            raise ValueError(
+                f"TransPose(query_selection='encoder'): num_queries={self.num_queries} exceeds "
+                f"the {length} feature tokens of this input; use fewer queries or a larger image"
+            )
+        f32 = jnp.float32
+        feat = nn.LayerNorm(epsilon=1e-5, dtype=dt, name="enc_output_norm")(
+            nn.Dense(self.d_model, dtype=dt, name="enc_output")(memory)
+        )
+        logits = nn.Dense(self.num_classes + 1, dtype=dt, name="enc_class_embed")(feat).astype(f32)
+        delta = MLP(self.d_model, 4, 3, dtype=dt, name="enc_bbox_embed")(feat).astype(f32)
+        valid = fmask.reshape(b, length)
+        boxes = jax.nn.sigmoid(delta + _inverse_sigmoid(token_anchors(fmask)))
+        score = jnp.max(jax.nn.softmax(logits, axis=-1)[..., :-1], axis=-1)
+        _, index = jax.lax.top_k(_peaks_first(score, fmask), self.num_queries)  # [B, Q]
+        ref = jax.lax.stop_gradient(jnp.take_along_axis(boxes, index[..., None], axis=1))
+        tgt = jnp.take_along_axis(feat, index[..., None], axis=1)
+        query_pos = MLP(self.d_model, self.d_model, 2, dtype=dt, name="query_pos_embed")(
+            box_sine_encoding(ref, self.d_model // 4).astype(dt)
+        )
+        return tgt, query_pos, ref, dict(logits=logits, boxes=boxes, valid=valid)
+
+
+def token_anchors(fmask: jax.Array) -> jax.Array:
+    """The anchor box of every feature token: ``fmask bool[B, h, w]`` → ``[B, h·w, 4]``.
+
+    Centred on the token's cell of the unpadded image, :data:`ANCHOR_CELLS` cells wide and high
+    (normalised cxcywh, clipped to (0, 1]); padded tokens get anchors outside the image.
+    """
+    b, h, w = fmask.shape
+    rows = jnp.maximum(jnp.sum(jnp.any(fmask, axis=2), axis=1), 1).astype(jnp.float32)  # [B]
+    cols = jnp.maximum(jnp.sum(jnp.any(fmask, axis=1), axis=1), 1).astype(jnp.float32)
+    cy = (jnp.arange(h, dtype=jnp.float32)[None, :, None] + 0.5) / rows[:, None, None]
+    cx = (jnp.arange(w, dtype=jnp.float32)[None, None, :] + 0.5) / cols[:, None, None]
+    bw = jnp.minimum(ANCHOR_CELLS / cols, 1.0)[:, None, None]
+    bh = jnp.minimum(ANCHOR_CELLS / rows, 1.0)[:, None, None]
+    anchors = jnp.stack(jnp.broadcast_arrays(cx, cy, bw, bh), axis=-1)
+    return anchors.reshape(b, h * w, 4)
+
+
+def _peaks_first(score: jax.Array, fmask: jax.Array) -> jax.Array:
+    """Selection key of the tokens: ``score [B, L]`` in [0, 1] → ``[B, L]``, local maxima first.
+
+    A token whose score is the maximum of its 3×3 neighbourhood ranks above every other (key
+    ``score + 1``), so the selected queries spread over distinct objects before a second token of
+    the same object is taken (CenterNet's peak extraction); padded tokens rank last (−1).
+    """
+    b, h, w = fmask.shape
+    grid = jnp.where(fmask, score.reshape(b, h, w), -1.0)
+    pooled = jax.lax.reduce_window(grid, -jnp.inf, jax.lax.max, (1, 3, 3), (1, 1, 1), "SAME")
+    key = jnp.where(fmask, grid + (grid >= pooled).astype(grid.dtype), -1.0)
+    return key.reshape(b, h * w)
+
+
+def _inverse_sigmoid(x: jax.Array) -> jax.Array:
+    x = jnp.clip(x, _LOGIT_EPS, 1 - _LOGIT_EPS)
+    return jnp.log(x) - jnp.log1p(-x)
 
 
 def _centre_depth(

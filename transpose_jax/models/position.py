@@ -59,3 +59,33 @@ def sine_position_encoding(
         return jnp.stack([sin, cos], axis=-1).reshape(*coord.shape, num_features)
 
     return jnp.concatenate([encode(y), encode(x)], axis=-1)
+
+
+def box_sine_encoding(
+    boxes: jax.Array,
+    num_features: int = 64,
+    *,
+    temperature: float = 10000.0,
+    scale: float = 2 * math.pi,
+) -> jax.Array:
+    """Sine encoding of normalised boxes, the query positions of anchor-based DETRs (DAB-DETR).
+
+    Each coordinate ``c`` of ``(cx, cy, w, h)`` in [0, 1] is encoded like a feature-map position:
+    ``PE(c)[2i] = sin(scale·c / T^(2i/F))``, ``PE(c)[2i+1] = cos(...)``, ``F = num_features``, and
+    the four encodings are concatenated in the order ``(cy, cx, h, w)`` (y before x, as in
+    :func:`sine_position_encoding`).
+
+    Args:
+      boxes: ``[..., 4]`` normalised cxcywh.
+      num_features: features per coordinate; must be even.
+    Returns:
+      ``float32[..., 4 · num_features]``.
+    """
+    if num_features % 2:
+        raise ValueError(f"box_sine_encoding: num_features={num_features} must be even")
+    exponent = 2 * (jnp.arange(num_features) // 2) / num_features
+    dim_t = jnp.power(temperature, exponent).astype(jnp.float32)
+    coords = jnp.asarray(boxes, jnp.float32)[..., jnp.array([1, 0, 3, 2])] * scale
+    angle = coords[..., None] / dim_t  # [..., 4, F]
+    enc = jnp.stack([jnp.sin(angle[..., 0::2]), jnp.cos(angle[..., 1::2])], axis=-1)
+    return enc.reshape(*boxes.shape[:-1], 4 * num_features)

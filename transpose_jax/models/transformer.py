@@ -240,7 +240,12 @@ class Decoder(nn.Module):
 
 
 class Transformer(nn.Module):
-    """Encoder (``num_encoder_layers``) + decoder (``num_decoder_layers``), DETR defaults."""
+    """Encoder (``num_encoder_layers``) + decoder (``num_decoder_layers``), DETR defaults.
+
+    ``__call__`` is DETR's transformer (decoder input 0, ``query_embed`` as the query positions);
+    :meth:`encode` and :meth:`decode` expose the two halves for queries built from the memory
+    (``TransPose(query_selection="encoder")``).
+    """
 
     d_model: int = 256
     num_heads: int = 8
@@ -251,7 +256,34 @@ class Transformer(nn.Module):
     pre_norm: bool = False
     dtype: Any = jnp.float32
 
-    @nn.compact
+    def setup(self) -> None:
+        kw = dict(
+            d_model=self.d_model, num_heads=self.num_heads, ffn_dim=self.ffn_dim,
+            dropout=self.dropout, pre_norm=self.pre_norm, dtype=self.dtype,
+        )  # fmt: skip
+        self.encoder = Encoder(self.num_encoder_layers, **kw)
+        self.decoder = Decoder(self.num_decoder_layers, **kw)
+
+    def encode(
+        self, src: jax.Array, pos: jax.Array, valid: jax.Array | None = None, *, train: bool = False
+    ) -> jax.Array:
+        """``src [B, L, d]``, ``pos [B, L, d]``, ``valid bool[B, L]`` → memory ``[B, L, d]``."""
+        return self.encoder(src, pos, valid, deterministic=not train)
+
+    def decode(
+        self,
+        tgt: jax.Array,
+        memory: jax.Array,
+        pos: jax.Array,
+        query_pos: jax.Array,
+        valid: jax.Array | None = None,
+        *,
+        train: bool = False,
+    ) -> jax.Array:
+        """``tgt``, ``query_pos [B, Q, d]`` over ``memory``/``pos [B, L, d]`` →
+        ``hs [num_decoder_layers, B, Q, d]``."""
+        return self.decoder(tgt, memory, pos, query_pos, valid, deterministic=not train)
+
     def __call__(
         self,
         src: jax.Array,
@@ -273,17 +305,7 @@ class Transformer(nn.Module):
           ``(hs [num_decoder_layers, B, Q, d], memory [B, L, d])``; ``hs[i]`` is layer i's
           output after the decoder's final LayerNorm.
         """
-        kw = dict(
-            d_model=self.d_model, num_heads=self.num_heads, ffn_dim=self.ffn_dim,
-            dropout=self.dropout, pre_norm=self.pre_norm, dtype=self.dtype,
-        )  # fmt: skip
-        det = not train
-        memory = Encoder(self.num_encoder_layers, **kw, name="encoder")(
-            src, pos, valid, deterministic=det
-        )
+        memory = self.encode(src, pos, valid, train=train)
         query_pos = jnp.broadcast_to(query_embed, (src.shape[0], *query_embed.shape))
         tgt = jnp.zeros_like(query_pos, dtype=memory.dtype)
-        hs = Decoder(self.num_decoder_layers, **kw, name="decoder")(
-            tgt, memory, pos, query_pos, valid, deterministic=det
-        )
-        return hs, memory
+        return self.decode(tgt, memory, pos, query_pos, valid, train=train), memory
