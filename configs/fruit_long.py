@@ -1,32 +1,23 @@
-"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (not yet run: estimated 8-10 h on 2 CPU cores; a GPU job)
+"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (about 1.2 h on 2 CPU cores)
 
-The synthetic fruit data at 240x320 with a larger model and schedule, for the paper's fruit
-numbers (Table III: ADD 85.30, ADD-S 90.79): 6,000 training images, a full-width ResNet-18, a
-3 + 3 layer pre-norm transformer of width 256 with the demo's encoder query selection and
-dilated last stage (see ``fruit_synthetic.py``), 20,000 steps of batch 8 (27 epochs) with warmup and cosine
-decay. Converted DETR weights (``--config.train.init_detector=DIR``, README "Convert PyTorch
-weights") need DETR's own query and norm settings: ``--config.model.query_selection=learned
---config.model.pre_norm=False``.
+The demo's synthetic fruit and model (``fruit_synthetic.py``: 120x160, ResNet-18 at half width
+with a dilated last stage, a 2 + 2 layer pre-norm transformer, queries selected from the encoder's
+proposals, pose weight 1) with five times the training images (6,000 rendered into
+``data/fruit_long``) and a six times longer schedule: 9,000 steps of batch 8 (12 epochs), warmup
+and cosine decay. Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79); the
+measured ones are in BENCHMARKS.md. Converted DETR weights (``--config.train.init_detector=DIR``,
+README "Convert PyTorch weights") need DETR's own query and norm settings:
+``--config.model.query_selection=learned --config.model.pre_norm=False``.
 """
 
-from transpose_jax.config import default_config
+import pathlib
+
+from transpose_jax.config import load_config
 
 
 def get_config():
-    c = default_config()
-    c.model.update(
-        num_classes=5, num_queries=10, backbone_depth=18, backbone_width=64, d_model=256,
-        num_heads=8, num_encoder_layers=3, num_decoder_layers=3, ffn_dim=1024, dropout=0.1,
-        dilation=True, pre_norm=True, query_selection="encoder",
-    )  # fmt: skip
-    c.depth.update(backbone_depth=18, backbone_width=64, fpn_dim=128, max_depth=2.0)
-    c.data.update(
-        root="data/fruit_long", preset="fruit", num_images=(6000, 300, 600),
-        render_size=(240, 320), image_size=(240, 320), max_objects=6, num_points=1000,
-        batch_size=8,
-    )  # fmt: skip
-    c.optimizer.update(
-        lr=2e-4, warmup_steps=500, clip_norm=0.1, backbone_lr_mult=1.0, frozen_patterns=()
-    )
-    c.train.update(stage="both", steps=20000, checkpoint_every=1000, eval_every=2000)
+    c = load_config(pathlib.Path(__file__).with_name("fruit_synthetic.py"))
+    c.data.update(root="data/fruit_long", num_images=(6000, 200, 400))
+    c.optimizer.update(warmup_steps=300)
+    c.train.update(steps=9000, eval_every=3000, checkpoint_every=500)
     return c

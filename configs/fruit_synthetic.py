@@ -37,5 +37,9 @@ def get_config():
     c.optimizer.update(
         lr=4e-4, warmup_steps=100, clip_norm=0.1, backbone_lr_mult=1.0, frozen_patterns=()
     )
-    c.train.update(stage="both", steps=1500, log_every=10, eval_every=500, checkpoint_every=250)
+    # The pose term at weight 1 instead of the paper's lambda_pose = 0.05: with 0.05 the regressed
+    # translation barely moves in this budget (ADD-S AUC of t2 29 vs 59 after 800 detector steps,
+    # class and GIoU losses no worse; BENCHMARKS.md "Detector convergence").
+    c.loss.weights.update(pose=1.0)
+    c.train.update(stage="both", steps=2000, log_every=10, eval_every=500, checkpoint_every=250)
     return c

@@ -379,3 +379,18 @@ def test_load_pretrained_backbone_and_errors(tiny, tmp_path):
     convert.save_variables(tmp_path / "bad", backbone, {"model": "ResNet", "kwargs": {}})
     with pytest.raises(ValueError, match=r"params/backbone/conv1/kernel is \(3, 3, 3, 8\)"):
         train_lib.load_pretrained(state, {"detector": str(tmp_path / "bad")}, task, mesh)
+
+
+def test_detr_weights_into_encoder_queries_name_the_setting(tmp_path):
+    """DETR's ``query_embed`` has no counterpart with encoder query selection: the error says so."""
+    from transpose_jax import convert
+
+    options = ["train.stage=detector", "model.query_selection=encoder", "model.dilation=True"]
+    config = load_config(REPO / "configs" / "tiny.py", [*OVERRIDES, *options])
+    task = train_lib.build_task(config)
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    detr = {"params": {"query_embed": {"embedding": np.zeros((6, 32), np.float32)}}}
+    convert.save_variables(tmp_path / "detr", detr, {"model": "TransPose", "kwargs": {}})
+    with pytest.raises(ValueError, match=r"need --config\.model\.query_selection=learned"):
+        train_lib.load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)

@@ -683,9 +683,12 @@ def load_pretrained(
             for key, value in traverse_util.flatten_dict(variables.get(collection, {})).items():
                 full = prefix + key
                 if full not in flat_target:
+                    hint = "convert with matching settings"
+                    if full[0] == "query_embed":
+                        hint = "DETR weights need --config.model.query_selection=learned"
                     raise ValueError(
                         f"{path}: {collection}/{'/'.join(full)} has no counterpart in the {name} "
-                        f"network of this config (convert with matching settings)"
+                        f"network of this config ({hint})"
                     )
                 if np.shape(value) != np.shape(flat_target[full]):
                     raise ValueError(
