@@ -179,7 +179,9 @@ class TransPose(nn.Module):
           K: ``[B, 3, 3]`` intrinsics of ``image``; needed only by ``translation="centre_depth"``.
         Returns:
           ``dict(logits [B, Q, C+1], boxes [B, Q, 4] (cx, cy, w, h) in [0, 1], R [B, Q, 3, 3],
-          t [B, Q, 3] metres, aux=dict(same keys, each [L−1, B, ...]))``, all float32.
+          t [B, Q, 3] metres, aux=dict(same keys, each [L−1, B, ...]))``, all float32; with
+          ``query_selection="encoder"`` also ``enc=dict(logits [B, T, C+1], boxes [B, T, 4],
+          valid bool[B, T])``, the proposals of the T feature tokens.
         Raises:
           ValueError: a bad option, image/mask/K shape, or an image smaller than the stride.
         """
