@@ -42,12 +42,16 @@ CONFIGS = {
 
 
 def _matching_seconds(config: Any, batch: dict, models: dict, repeats: int = 10) -> float:
-    """Median time of the jitted matching of all decoder layers on this config's shapes."""
+    """Median time of the jitted matching of all decoder layers on this config's shapes, and of
+    the encoder's token proposals with ``model.query_selection="encoder"``."""
+    import math
+
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from transpose_jax import matching
+    from transpose_jax.models.resnet import output_stride
 
     rng = np.random.default_rng(0)
     m = config.model
@@ -69,12 +73,28 @@ def _matching_seconds(config: Any, batch: dict, models: dict, repeats: int = 10)
     weights = {k: v for k, v in config.matcher.items() if k != "backend"}
     backend = config.matcher.backend
 
-    @jax.jit
-    def match(outputs, targets):
-        costs = jax.vmap(lambda o: matching.match_cost(o, targets, weights=weights))(outputs)
-        return matching.hungarian_match(costs, targets["valid"], backend=backend)
+    proposals = None
+    if m.query_selection == "encoder":
+        stride = output_stride(m.dilation)
+        h, w = batch["image"].shape[1:3]
+        tokens = math.ceil(h / stride) * math.ceil(w / stride)
+        proposals = dict(
+            logits=jnp.asarray(rng.normal(size=(b, tokens, c + 1)), jnp.float32),
+            boxes=jnp.asarray(np.broadcast_to(boxes[0, :, :1], (b, tokens, 4)), jnp.float32),
+        )
 
-    return common.time_call(lambda: match(outputs, targets), repeats=repeats, warmup=2).median
+    @jax.jit
+    def match(outputs, targets, proposals):
+        costs = jax.vmap(lambda o: matching.match_cost(o, targets, weights=weights))(outputs)
+        out = [matching.hungarian_match(costs, targets["valid"], backend=backend)]
+        if proposals is not None:
+            cost = matching.match_cost(proposals, targets, weights=weights)
+            out.append(matching.hungarian_match(cost, targets["valid"], backend=backend))
+        return out
+
+    return common.time_call(
+        lambda: match(outputs, targets, proposals), repeats=repeats, warmup=2
+    ).median
 
 
 def loop_worker(name: str, steps: int, log_every: int) -> dict[str, float]:

@@ -125,7 +125,8 @@ def test_encoder_query_selection_contract_and_padding():
     out = apply(variables, image, mask)
     enc = out["enc"]
     assert enc["logits"].shape == (2, 6, 4) and enc["boxes"].shape == (2, 6, 4)
-    np.testing.assert_array_equal(enc["valid"][0], [True, True, False, True, True, False])
+    np.testing.assert_array_equal(enc["query_valid"][0], [True, True, False, True, True, False])
+    assert out["query_valid"].all()
     assert out["boxes"].shape == (2, 3, 4) and out["aux"]["logits"].shape == (1, 2, 3, 4)
     anchors = np.asarray(detector.token_anchors(jnp.asarray(mask[:, ::32, ::32])))
     np.testing.assert_allclose(anchors[0, 3], [0.25, 0.75, 1.0, 1.0])  # row 1, col 0 of 2x2
@@ -133,8 +134,14 @@ def test_encoder_query_selection_contract_and_padding():
     alone = apply(variables, image[:1, :, :64], np.ones((1, 64, 64), bool))
     for k in KEYS:
         np.testing.assert_allclose(out[k][0], alone[k][0], rtol=1e-4, atol=1e-5, err_msg=k)
-    np.testing.assert_allclose(enc["boxes"][0][enc["valid"][0]], alone["enc"]["boxes"][0],
+    np.testing.assert_allclose(enc["boxes"][0][enc["query_valid"][0]], alone["enc"]["boxes"][0],
                                rtol=1e-4, atol=1e-5)  # fmt: skip
+    # 5 queries, 6 tokens: image 0 (4 real tokens) gets one query on a padded token, ruled out
+    model5 = TransPose(**{**TINY, "query_selection": "encoder"})
+    out5 = jax.jit(model5.apply)(model5.init(jax.random.key(0), image, mask), image, mask)
+    np.testing.assert_array_equal(out5["query_valid"].sum(1), [4, 5])
+    ruled_out = jax.nn.softmax(out5["logits"][0][~out5["query_valid"][0]])
+    np.testing.assert_allclose(ruled_out[:, -1], 1.0, atol=1e-6)
     with pytest.raises(ValueError, match="num_queries=5 exceeds the 4 feature tokens"):
         jax.eval_shape(
             TransPose(**{**TINY, "query_selection": "encoder"}).init, jax.random.key(0),

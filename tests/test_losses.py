@@ -288,7 +288,7 @@ def test_encoder_proposals_have_their_own_matching_and_skip_padded_tokens(data):
     logits = np.concatenate([final["logits"], np.zeros((B, 2, C + 1), np.float32)], 1)
     boxes = np.concatenate([final["boxes"], targets["boxes"][:, :2]], 1)
     valid = np.arange(Q + 2) < Q
-    enc = dict(logits=logits, boxes=boxes, valid=np.broadcast_to(valid, (B, Q + 2)))
+    enc = dict(logits=logits, boxes=boxes, query_valid=np.broadcast_to(valid, (B, Q + 2)))
     total, logs = DETECTION_LOSS["scipy"](dict(outputs, enc=enc), targets, models)
     base_total, base_logs = DETECTION_LOSS["scipy"](outputs, targets, models)
     assert sorted(set(logs) - set(base_logs)) == sorted(
@@ -299,9 +299,29 @@ def test_encoder_proposals_have_their_own_matching_and_skip_padded_tokens(data):
     np.testing.assert_allclose(
         total, base_total + logs["class_weighted_enc"] + logs["patch_weighted_enc"], rtol=1e-5
     )
-    enc["valid"] = np.ones((B, Q + 2), bool)  # now the exact boxes are matched
+    # the padded tokens weigh nothing in the class term either: as if they were not there
+    real = {k: v[:, :Q] for k, v in enc.items()}
+    _, real_logs = DETECTION_LOSS["scipy"](dict(outputs, enc=real), targets, models)
+    np.testing.assert_allclose(logs["class_enc"], real_logs["class_enc"], rtol=1e-5)
+    enc["query_valid"] = np.ones((B, Q + 2), bool)  # now the exact boxes are matched
     _, logs = DETECTION_LOSS["scipy"](dict(outputs, enc=enc), targets, models)
     assert logs["l1_enc"] < 0.5 * base_logs["l1"]
+
+
+@pytest.mark.parametrize("backend", matching.BACKENDS)
+def test_ruled_out_queries_are_as_if_absent(data, backend):
+    """Decoder queries with query_valid False (on padded tokens): same loss as without them."""
+    outputs, targets, models = data
+    ruled = dict(outputs, query_valid=np.arange(Q)[None].repeat(B, 0) > 0)  # query 0 ruled out
+    ruled["boxes"] = outputs["boxes"].copy()
+    ruled["boxes"][:, 0] = targets["boxes"][:, 0]  # ... although it fits a target exactly
+    absent = {k: v[:, 1:] for k, v in outputs.items() if k != "aux"}
+    absent["aux"] = {k: v[:, :, 1:] for k, v in outputs["aux"].items()}
+    total, logs = DETECTION_LOSS[backend](ruled, targets, models)
+    want_total, want = DETECTION_LOSS[backend](absent, targets, models)
+    np.testing.assert_allclose(total, want_total, rtol=1e-5)
+    for k in want:
+        np.testing.assert_allclose(logs[k], want[k], rtol=1e-5, atol=1e-7, err_msg=k)
 
 
 def test_detection_loss_jits_and_vmaps_over_a_data_parallel_axis(data):

@@ -248,11 +248,14 @@ def class_term(
 
     This is DETR's ``F.cross_entropy(weight=[1, …, 1, eos_coef])``: matched queries weigh 1,
     no-object queries ``eos_coef``; the normaliser (that weight sum) is summed across devices.
+    Queries with ``outputs["query_valid"]`` False (on padded tokens) weigh 0.
     """
     logits = jnp.asarray(outputs["logits"])
     indices = jnp.where(jnp.asarray(targets["valid"], bool), indices, -1)
     classes = target_classes(targets["labels"], indices, logits.shape[-2], logits.shape[-1] - 1)
     ce, weight = classification_loss(logits, classes, eos_coef=eos_coef)
+    if "query_valid" in outputs:
+        weight = jnp.where(jnp.asarray(outputs["query_valid"], bool), weight, 0.0)
     return TermValues(ce, weight, weight.sum())
 
 
@@ -412,7 +415,9 @@ def _check_keys(given: Mapping[str, Any], valid: Mapping[str, Any], section: str
 
 def _stack_layers(outputs: Arrays, use_aux: bool) -> dict[str, jax.Array]:
     """The auxiliary decoder layers (in order) then the final one, stacked: ``[L, B, Q, ...]``."""
-    final = {k: jnp.asarray(v) for k, v in outputs.items() if k not in ("aux", "enc")}
+    final = {
+        k: jnp.asarray(v) for k, v in outputs.items() if k not in ("aux", "enc", "query_valid")
+    }
     if not use_aux or "aux" not in outputs:
         return {k: v[None] for k, v in final.items()}
     aux = outputs["aux"]
@@ -423,6 +428,22 @@ def _stack_layers(outputs: Arrays, use_aux: bool) -> dict[str, jax.Array]:
             f"(the final layer has {sorted(final)}); set loss.aux=False to skip the aux layers"
         )
     return {k: jnp.concatenate([jnp.asarray(aux[k]), v[None]]) for k, v in final.items()}
+
+
+def _match_valid_queries(
+    cost: jax.Array, query_valid: ArrayLike | None, valid: ArrayLike, backend: str
+) -> jax.Array:
+    """:func:`matching.hungarian_match` of ``cost [..., B, Q, M]`` with the queries whose
+    ``query_valid [B, Q]`` is False ruled out: they cost :data:`matching.PAD_COST`, and a target
+    left to one of them (more targets than valid queries) stays unmatched (−1)."""
+    if query_valid is None:
+        return matching.hungarian_match(cost, valid, backend=backend)
+    query_valid = jnp.asarray(query_valid, bool)
+    cost = jnp.where(query_valid[..., None], cost, matching.PAD_COST)
+    idx = matching.hungarian_match(cost, valid, backend=backend)
+    qv = jnp.broadcast_to(query_valid, (*idx.shape[:-1], query_valid.shape[-1]))
+    chosen = jnp.take_along_axis(qv, jnp.maximum(idx, 0), axis=-1)
+    return jnp.where(chosen & (idx >= 0), idx, -1)
 
 
 def detection_loss(
@@ -455,10 +476,11 @@ def detection_loss(
       as ``<name>_aux_<i>`` (e.g. ``class_aux_0``, ``pose_weighted_aux_4``), the encoder
       proposals' as ``<name>_enc``.
 
-    With ``outputs["enc"]`` (``logits [B, L, C+1]``, ``boxes [B, L, 4]``, ``valid bool[B, L]``:
-    the token proposals of ``TransPose(query_selection="encoder")``) the proposals get their own
-    matching and the ``class`` and ``patch`` terms (two-stage Deformable DETR's encoder loss);
-    padded tokens are never matched.
+    With ``outputs["enc"]`` (``logits [B, L, C+1]``, ``boxes [B, L, 4]``,
+    ``query_valid bool[B, L]``: the token proposals of ``TransPose(query_selection="encoder")``)
+    the proposals get their own matching and the ``class`` and ``patch`` terms (two-stage
+    Deformable DETR's encoder loss). Queries with ``query_valid`` False (``outputs["query_valid"]
+    [B, Q]`` for the decoder's, on padded tokens) are never matched and weigh nothing.
     """
     _check_keys(matcher, DEFAULT_MATCHER, "matcher")
     defaults = default_loss_config()
@@ -471,11 +493,13 @@ def detection_loss(
     costs = jax.vmap(lambda layer: matching.match_cost(layer, targets, weights=cost_weights))(
         jax.lax.stop_gradient(layers)
     )  # [L, B, Q, M]
-    indices = matching.hungarian_match(costs, targets["valid"], backend=matcher["backend"])
+    query_valid = outputs.get("query_valid")
+    indices = _match_valid_queries(costs, query_valid, targets["valid"], matcher["backend"])
+    extra = {} if query_valid is None else {"query_valid": query_valid}
 
     def layer_loss(layer: Arrays, idx: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
         return hungarian_loss(
-            layer,
+            {**layer, **extra},
             targets,
             idx,
             weights=options["weights"],
@@ -502,11 +526,10 @@ def detection_loss(
             targets,
             weights=cost_weights | {"cost_pose": 0.0},
         )
-        cost = jnp.where(jnp.asarray(enc["valid"], bool)[..., None], cost, matching.PAD_COST)
-        idx = matching.hungarian_match(cost, targets["valid"], backend=matcher["backend"])
+        idx = _match_valid_queries(cost, enc["query_valid"], targets["valid"], matcher["backend"])
         enc_weights = {k: v for k, v in options["weights"].items() if k in ("class", "patch")}
         enc_total, enc_logs = hungarian_loss(
-            enc, targets, idx, weights=enc_weights, eos_coef=options["eos_coef"],
+            enc, targets, idx, weights=enc_weights, terms=terms, eos_coef=options["eos_coef"],
             sigma_giou=options["sigma_giou"], sigma_l1=options["sigma_l1"], axis_name=axis_name,
         )  # fmt: skip
         logs.update({f"{k}_enc": v for k, v in enc_logs.items()})

@@ -142,14 +142,16 @@ def _scipy_assign(cost: np.ndarray, valid: np.ndarray) -> np.ndarray:
 def _jax_assign(cost: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
     """One image on the device: ``cost [Q, M]``, ``valid [M]`` -> int32 ``[M]``.
 
-    Padded columns get the largest real cost + 1 (kept on the scale of the real costs, so the
-    solver's float32 potentials keep their precision): with Q ≥ M their constant cost cannot change
-    which queries the real targets get, with Q < M they lose to every real target.
+    Padded columns, and entries at :data:`PAD_COST` (queries ruled out by the caller), get the
+    largest real cost + 1 (kept on the scale of the real costs, so the solver's float32 potentials
+    keep their precision): with Q ≥ M their constant cost cannot change which queries the real
+    targets get, with Q < M they lose to every real target.
     """
     num_targets = cost.shape[1]
-    real_max = jnp.max(jnp.where(valid[None, :], cost, -jnp.inf), initial=-jnp.inf)
+    real = valid[None, :] & (cost < PAD_COST)
+    real_max = jnp.max(jnp.where(real, cost, -jnp.inf), initial=-jnp.inf)
     pad = jnp.where(jnp.isfinite(real_max), real_max + 1, 0.0)
-    rows, cols = optax.assignment.hungarian_algorithm(jnp.where(valid[None, :], cost, pad))
+    rows, cols = optax.assignment.hungarian_algorithm(jnp.where(real, cost, pad))
     out = jnp.full(num_targets, -1, jnp.int32).at[cols].set(rows.astype(jnp.int32))
     return jnp.where(valid, out, -1)
 

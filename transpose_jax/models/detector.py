@@ -61,6 +61,7 @@ QUERY_SELECTIONS = ("learned", "encoder")
 #: Side of a token's anchor box in feature cells (``query_selection="encoder"``).
 ANCHOR_CELLS = 2.0
 _LOGIT_EPS = 1e-4
+_RULED_OUT_LOGIT = -30.0
 _IDENTITY = {"6d": (1.0, 0.0, 0.0, 0.0, 1.0, 0.0), "quaternion": (1.0, 0.0, 0.0, 0.0)}
 _T_BIAS = {"xyz": (0.0, 0.0, 1.0), "centre_depth": (0.0, 0.0, 0.0)}
 _LOG_DEPTH_CLIP = 6.0
@@ -179,9 +180,11 @@ class TransPose(nn.Module):
           K: ``[B, 3, 3]`` intrinsics of ``image``; needed only by ``translation="centre_depth"``.
         Returns:
           ``dict(logits [B, Q, C+1], boxes [B, Q, 4] (cx, cy, w, h) in [0, 1], R [B, Q, 3, 3],
-          t [B, Q, 3] metres, aux=dict(same keys, each [L−1, B, ...]))``, all float32; with
-          ``query_selection="encoder"`` also ``enc=dict(logits [B, T, C+1], boxes [B, T, 4],
-          valid bool[B, T])``, the proposals of the T feature tokens.
+          t [B, Q, 3] metres, aux=dict(same keys, each [L−1, B, ...]))``, float32; with
+          ``query_selection="encoder"`` also ``query_valid bool[B, Q]`` (False for a query on a
+          padded token, whose logits are then fixed to "no object") and
+          ``enc=dict(logits [B, T, C+1], boxes [B, T, 4], query_valid bool[B, T])``, the
+          proposals of the T feature tokens.
         Raises:
           ValueError: a bad option, image/mask/K shape, or an image smaller than the stride.
         """
@@ -216,12 +219,16 @@ class TransPose(nn.Module):
             box_logits = MLP(self.d_model, 4, 3, dtype=dt, name="bbox_embed")(hs).astype(f32)
         else:
             memory = transformer.encode(*tokens, valid, train=train)
-            tgt, query_pos, ref, extra["enc"] = self._select_queries(memory, fmask, dt)
+            tgt, query_pos, ref, index, extra["enc"] = self._select_queries(memory, fmask, dt)
+            extra["query_valid"] = jnp.take_along_axis(extra["enc"]["query_valid"], index, 1)
             hs = transformer.decode(tgt, memory, tokens[1], query_pos, valid, train=train)
             delta = MLP(self.d_model, 4, 3, dtype=dt, name="bbox_embed")(hs).astype(f32)
             box_logits = delta + _inverse_sigmoid(ref)
 
         logits = nn.Dense(self.num_classes + 1, dtype=dt, name="class_embed")(hs).astype(f32)
+        if "query_valid" in extra:  # a query on a padded token (tiny image in a batch): no object
+            no_object = jnp.full(self.num_classes + 1, _RULED_OUT_LOGIT).at[-1].set(0.0)
+            logits = jnp.where(extra["query_valid"][None, ..., None], logits, no_object)
         boxes = jax.nn.sigmoid(box_logits)
         rot = MLP(
             self.d_model, ROTATION_SIZES[self.rotation], 3, _IDENTITY[self.rotation], dt,
@@ -243,12 +250,14 @@ class TransPose(nn.Module):
 
     def _select_queries(
         self, memory: jax.Array, fmask: jax.Array, dt: Any
-    ) -> tuple[jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+    ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
         """Token proposals and the top-scoring ones as decoder queries (``"encoder"`` mode).
 
         ``memory [B, L, d]``, ``fmask bool[B, h, w]`` → ``(tgt [B, Q, d], query_pos [B, Q, d],
-        ref [B, Q, 4], enc)``; ``enc`` = ``logits [B, L, C+1]``, ``boxes [B, L, 4]``,
-        ``valid bool[B, L]`` of every token's proposal.
+        ref [B, Q, 4], index int[B, Q], enc)``; ``index`` is each query's token, ``enc`` =
+        ``logits [B, L, C+1]``, ``boxes [B, L, 4]``, ``query_valid bool[B, L]`` of every token's
+        proposal. An image with fewer real tokens than queries gets queries on padded tokens
+        (ranked last), ruled out through ``query_valid``.
         """
         b, length, _ = memory.shape
         if self.num_queries > length:
@@ -271,14 +280,17 @@ class TransPose(nn.Module):
         query_pos = MLP(self.d_model, self.d_model, 2, dtype=dt, name="query_pos_embed")(
             box_sine_encoding(ref, self.d_model // 4).astype(dt)
         )
-        return tgt, query_pos, ref, dict(logits=logits, boxes=boxes, valid=valid)
+        return tgt, query_pos, ref, index, dict(logits=logits, boxes=boxes, query_valid=valid)
 
 
 def token_anchors(fmask: jax.Array) -> jax.Array:
     """The anchor box of every feature token: ``fmask bool[B, h, w]`` → ``[B, h·w, 4]``.
 
-    Centred on the token's cell of the unpadded image, :data:`ANCHOR_CELLS` cells wide and high
-    (normalised cxcywh, clipped to (0, 1]); padded tokens get anchors outside the image.
+    In units of the real (unpadded) feature map: token ``(i, j)`` of ``rows × cols`` real tokens
+    (``ceil(H/stride)`` rows) is centred at ``((j + ½)/cols, (i + ½)/rows)``, :data:`ANCHOR_CELLS`
+    cells wide and high (normalised cxcywh, sizes clipped to 1); when the image is not a multiple
+    of the stride, the last cell is partly outside it and the learned box offsets absorb the
+    difference. Padded tokens get centres beyond 1.
     """
     b, h, w = fmask.shape
     rows = jnp.maximum(jnp.sum(jnp.any(fmask, axis=2), axis=1), 1).astype(jnp.float32)  # [B]
