@@ -5,8 +5,9 @@ with a dilated last stage, a 2 + 2 layer pre-norm transformer, queries selected 
 proposals, pose weight 1) with five times the training images (6,000 rendered into
 ``data/fruit_long``) and a six times longer schedule: 9,000 steps of batch 8 (12 epochs), warmup
 and cosine decay. Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79); measured
-(BENCHMARKS.md): ADD-S AUC 85.4, ADD 45.0 — the rotation does not learn yet. Converted DETR weights (``--config.train.init_detector=DIR``,
-README "Convert PyTorch weights") need DETR's own query and norm settings:
+(BENCHMARKS.md): ADD-S AUC 85.4, ADD 45.0 — the rotation does not learn yet. Converted DETR
+weights (``--config.train.init_detector=DIR``, README "Convert PyTorch weights") need DETR's own
+query and norm settings:
 ``--config.model.query_selection=learned --config.model.pre_norm=False``.
 """
 
