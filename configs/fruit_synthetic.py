@@ -24,8 +24,11 @@ def get_config():
         num_heads=4, num_encoder_layers=2, num_decoder_layers=2, ffn_dim=512, dropout=0.0,
         dilation=True, pre_norm=True, query_selection="encoder",
     )  # fmt: skip
+    # The depth network at quarter width: 2.4x faster than half width (0.089 vs 0.214 s per
+    # depth-only step) at the same accuracy (abs_rel 0.078 vs 0.077 after 800 steps), so the
+    # detector gets 3,000 steps in the time 2,000 took (BENCHMARKS.md "Detector convergence").
     c.depth.update(
-        backbone_depth=18, backbone_width=32, fpn_dim=64, compressed_channels=32, max_depth=2.0
+        backbone_depth=18, backbone_width=16, fpn_dim=32, compressed_channels=16, max_depth=2.0
     )
     c.data.update(
         root="data/fruit_synthetic", preset="fruit", num_images=(1200, 100, 200),
@@ -41,5 +44,9 @@ def get_config():
     # translation barely moves in this budget (ADD-S AUC of t2 29 vs 59 after 800 detector steps,
     # class and GIoU losses no worse; BENCHMARKS.md "Detector convergence").
     c.loss.weights.update(pose=1.0)
-    c.train.update(stage="both", steps=2000, log_every=10, eval_every=500, checkpoint_every=250)
+    # One fusion weight and surface-to-centre depth offset per fruit (validation split of the
+    # 2,000-step demo: offsets 2.8-4.1 cm for the round fruit, -0.4 cm for the banana; on that
+    # checkpoint test ADD 37.3 -> 37.7, ADD-S 75.3 -> 76.1 against one pooled weight and offset).
+    c.refine.update(per_class=True)
+    c.train.update(stage="both", steps=3000, log_every=10, eval_every=500, checkpoint_every=250)
     return c

@@ -168,3 +168,20 @@ def test_worker_protocol_reports_failures(tmp_path):
     args = run.build_parser().parse_args(["--areas", "does_not_exist"])
     with pytest.raises(SystemExit, match="does_not_exist"):
         run.run_areas(args, {}, [])
+
+
+def test_rotation_chance_levels_of_a_sphere():
+    """A random rotation moves a sphere's points by 4r/3 on average (the mean distance between two
+    uniform points of a sphere of radius r) and leaves its surface in place (ADD-S = 0)."""
+    import rotation_chance
+
+    rng = np.random.default_rng(0)
+    r = 0.03
+    points = rng.normal(size=(1000, 3))
+    points *= r / np.linalg.norm(points, axis=1, keepdims=True)
+    add_auc, adds_auc, mean_add = rotation_chance.chance_levels(points, num_poses=2000, seed=0)
+    np.testing.assert_allclose(mean_add, 4 * r / 3, rtol=0.03)
+    assert adds_auc > 97.0  # nearest-point distances of a 1,000-point sampling, ~1 mm
+    # Every error is below 2r = 6 cm < 10 cm, so the AUC is 1 − mean / 10 cm = 60 %.
+    np.testing.assert_allclose(add_auc, 100 * (1 - mean_add / 0.1), atol=0.5)
+    np.testing.assert_allclose(add_auc, 60.0, atol=2.0)

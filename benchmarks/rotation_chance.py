@@ -1,0 +1,101 @@
+"""Accuracy a pose estimator gets without learning the rotation: the chance level of ADD / ADD-S.
+
+For every class of a BOP-layout dataset, the ADD and ADD-S AUC (YCB-Video protocol, up to 10 cm,
+:func:`transpose_jax.metrics.pose_auc`) of predictions whose translation is exact and whose
+rotation is uniformly random, independent of the ground truth (``n`` draws per class,
+deterministic seed). A measured ADD AUC at this level means the rotation head has learned
+nothing; the gap above it is what the rotation contributes. With ``--results`` (an evaluation's
+``results.json``, from ``bin/evaluate``) the measured AUCs and mean rotation errors are printed
+beside the chance levels. The mean geodesic error of a uniform rotation is 126.5°
+(π/2 + 2/π rad).
+
+    python benchmarks/rotation_chance.py --root data/fruit_synthetic \
+        [--results runs/fruit_synthetic/eval_test/results.json] [--num-poses 2000] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from transpose_jax import metrics
+from transpose_jax.data.bop import BOPDataset
+from transpose_jax.data.pipeline import model_arrays
+
+NUM_POINTS = 1000
+
+
+def chance_levels(points: np.ndarray, num_poses: int, seed: int) -> tuple[float, float, float]:
+    """ADD AUC, ADD-S AUC (%) and mean ADD (m) of an exact t and a uniformly random R.
+
+    Args:
+      points: ``[P, 3]`` model points (m).
+      num_poses: random (ground truth, prediction) rotation pairs.
+      seed: rotation draw seed.
+    """
+    rng = np.random.default_rng(seed)
+    R_gt = Rotation.random(num_poses, random_state=rng).as_matrix()
+    R_pred = Rotation.random(num_poses, random_state=rng).as_matrix()
+    t = np.tile([0.0, 0.0, 0.5], (num_poses, 1))
+    e_add = np.asarray(metrics.add(R_gt, t, R_pred, t, points), np.float64)
+    e_adds = metrics.add_s_batch(R_gt, t, R_pred, t, points, backend="kdtree")
+    return (
+        metrics.pose_auc(e_add),
+        metrics.pose_auc(e_adds),
+        float(e_add.mean()),
+    )
+
+
+def _split_with_models(root: pathlib.Path) -> str:
+    for split in ("test", "val", "train"):
+        if (root / split).is_dir():
+            return split
+    raise SystemExit(f"--root {root}: no test/, val/ or train/ split folder (a BOP dataset?)")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--root", required=True, type=pathlib.Path, help="BOP-layout dataset root")
+    p.add_argument("--results", type=pathlib.Path, help="an evaluation's results.json")
+    p.add_argument("--num-poses", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    if args.num_poses < 1:
+        p.error(f"--num-poses must be ≥ 1, got {args.num_poses}")
+    models = BOPDataset(args.root, _split_with_models(args.root)).models
+    arrays = model_arrays(models, NUM_POINTS, args.seed)
+    measured: Mapping = {}
+    if args.results is not None:
+        if not args.results.is_file():
+            p.error(f"--results {args.results}: no such file")
+        measured = json.loads(args.results.read_text())["refined"]["classes"]
+
+    head = ["class", "chance ADD AUC", "chance ADD-S AUC", "chance mean ADD (cm)"]
+    if measured:
+        head += ["measured ADD AUC", "measured ADD-S AUC", "measured mean rot. error (°)"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    chance = []
+    for c, name in enumerate(models["names"]):
+        add_auc, adds_auc, add_m = chance_levels(arrays["points"][c], args.num_poses, args.seed)
+        chance.append((add_auc, adds_auc))
+        row = [name, f"{add_auc:.1f}", f"{adds_auc:.1f}", f"{100 * add_m:.2f}"]
+        if measured:
+            m = measured.get(name)
+            if m is None:
+                row += ["–"] * 3
+            else:
+                row += [f"{m['add_auc']:.1f}", f"{m['add_s_auc']:.1f}", f"{m['mean_rot_deg']:.1f}"]
+        print("| " + " | ".join(row) + " |")
+    mean_add, mean_adds = np.mean(chance, axis=0)
+    print(f"\nclass-mean chance ADD AUC {mean_add:.1f}, ADD-S AUC {mean_adds:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
