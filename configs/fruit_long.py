@@ -2,7 +2,7 @@
 
 The demo's synthetic fruit and model (``fruit_synthetic.py``: 120x160, ResNet-18 at half width
 with a dilated last stage, a 2 + 2 layer pre-norm transformer, queries selected from the encoder's
-proposals, pose weight 1) with five times the training images (6,000 rendered into
+proposals, pose weight 1) with 6,000 training images (rendered into
 ``data/fruit_long``) and a six times longer schedule: 9,000 steps of batch 8 (12 epochs), warmup
 and cosine decay. Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79); measured
 (BENCHMARKS.md): ADD-S AUC 85.4, ADD 45.0 — the rotation does not learn yet. Converted DETR
@@ -19,6 +19,12 @@ from transpose_jax.config import load_config
 def get_config():
     c = load_config(pathlib.Path(__file__).with_name("fruit_synthetic.py"))
     c.data.update(root="data/fruit_long", num_images=(6000, 200, 400))
+    # The depth network at half width and one pooled fusion weight: the settings of the measured
+    # run. (The demo moved to a quarter-width depth network to fit more detector steps in its 20
+    # minutes; over a whole schedule the wider one is more accurate: demo test abs_rel 0.06 at
+    # half width after 2,000 steps, 0.07 at quarter width after 3,000.)
+    c.depth.update(backbone_width=32, fpn_dim=64, compressed_channels=32)
+    c.refine.update(per_class=False)
     c.optimizer.update(warmup_steps=300)
     c.train.update(steps=9000, eval_every=3000, checkpoint_every=500)
     return c

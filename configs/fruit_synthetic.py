@@ -25,13 +25,16 @@ def get_config():
         dilation=True, pre_norm=True, query_selection="encoder",
     )  # fmt: skip
     # The depth network at quarter width: 2.4x faster than half width (0.089 vs 0.214 s per
-    # depth-only step) at the same accuracy (abs_rel 0.078 vs 0.077 after 800 steps), so the
-    # detector gets 3,000 steps in the time 2,000 took (BENCHMARKS.md "Detector convergence").
+    # depth-only step; validation abs_rel 0.078 vs 0.077 after 800 steps), so the detector gets
+    # 3,000 steps in the time 2,000 took: test ADD 37.3 -> 38.3, ADD-S 75.3 -> 76.5, depth abs_rel
+    # 0.06 -> 0.07. With 1,200 training images those 3,000 steps memorise the set (train class
+    # loss 0.01, validation loss up after step 2,000), hence 2,400 images and 3,400 steps: ADD
+    # 39.1, ADD-S 78.8 in 17.5 min (BENCHMARKS.md "make demo runs").
     c.depth.update(
         backbone_depth=18, backbone_width=16, fpn_dim=32, compressed_channels=16, max_depth=2.0
     )
     c.data.update(
-        root="data/fruit_synthetic", preset="fruit", num_images=(1200, 100, 200),
+        root="data/fruit_synthetic", preset="fruit", num_images=(2400, 100, 200),
         render_size=(120, 160), image_size=(120, 160), max_objects=6, num_points=500,
         batch_size=8,
     )  # fmt: skip
@@ -48,5 +51,5 @@ def get_config():
     # 2,000-step demo: offsets 2.8-4.1 cm for the round fruit, -0.4 cm for the banana; on that
     # checkpoint test ADD 37.3 -> 37.7, ADD-S 75.3 -> 76.1 against one pooled weight and offset).
     c.refine.update(per_class=True)
-    c.train.update(stage="both", steps=3000, log_every=10, eval_every=500, checkpoint_every=250)
+    c.train.update(stage="both", steps=3400, log_every=10, eval_every=500, checkpoint_every=250)
     return c
