@@ -3,7 +3,7 @@
 The demo's synthetic fruit and model (``fruit_synthetic.py``: 120x160, ResNet-18 at half width
 with a dilated last stage, a 2 + 2 layer pre-norm transformer, queries selected from the encoder's
 proposals, pose weight 1) with 6,000 training images (rendered into
-``data/fruit_long``) and a six times longer schedule: 9,000 steps of batch 8 (12 epochs), warmup
+``data/fruit_long``) and a longer schedule: 9,000 steps of batch 8 (12 epochs), warmup
 and cosine decay. Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79); measured
 (BENCHMARKS.md): ADD-S AUC 85.4, ADD 45.0 — the rotation does not learn yet. Converted DETR
 weights (``--config.train.init_detector=DIR``, README "Convert PyTorch weights") need DETR's own
