@@ -19,7 +19,9 @@ Prints the versions, thread settings and XLA flags, then one table of figures:
 
 The JAX and PyTorch steps run in two long-lived worker processes that take turns (JAX, torch,
 torch, JAX, …; ``--rounds`` rounds of ``--steps`` steps each, after a warm-up), so both see the same
-drift of a shared machine's load; the ratio is the median of the per-round ratios. Shapes too large
+drift of a shared machine's load; the ratio is the median of the per-round ratios. Every turn
+starts with ``TURN_WARMUP`` untimed steps: the first step after the other worker's turn pays a
+switch cost that training never pays. Shapes too large
 for both workers to be resident at once run one framework after the other (``--sequential`` forces
 that). ``--threads N`` pins every worker to N cores (and sets torch's thread count to N).
 
@@ -75,6 +77,10 @@ SMOKE_MODEL = dict(
 MAX_OBJECTS, OBJECTS, NUM_POINTS = 8, 4, 500
 #: Above this many pixels per batch the JAX and torch workers run one after the other (memory).
 INTERLEAVE_MAX_PIXELS = 2 * 480 * 640
+#: Untimed steps at the start of every turn. Without them the JAX step right after a torch turn
+#: took up to 1.4 s longer on a quiet machine (2.7-3.0 s round medians against 1.96-2.01 s for
+#: consecutive JAX turns; a 5 s pause between turns did not help), torch's barely moved.
+TURN_WARMUP = 1
 #: Peak RSS of the JAX TransPose-R101 train-step worker, measured on CPU: ~1 GB of parameters and
 #: optimiser state plus ~13 kB per input pixel of the batch (3.0 GB at 2×320×240); the torch
 #: worker needs about half. On a CPU-only machine a shape whose estimate exceeds the available
@@ -169,7 +175,7 @@ def jax_train_worker(args: argparse.Namespace) -> None:
         one()
 
     def run_steps(n: int) -> list[float]:
-        return list(common.time_call(one, repeats=n, warmup=0).samples)
+        return list(common.time_call(one, repeats=n, warmup=TURN_WARMUP).samples)
 
     def final() -> dict[str, float]:
         backbone = ResNet(
@@ -224,7 +230,7 @@ def torch_train_worker(args: argparse.Namespace) -> None:
         one()
 
     def run_steps(n: int) -> list[float]:
-        return list(common.time_call(one, repeats=n, warmup=0).samples)
+        return list(common.time_call(one, repeats=n, warmup=TURN_WARMUP).samples)
 
     _serve({"threads": torch.get_num_threads(), "device": device}, run_steps, dict)
 
