@@ -275,10 +275,39 @@ def test_help_documents_every_flag(capsys):
     text = capsys.readouterr().out
     flags = ["--out", "--preset", "--num-images", "--seed", "--image-size", "--objects",
              "--split-fractions", "--images-per-scene", "--rgb-noise", "--depth-noise", "--workers",
-             "--force", "--preview", "--preview-split", "--preview-count", "--no-progress",
-             "--verbosity"]  # fmt: skip
+             "--textures", "--force", "--preview", "--preview-split", "--preview-count",
+             "--no-progress", "--verbosity"]  # fmt: skip
     for flag in flags:
         assert flag in text
+
+
+def test_model_textures_change_only_the_colours(dataset, tmp_path):
+    """textures="model": the same scenes (poses, depth, masks byte-identical), every instance of a
+    class coloured like the class model's PLY; the default draws a look per instance."""
+    models, casters = synthetic._preset_state("fruit")
+    K = synthetic.camera_matrix(PARAMS["image_size"])
+
+    def looks(textures: str) -> list[meshes.InstanceLook]:
+        rng = np.random.default_rng(5)
+        scene = synthetic.sample_scene(
+            rng, models, casters, K, PARAMS["image_size"], num_objects=5, distance=(0.4, 0.6),
+            textures=textures,
+        )  # fmt: skip
+        return [o.look for o in scene.objects]
+
+    assert all(look == meshes.InstanceLook() for look in looks("model"))
+    assert len({look.seed for look in looks("instance")}) == 5
+    model = synthetic.generate(tmp_path / "model", **PARAMS, textures="model", progress=False)
+    rgb_differs = 0
+    for rel in sorted(p.relative_to(dataset) for p in dataset.rglob("*.*") if p.is_file()):
+        same = (dataset / rel).read_bytes() == (model / rel).read_bytes()
+        if rel.parent.name == "rgb":
+            rgb_differs += not same
+        elif rel.name != synthetic.MANIFEST:
+            assert same, rel
+    assert rgb_differs == PARAMS["num_images"]
+    params = json.loads((model / synthetic.MANIFEST).read_text())["params"]
+    assert params["textures"] == "model"
 
 
 # ---------------------------------------------------------------------------- cache and bad input
@@ -293,6 +322,18 @@ def test_ensure_reuses_and_regenerates(tmp_path, monkeypatch):
     with monkeypatch.context() as patch:
         patch.setattr(synthetic, "generate", fail)
         assert synthetic.ensure(root, **params, workers=2) == root
+    # A manifest written before `textures` existed describes per-instance looks: still reused.
+    manifest_path = root / synthetic.MANIFEST
+    old = json.loads(manifest)
+    del old["params"]["textures"]
+    manifest_path.write_text(json.dumps(old))
+    with monkeypatch.context() as patch:
+        patch.setattr(synthetic, "generate", fail)
+        assert synthetic.ensure(root, **params) == root
+        assert synthetic.ensure(root, **params, textures="instance") == root
+    synthetic.ensure(root, **{**params, "textures": "model"}, progress=False)
+    assert json.loads(manifest_path.read_text())["params"]["textures"] == "model"
+    manifest = manifest_path.read_text()
     synthetic.ensure(root, **{**params, "seed": 2}, progress=False)
     assert json.loads((root / synthetic.MANIFEST).read_text())["params"]["seed"] == 2
     assert (root / synthetic.MANIFEST).read_text() != manifest
@@ -306,6 +347,8 @@ def test_bad_input_names_the_parameter(tmp_path):
         synthetic.generate(tmp_path / "a", num_images=3, objects_per_image=(1, 6))
     with pytest.raises(ValueError, match="image_size"):
         synthetic.generate(tmp_path / "a", num_images=3, image_size=(4, 4))
+    with pytest.raises(ValueError, match="textures"):
+        synthetic.generate(tmp_path / "a", num_images=3, textures="painted")
     with pytest.raises(ValueError, match="num_images"):
         synthetic.generate(tmp_path / "a", num_images=2)
     with pytest.raises(TypeError, match="valid"):

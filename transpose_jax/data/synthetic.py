@@ -62,6 +62,10 @@ YCBV_INTRINSICS = (1066.778, 1067.487, 312.9869, 241.3109)
 # Distance (m) from the camera to the point of the table it looks at, per preset.
 PRESET_DISTANCE = {"fruit": (0.35, 0.75), "ycbv": (0.7, 1.3)}
 BACKGROUNDS = ("planks", "tiles", "checker", "mottled")
+# "instance": every object instance its own look (pattern placement, hue, brightness, strength);
+# "model": every instance of a class wears its model's texture (the PLY's vertex colours), as in
+# BOP datasets and the paper's scanned fruit, so that the texture shows the rotation.
+TEXTURES = ("instance", "model")
 
 
 def camera_matrix(image_size: tuple[int, int]) -> np.ndarray:
@@ -133,6 +137,7 @@ def sample_scene(
     *,
     num_objects: int,
     distance: tuple[float, float],
+    textures: str = "instance",
 ) -> Scene:
     """Draw a random scene.
 
@@ -140,7 +145,8 @@ def sample_scene(
     the point (0, 0, D), D ~ U(distance). Objects of `num_objects` distinct classes get uniformly
     random rotations and rest on the plane at their lowest vertex, at the plane points seen by
     pixels drawn from the central 70 % of the image, at least ~0.9·(r_i + r_j) apart (relaxed when
-    crowded).
+    crowded). `textures` (one of TEXTURES) picks a random look per instance or the model's own;
+    both draw the same random numbers, so the two differ in the textures only.
     """
     H, W = image_size
     if not 0 <= num_objects <= len(models):
@@ -176,7 +182,10 @@ def sample_scene(
         else:
             raise RuntimeError(f"could not place {models[k].name} in front of the camera")
         spots.append((q, radius))
-        placed.append(Placed(int(k), R, t, meshes.InstanceLook.sample(rng)))
+        look = meshes.InstanceLook.sample(rng)
+        placed.append(
+            Placed(int(k), R, t, look if textures == "instance" else meshes.InstanceLook())
+        )
 
     D = point[2]
     lateral = rng.normal(size=2) * 0.5 * D
@@ -312,6 +321,7 @@ class _Job:
     objects_per_image: tuple[int, int]
     rgb_noise: float
     depth_noise: float
+    textures: str
 
 
 @functools.cache
@@ -350,6 +360,7 @@ def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
         job.image_size,
         num_objects=num,
         distance=PRESET_DISTANCE[job.preset],
+        textures=job.textures,
     )
     frame = render.render_scene(
         K, job.image_size, [(casters[o.model], o.R, o.t) for o in scene.objects], scene.plane
@@ -443,6 +454,8 @@ def _params(**params) -> dict:
         raise ValueError(f"objects_per_image: need 0 ≤ min ≤ max, got {(lo, hi)}")
     if bound["images_per_scene"] < 1:
         raise ValueError(f"images_per_scene: must be ≥ 1, got {bound['images_per_scene']}")
+    if bound["textures"] not in TEXTURES:
+        raise ValueError(f"textures: {bound['textures']!r} is not one of {TEXTURES}")
     if bound["rgb_noise"] < 0 or bound["depth_noise"] < 0:
         raise ValueError("rgb_noise and depth_noise must be ≥ 0")
     bound["image_size"] = list(size)
@@ -478,6 +491,7 @@ def generate(
     images_per_scene: int = 1000,
     rgb_noise: float = 2.0,
     depth_noise: float = 0.0,
+    textures: str = "instance",
     workers: int = 1,
     progress: bool = True,
 ) -> pathlib.Path:
@@ -495,6 +509,9 @@ def generate(
       images_per_scene: images per BOP scene folder.
       rgb_noise: std of additive Gaussian noise on the 8-bit RGB values (0 = none).
       depth_noise: depth noise std at 1 m in m, growing with z² (0 = exact depth, the default).
+      textures: "instance" (a random look per object instance: the rotation of a round fruit is
+        then barely visible) or "model" (every instance wears its class model's texture, the BOP
+        convention); see TEXTURES.
       workers: processes rendering in parallel (output does not depend on it).
       progress: show a tqdm progress bar.
     Returns:
@@ -510,6 +527,7 @@ def generate(
         images_per_scene=images_per_scene,
         rgb_noise=rgb_noise,
         depth_noise=depth_noise,
+        textures=textures,
     )
     models, _ = _preset_state(preset)
     if params["objects_per_image"][1] > len(models):
@@ -548,6 +566,7 @@ def generate(
                     tuple(params["objects_per_image"]),
                     params["rgb_noise"],
                     params["depth_noise"],
+                    params["textures"],
                 )
             )
     meshes.write_models(tmp / "models", models)
@@ -617,10 +636,12 @@ def ensure(out_dir: str | pathlib.Path, **params) -> pathlib.Path:
     root = pathlib.Path(out_dir)
     wanted = _params(**params)
     manifest = _read_manifest(root) if root.is_dir() else None
+    # Manifests written before the `textures` parameter existed used per-instance looks.
+    stored = {"textures": "instance", **manifest.get("params", {})} if manifest else None
     if (
         manifest is not None
         and manifest.get("format_version") == FORMAT_VERSION
-        and manifest.get("params") == wanted
+        and stored == wanted
     ):
         log.info("reusing synthetic dataset %s", root)
         return root
@@ -772,6 +793,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=0.0,
         help="depth noise std in m at 1 m, growing with depth squared (0 = exact)",
     )
+    parser.add_argument(
+        "--textures",
+        choices=TEXTURES,
+        default="instance",
+        help="instance: a random look per object; model: every object wears its model's texture",
+    )
     parser.add_argument("--workers", type=int, default=1, help="rendering processes")
     parser.add_argument(
         "--force",
@@ -808,6 +835,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         images_per_scene=args.images_per_scene,
         rgb_noise=args.rgb_noise,
         depth_noise=args.depth_noise,
+        textures=args.textures,
         workers=args.workers,
         progress=not args.no_progress,
     )
