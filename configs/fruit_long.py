@@ -19,12 +19,10 @@ from transpose_jax.config import load_config
 def get_config():
     c = load_config(pathlib.Path(__file__).with_name("fruit_synthetic.py"))
     c.data.update(root="data/fruit_long", num_images=(6000, 200, 400))
-    # The depth network at half width and one pooled fusion weight: the settings of the measured
-    # run. (The demo moved to a quarter-width depth network to fit more detector steps in its 20
-    # minutes; over a whole schedule the wider one is more accurate: demo test abs_rel 0.06 at
-    # half width after 2,000 steps, 0.07 at quarter width after 3,000.)
+    # The depth network at half width. (The demo moved to a quarter-width depth network to fit
+    # more detector steps in its 20 minutes; over a whole schedule the wider one is more accurate:
+    # demo test abs_rel 0.06 at half width after 2,000 steps, 0.07 at quarter width after 3,000.)
     c.depth.update(backbone_width=32, fpn_dim=64, compressed_channels=32)
-    c.refine.update(per_class=False)
     c.optimizer.update(warmup_steps=300)
     c.train.update(steps=9000, eval_every=3000, checkpoint_every=500)
     return c

@@ -282,8 +282,9 @@ def test_help_documents_every_flag(capsys):
 
 
 def test_model_textures_change_only_the_colours(dataset, tmp_path):
-    """textures="model": the same scenes (poses, depth, masks byte-identical), every instance of a
-    class coloured like the class model's PLY; the default draws a look per instance."""
+    """textures="model" (the default): every instance of a class coloured like the class model's
+    PLY; "instance" draws a look per instance and changes nothing else (poses, depth, masks
+    byte-identical)."""
     models, casters = synthetic._preset_state("fruit")
     K = synthetic.camera_matrix(PARAMS["image_size"])
 
@@ -297,17 +298,18 @@ def test_model_textures_change_only_the_colours(dataset, tmp_path):
 
     assert all(look == meshes.InstanceLook() for look in looks("model"))
     assert len({look.seed for look in looks("instance")}) == 5
-    model = synthetic.generate(tmp_path / "model", **PARAMS, textures="model", progress=False)
+    other = synthetic.generate(tmp_path / "inst", **PARAMS, textures="instance", progress=False)
     rgb_differs = 0
     for rel in sorted(p.relative_to(dataset) for p in dataset.rglob("*.*") if p.is_file()):
-        same = (dataset / rel).read_bytes() == (model / rel).read_bytes()
+        same = (dataset / rel).read_bytes() == (other / rel).read_bytes()
         if rel.parent.name == "rgb":
             rgb_differs += not same
         elif rel.name != synthetic.MANIFEST:
             assert same, rel
     assert rgb_differs == PARAMS["num_images"]
-    params = json.loads((model / synthetic.MANIFEST).read_text())["params"]
-    assert params["textures"] == "model"
+    params = json.loads((other / synthetic.MANIFEST).read_text())["params"]
+    assert params["textures"] == "instance"
+    assert json.loads((dataset / synthetic.MANIFEST).read_text())["params"]["textures"] == "model"
 
 
 # ---------------------------------------------------------------------------- cache and bad input
@@ -322,16 +324,17 @@ def test_ensure_reuses_and_regenerates(tmp_path, monkeypatch):
     with monkeypatch.context() as patch:
         patch.setattr(synthetic, "generate", fail)
         assert synthetic.ensure(root, **params, workers=2) == root
-    # A manifest written before `textures` existed describes per-instance looks: still reused.
+    # A manifest written before `textures` existed describes per-instance looks: reused for
+    # textures="instance", regenerated for the default "model".
     manifest_path = root / synthetic.MANIFEST
-    old = json.loads(manifest)
+    synthetic.ensure(root, **params, textures="instance", progress=False)
+    old = json.loads(manifest_path.read_text())
     del old["params"]["textures"]
     manifest_path.write_text(json.dumps(old))
     with monkeypatch.context() as patch:
         patch.setattr(synthetic, "generate", fail)
-        assert synthetic.ensure(root, **params) == root
         assert synthetic.ensure(root, **params, textures="instance") == root
-    synthetic.ensure(root, **{**params, "textures": "model"}, progress=False)
+    synthetic.ensure(root, **params, progress=False)
     assert json.loads(manifest_path.read_text())["params"]["textures"] == "model"
     manifest = manifest_path.read_text()
     synthetic.ensure(root, **{**params, "seed": 2}, progress=False)

@@ -79,7 +79,7 @@ def default_config() -> ml_collections.ConfigDict:
         preset="fruit",  # synthetic preset: fruit | ycbv
         num_images=(600, 60, 120),  # synthetic: images in train / val / test
         render_size=(120, 160),  # synthetic: rendered (H, W)
-        textures="instance",  # synthetic: instance (a look per object) | model (the PLY's texture)
+        textures="model",  # synthetic: model (the PLY's texture) | instance (a look per object)
         seed=0,  # synthetic scenes and pipeline order
         splits=("train", "val", "test"),  # split names for train / validation / test
         image_size=(120, 160),  # network input (H, W); images are resized and K updated

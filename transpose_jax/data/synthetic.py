@@ -62,10 +62,10 @@ YCBV_INTRINSICS = (1066.778, 1067.487, 312.9869, 241.3109)
 # Distance (m) from the camera to the point of the table it looks at, per preset.
 PRESET_DISTANCE = {"fruit": (0.35, 0.75), "ycbv": (0.7, 1.3)}
 BACKGROUNDS = ("planks", "tiles", "checker", "mottled")
-# "instance": every object instance its own look (pattern placement, hue, brightness, strength);
 # "model": every instance of a class wears its model's texture (the PLY's vertex colours), as in
-# BOP datasets and the paper's scanned fruit, so that the texture shows the rotation.
-TEXTURES = ("instance", "model")
+# BOP datasets, where each object is one textured model; "instance": every object instance its
+# own look (pattern placement, hue, brightness, strength), a harder, domain-randomised variant.
+TEXTURES = ("model", "instance")
 
 
 def camera_matrix(image_size: tuple[int, int]) -> np.ndarray:
@@ -137,7 +137,7 @@ def sample_scene(
     *,
     num_objects: int,
     distance: tuple[float, float],
-    textures: str = "instance",
+    textures: str = "model",
 ) -> Scene:
     """Draw a random scene.
 
@@ -491,7 +491,7 @@ def generate(
     images_per_scene: int = 1000,
     rgb_noise: float = 2.0,
     depth_noise: float = 0.0,
-    textures: str = "instance",
+    textures: str = "model",
     workers: int = 1,
     progress: bool = True,
 ) -> pathlib.Path:
@@ -509,9 +509,9 @@ def generate(
       images_per_scene: images per BOP scene folder.
       rgb_noise: std of additive Gaussian noise on the 8-bit RGB values (0 = none).
       depth_noise: depth noise std at 1 m in m, growing with z² (0 = exact depth, the default).
-      textures: "instance" (a random look per object instance: the rotation of a round fruit is
-        then barely visible) or "model" (every instance wears its class model's texture, the BOP
-        convention); see TEXTURES.
+      textures: "model" (every instance wears its class model's texture, the BOP convention) or
+        "instance" (a random look per object instance: the rotation of a round fruit is then
+        barely visible); see TEXTURES.
       workers: processes rendering in parallel (output does not depend on it).
       progress: show a tqdm progress bar.
     Returns:
@@ -796,8 +796,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--textures",
         choices=TEXTURES,
-        default="instance",
-        help="instance: a random look per object; model: every object wears its model's texture",
+        default="model",
+        help="model: every object wears its model's texture; instance: a random look per object",
     )
     parser.add_argument("--workers", type=int, default=1, help="rendering processes")
     parser.add_argument(
