@@ -297,6 +297,8 @@ def test_model_textures_change_only_the_colours(dataset, tmp_path):
         return [o.look for o in scene.objects]
 
     assert all(look == meshes.InstanceLook() for look in looks("model"))
+    with pytest.raises(ValueError, match="textures"):
+        looks("painted")
     assert len({look.seed for look in looks("instance")}) == 5
     other = synthetic.generate(tmp_path / "inst", **PARAMS, textures="instance", progress=False)
     rgb_differs = 0

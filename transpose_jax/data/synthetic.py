@@ -149,6 +149,8 @@ def sample_scene(
     both draw the same random numbers, so the two differ in the textures only.
     """
     H, W = image_size
+    if textures not in TEXTURES:
+        raise ValueError(f"textures: {textures!r} is not one of {TEXTURES}")
     if not 0 <= num_objects <= len(models):
         raise ValueError(f"num_objects: {num_objects} not in [0, {len(models)}] (distinct classes)")
     tilt, roll = np.radians(rng.uniform(0.0, 40.0)), np.radians(rng.uniform(-20.0, 20.0))
