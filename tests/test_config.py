@@ -1,6 +1,7 @@
 """Every shipped config loads; overrides are typed and checked; errors name the key."""
 
 import argparse
+import json
 import pathlib
 
 import pytest
@@ -120,6 +121,17 @@ def test_run_config_round_trips_with_types(tmp_path):
     cfg.add_arguments(parser, config_from_run=True)
     _, from_cli = cfg.parse_args(parser, ["--workdir", str(tmp_path)])
     assert from_cli.train.steps == 9
+
+
+def test_run_config_older_than_textures_keeps_per_instance_looks(tmp_path):
+    saved = cfg.load_config(CONFIGS[0].parent / "tiny.py").to_dict()
+    assert saved["data"]["textures"] == "model"
+    (tmp_path / "config.json").write_text(json.dumps(saved, default=list))
+    assert cfg.load_run_config(tmp_path).data.textures == "model"
+    del saved["data"]["textures"]
+    (tmp_path / "config.json").write_text(json.dumps(saved, default=list))
+    assert cfg.load_run_config(tmp_path).data.textures == "instance"
+    assert cfg.load_run_config(tmp_path, ["data.textures=model"]).data.textures == "model"
 
 
 def test_run_config_errors_name_the_file(tmp_path):

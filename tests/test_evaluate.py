@@ -73,3 +73,5 @@ def test_misses_count_as_failures(ycbv_objects):
     summary = evaluate.summarise(errs, labels, models)
     assert summary["pooled"]["misses"] == int((~hit).sum())
     assert 40 < summary["pooled"]["add_auc"] < 60
+    low, high = summary["class_mean_interval"]["add_auc"]
+    assert low < summary["class_mean"]["add_auc"] < high

@@ -162,6 +162,34 @@ def test_pose_auc_and_accuracy_reject_nan_and_empty():
             fn([])
 
 
+def test_class_mean_auc_interval_covers_the_figure_and_narrows_with_data():
+    rng = np.random.default_rng(4)
+
+    def draw(n_per_class):
+        labels = np.repeat(np.arange(3), n_per_class)
+        errors = rng.uniform(0.0, 0.1, labels.size) * (1 + labels)  # class 0 best, class 2 worst
+        return errors, labels
+
+    def class_mean(errors, labels):
+        return np.mean([metrics.pose_auc(errors[labels == c]) for c in range(3)])
+
+    errors, labels = draw(100)
+    low, high = metrics.class_mean_auc_interval(errors, labels, resamples=400)
+    assert low < class_mean(errors, labels) < high
+    assert 1.0 < high - low < 8.0
+    big_low, big_high = metrics.class_mean_auc_interval(*draw(1600), resamples=400)
+    assert 0.15 < (big_high - big_low) / (high - low) < 0.4  # 16x the data: ~1/4 the width
+    # the class-mean AUC of U(0, 0.1 k) errors, k = 1, 2, 3, is (50 + 25 + 16.7) / 3 = 30.6
+    assert big_low < 30.6 < big_high
+    same = np.full(30, 0.05)  # no spread, no interval: every resample is the same set
+    auc = metrics.pose_auc(same)
+    assert metrics.class_mean_auc_interval(same, np.zeros(30, int)) == pytest.approx((auc, auc))
+    with pytest.raises(ValueError, match="labels"):
+        metrics.class_mean_auc_interval(errors, labels[:-1])
+    with pytest.raises(ValueError, match="level"):
+        metrics.class_mean_auc_interval(errors, labels, level=1.0)
+
+
 def test_accuracy_below_is_strict_and_takes_per_object_thresholds():
     thresholds = np.array([0.02, 0.02, 0.01, 0.03])  # e.g. 0.1 * diameter per object
     errors = np.array([0.01, 0.02, 0.0101, np.inf])  # 0.02 equals its threshold: a failure

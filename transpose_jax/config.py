@@ -180,7 +180,8 @@ def load_run_config(
     """The config a training run saved (``workdir/config.json``), with overrides, locked.
 
     The saved values are laid over :func:`default_config`, so the types (tuples, floats) are the
-    defaults'; a key the defaults no longer have is an error naming it.
+    defaults'; a key the defaults no longer have is an error naming it. A saved config without
+    ``data.textures`` (older than that key) rendered per-instance looks and gets ``"instance"``.
     """
     path = pathlib.Path(workdir) / "config.json"
     if not path.is_file():
@@ -191,6 +192,9 @@ def load_run_config(
         raise ConfigError(f"{path}: not valid JSON ({e})") from None
     config = default_config()
     _lay_over(config, saved, path, "")
+    if "textures" not in saved.get("data", {}):
+        # Saved before data.textures existed: its synthetic data had per-instance looks.
+        config.data.textures = "instance"
     for item in overrides:
         apply_override(config, item)
     config.lock()

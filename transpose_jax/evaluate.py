@@ -12,7 +12,8 @@ scored on the ground-truth depth with the Eigen errors (Table I).
 
 Everything goes to ``RUN/eval_<split>/``: ``results.json`` (keys ``refined`` / ``unrefined`` ->
 ``classes`` / ``class_mean`` / ``pooled`` with ``add_auc``, ``add_s_auc``, ``add_or_add_s_auc``,
-``add_01d`` in percent, and ``depth``), the tables as Markdown, CSV and JSON, the plots (accuracy
+``add_01d`` in percent, ``class_mean_interval`` with the 95 % bootstrap interval of the class-mean
+ADD and ADD-S AUC, and ``depth``), the tables as Markdown, CSV and JSON, the plots (accuracy
 curves, per-class translation and quaternion traces, overlays, depth maps) and ``bop_results.csv``
 in the BOP challenge format.
 """
@@ -37,6 +38,8 @@ from transpose_jax import metrics, predict
 log = logging.getLogger(__name__)
 
 POSE_METRICS = ("add_auc", "add_s_auc", "add_or_add_s_auc", "add_01d")
+#: Class-mean AUCs that get a 95 % bootstrap interval (``class_mean_interval``).
+INTERVAL_METRICS = ("add_auc", "add_s_auc")
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -96,7 +99,9 @@ def summarise(
     labels: np.ndarray,
     models: Mapping[str, Any],
 ) -> dict[str, Any]:
-    """Per-class, class-mean and pooled AUC / <0.1d figures (percent) from per-object errors."""
+    """Per-class, class-mean and pooled AUC / <0.1d figures (percent) from per-object errors, and
+    ``class_mean_interval``: a 95 % bootstrap interval of the class-mean ADD and ADD-S AUC
+    (:func:`metrics.class_mean_auc_interval`)."""
     names = list(models["names"])
     symmetric = np.asarray(models["symmetric"], bool)
     diameter = np.asarray(models["diameter"], np.float64)
@@ -117,7 +122,11 @@ def summarise(
     classes = {names[c]: figures(labels == c) for c in range(len(names)) if (labels == c).any()}
     class_mean = {k: float(np.mean([v[k] for v in classes.values()])) for k in POSE_METRICS}
     pooled = figures(np.ones(len(labels), bool)) if len(labels) else {}
-    return dict(classes=classes, class_mean=class_mean, pooled=pooled)
+    sources = {"add_auc": errors["add"], "add_s_auc": errors["add_s"]}
+    interval = {
+        k: list(metrics.class_mean_auc_interval(sources[k], labels)) for k in INTERVAL_METRICS
+    }
+    return dict(classes=classes, class_mean=class_mean, pooled=pooled, class_mean_interval=interval)
 
 
 def _finite_mean(x: np.ndarray) -> float:
@@ -299,7 +308,7 @@ def _results(rows, models, depth_rows, n_images, fps) -> dict[str, Any]:
             results[key] = summarise(errs, labels, models)
             results[key]["errors"] = errs
         else:
-            results[key] = dict(classes={}, class_mean={}, pooled={})
+            results[key] = dict(classes={}, class_mean={}, pooled={}, class_mean_interval={})
     results["depth"] = (
         {k: float(np.mean([r[k] for r in depth_rows])) for k in DEPTH_METRICS} if depth_rows else {}
     )
@@ -366,6 +375,19 @@ def format_tables(results: Mapping[str, Any]) -> str:
     ):
         parts.append(title)
         parts.append(_table(*pose_table(results, metric)))
+    spans = []
+    for metric, name in (("add_auc", "ADD"), ("add_s_auc", "ADD-S")):
+        pair = [
+            results[k].get("class_mean_interval", {}).get(metric) for k in ("unrefined", "refined")
+        ]
+        if all(pair):
+            spans.append(f"{name} t2 {pair[0][0]:.2f}–{pair[0][1]:.2f}, refined "
+                         f"{pair[1][0]:.2f}–{pair[1][1]:.2f}")  # fmt: skip
+    if spans:
+        parts.append(
+            "Class mean, 95 % bootstrap interval (objects resampled within each class): "
+            + "; ".join(spans)
+        )
     c = results["counts"]
     parts.append(
         f"{c['images']} images, {c['objects']} objects, {c['misses']} missed, "

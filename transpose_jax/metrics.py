@@ -18,7 +18,8 @@ structure per model). The distances use per-coordinate differences ``Σ_c (q_c �
 :func:`translation_error` and :func:`depth_errors` are pure JAX, batch over leading axes and are
 jit- and vmap-safe. :func:`add_s_batch` is the evaluator over many poses: it picks the faster exact
 backend for the device (see its docstring). :func:`pose_auc` and :func:`accuracy_below` reduce a
-list of errors on the host.
+list of errors on the host; :func:`class_mean_auc_interval` gives a bootstrap interval of the
+class-mean AUC, the size of the sampling noise of a test split.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ __all__ = [
     "add_or_add_s",
     "add_s",
     "add_s_batch",
+    "class_mean_auc_interval",
     "default_add_s_backend",
     "depth_errors",
     "pose_auc",
@@ -377,6 +379,49 @@ def pose_auc(errors: ArrayLike, max_threshold: float = 0.1) -> float:
     prec = np.maximum.accumulate(np.concatenate([[0.0], acc[finite], acc[finite][-1:]]))
     step = np.nonzero(rec[1:] != rec[:-1])[0] + 1
     return float(np.sum((rec[step] - rec[step - 1]) * prec[step]) / max_threshold * 100.0)
+
+
+def class_mean_auc_interval(
+    errors: ArrayLike,
+    labels: ArrayLike,
+    *,
+    max_threshold: float = 0.1,
+    level: float = 0.95,
+    resamples: int = 1000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the class-mean :func:`pose_auc` (percent).
+
+    Each resample draws, within every class, as many objects as the class has, with replacement
+    (stratified, so every class keeps its size), and recomputes the mean over the classes of their
+    AUCs; the interval holds the central ``level`` of those means. It measures how much the
+    figure would move on another test split of the same size drawn from the same scenes.
+
+    Args:
+      errors: ``[N]`` ADD / ADD-S errors in metres (``inf`` = missed); labels: ``int [N]`` classes.
+      max_threshold: the AUC's end (m); level: in (0, 1); resamples: ≥ 10; seed: of the draws.
+    Returns:
+      ``(low, high)`` in [0, 100].
+    """
+    e = _host_errors(errors, "class_mean_auc_interval")
+    lab = np.asarray(labels).reshape(-1)
+    if lab.shape != e.shape:
+        raise ValueError(f"metrics.class_mean_auc_interval: {lab.size} labels for {e.size} errors")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"metrics.class_mean_auc_interval: level must be in (0, 1), got {level}")
+    if resamples < 10:
+        raise ValueError(
+            f"metrics.class_mean_auc_interval: resamples must be >= 10, got {resamples}"
+        )
+    rng = np.random.default_rng(seed)
+    groups = [e[lab == c] for c in np.unique(lab)]
+    means = np.empty(resamples)
+    for r in range(resamples):
+        means[r] = np.mean(
+            [pose_auc(g[rng.integers(0, g.size, g.size)], max_threshold) for g in groups]
+        )
+    low, high = np.quantile(means, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(low), float(high)
 
 
 def _crop_mask(shape: tuple[int, int], crop: str) -> np.ndarray:
