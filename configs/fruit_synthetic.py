@@ -28,15 +28,19 @@ def get_config():
     # depth-only step; validation abs_rel 0.078 vs 0.077 after 800 steps), so the detector gets
     # 3,000 steps in the time 2,000 took: test ADD 37.3 -> 38.3, ADD-S 75.3 -> 76.5, depth abs_rel
     # 0.06 -> 0.07. With 1,200 training images those 3,000 steps memorise the set (train class
-    # loss 0.01, validation loss up after step 2,000), hence 2,400 images and 3,400 steps: ADD
-    # 39.1, ADD-S 78.8 in 17.5 min (BENCHMARKS.md "make demo runs").
+    # loss 0.01, validation loss up after step 2,000), hence 2,400 images and 3,400 steps
+    # (BENCHMARKS.md "make demo runs").
     c.depth.update(
         backbone_depth=18, backbone_width=16, fpn_dim=32, compressed_channels=16, max_depth=2.0
     )
+    # Every fruit wears its model's texture (BOP's one textured model per object). With a random
+    # look per instance (textures="instance") the same run scores test ADD 39.1, ADD-S 78.8
+    # (refined) against 41.9, 83.1: worse boxes, classes and translations; the rotation is at
+    # chance level either way (BENCHMARKS.md "make demo runs").
     c.data.update(
         root="data/fruit_synthetic", preset="fruit", num_images=(2400, 100, 200),
         render_size=(120, 160), image_size=(120, 160), max_objects=6, num_points=500,
-        batch_size=8,
+        batch_size=8, textures="model",
     )  # fmt: skip
     # Trained from scratch (no download): every stage learns, at the full learning rate; the frozen
     # stem + layer1 of DETR only make sense for ImageNet weights (train.init_detector).
