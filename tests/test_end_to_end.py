@@ -69,9 +69,12 @@ def test_evaluation_writes_tables_plots_and_results(run):
     out = workdir / "eval_test"
     saved = json.loads((out / "results.json").read_text())
     for key in ("refined", "unrefined"):
-        assert set(saved[key]) == {"classes", "class_mean", "pooled"}
+        assert set(saved[key]) == {"classes", "class_mean", "pooled", "class_mean_interval"}
         for metric in evaluate.POSE_METRICS:
             assert 0.0 <= saved[key]["class_mean"][metric] <= 100.0
+        for metric in evaluate.INTERVAL_METRICS:
+            low, high = saved[key]["class_mean_interval"][metric]
+            assert 0.0 <= low <= saved[key]["class_mean"][metric] <= high <= 100.0
     assert set(saved["depth"]) == set(evaluate.DEPTH_METRICS)
     assert saved["counts"]["images"] == 4 and saved["counts"]["objects"] > 0
     assert results["counts"] == saved["counts"]
@@ -89,6 +92,7 @@ def test_evaluation_writes_tables_plots_and_results(run):
     header = (out / "bop_results.csv").read_text().splitlines()[0]
     assert header == "scene_id,im_id,obj_id,score,R,t,time"
     assert "Table III" in (out / "tables.md").read_text()
+    assert "95 % bootstrap interval" in (out / "tables.md").read_text()
 
 
 @pytest.mark.slow
