@@ -96,7 +96,7 @@ def _time_frames(size, count, root: pathlib.Path) -> _Clock:
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (scene / sub).mkdir(parents=True, exist_ok=True)
     jobs = [
-        synthetic._Job(str(root), "train", 0, i, 10**6, "fruit", 0, size, (3, 3), 2.0, 0.0)
+        synthetic._Job(str(root), "train", 0, i, 10**6, "fruit", 0, size, (3, 3), 2.0, 0.0, "model")
         for i in range(count + 1)
     ]
     synthetic._make_frame(jobs[0])

@@ -185,3 +185,13 @@ def test_rotation_chance_levels_of_a_sphere():
     # Every error is below 2r = 6 cm < 10 cm, so the AUC is 1 − mean / 10 cm = 60 %.
     np.testing.assert_allclose(add_auc, 100 * (1 - mean_add / 0.1), atol=0.5)
     np.testing.assert_allclose(add_auc, 60.0, atol=2.0)
+
+
+def test_generator_frame_benchmark_writes_frames(tmp_path):
+    """bench_synthetic times whole frames through the generator's private job type: a change of
+    its fields must not break the benchmark silently."""
+    import bench_synthetic
+
+    clock = bench_synthetic._time_frames((24, 32), 1, tmp_path)
+    assert clock.wall > 0 and clock.cpu > 0
+    assert len(list((tmp_path / "train" / "000000" / "rgb").glob("*.png"))) == 2

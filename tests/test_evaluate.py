@@ -75,3 +75,6 @@ def test_misses_count_as_failures(ycbv_objects):
     assert 40 < summary["pooled"]["add_auc"] < 60
     low, high = summary["class_mean_interval"]["add_auc"]
     assert low < summary["class_mean"]["add_auc"] < high
+    images = np.arange(len(labels)) // 3
+    by_image = evaluate.summarise(errs, labels, models, images=images)["class_mean_interval"]
+    assert by_image["add_auc"] != [low, high]

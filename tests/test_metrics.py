@@ -188,6 +188,31 @@ def test_class_mean_auc_interval_covers_the_figure_and_narrows_with_data():
         metrics.class_mean_auc_interval(errors, labels[:-1])
     with pytest.raises(ValueError, match="level"):
         metrics.class_mean_auc_interval(errors, labels, level=1.0)
+    with pytest.raises(ValueError, match="resamples"):
+        metrics.class_mean_auc_interval(errors, labels, resamples=5)
+    with pytest.raises(ValueError, match="image ids"):
+        metrics.class_mean_auc_interval(errors, labels, images=np.zeros(3))
+
+
+def test_class_mean_auc_interval_over_images_sees_shared_difficulty():
+    """Objects of one image that share its difficulty (here: one scale per image) are one draw,
+    not several: resampling images gives a wider interval than resampling objects. Misses (inf)
+    and a class with a single object are fine."""
+    rng = np.random.default_rng(5)
+    n_images = 120
+    images = np.repeat(np.arange(n_images), 3)
+    labels = np.tile(np.arange(3), n_images)
+    hardness = np.repeat(rng.uniform(0.2, 2.0, n_images), 3)
+    errors = 0.03 * hardness * rng.uniform(0.8, 1.2, images.size)
+    errors[::17] = np.inf
+    low_o, high_o = metrics.class_mean_auc_interval(errors, labels, resamples=300)
+    low_i, high_i = metrics.class_mean_auc_interval(errors, labels, images=images, resamples=300)
+    assert high_i - low_i > 1.2 * (high_o - low_o)  # 1.31 here; ~1.0 if images were ignored
+    point = np.mean([metrics.pose_auc(errors[labels == c]) for c in range(3)])
+    assert low_i < point < high_i
+    lone = np.append(labels, 3)  # a fourth class with one object, of error 0: its AUC is 100
+    low, high = metrics.class_mean_auc_interval(np.append(errors, 0.0), lone, resamples=300)
+    assert low > low_o and high > high_o
 
 
 def test_accuracy_below_is_strict_and_takes_per_object_thresholds():

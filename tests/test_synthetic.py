@@ -282,9 +282,9 @@ def test_help_documents_every_flag(capsys):
 
 
 def test_model_textures_change_only_the_colours(dataset, tmp_path):
-    """textures="model" (the default): every instance of a class coloured like the class model's
-    PLY; "instance" draws a look per instance and changes nothing else (poses, depth, masks
-    byte-identical)."""
+    """textures="model" (the default): every instance of a class gets the default look (the one
+    the class model's PLY colours sample); "instance" draws a look per instance and changes
+    nothing else (poses, depth, masks byte-identical)."""
     models, casters = synthetic._preset_state("fruit")
     K = synthetic.camera_matrix(PARAMS["image_size"])
 

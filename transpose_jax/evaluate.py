@@ -13,9 +13,9 @@ scored on the ground-truth depth with the Eigen errors (Table I).
 Everything goes to ``RUN/eval_<split>/``: ``results.json`` (keys ``refined`` / ``unrefined`` ->
 ``classes`` / ``class_mean`` / ``pooled`` with ``add_auc``, ``add_s_auc``, ``add_or_add_s_auc``,
 ``add_01d`` in percent, ``class_mean_interval`` with the 95 % bootstrap interval of the class-mean
-ADD and ADD-S AUC, and ``depth``), the tables as Markdown, CSV and JSON, the plots (accuracy
-curves, per-class translation and quaternion traces, overlays, depth maps) and ``bop_results.csv``
-in the BOP challenge format.
+ADD and ADD-S AUC over resampled test images, and ``depth``), the tables as Markdown, CSV and
+JSON, the plots (accuracy curves, per-class translation and quaternion traces, overlays, depth
+maps) and ``bop_results.csv`` in the BOP challenge format.
 """
 
 from __future__ import annotations
@@ -98,10 +98,12 @@ def summarise(
     errors: Mapping[str, np.ndarray],
     labels: np.ndarray,
     models: Mapping[str, Any],
+    images: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Per-class, class-mean and pooled AUC / <0.1d figures (percent) from per-object errors, and
     ``class_mean_interval``: a 95 % bootstrap interval of the class-mean ADD and ADD-S AUC
-    (:func:`metrics.class_mean_auc_interval`)."""
+    (:func:`metrics.class_mean_auc_interval`; over whole images when ``images [N]`` gives each
+    object's image, else over objects within each class)."""
     names = list(models["names"])
     symmetric = np.asarray(models["symmetric"], bool)
     diameter = np.asarray(models["diameter"], np.float64)
@@ -124,7 +126,8 @@ def summarise(
     pooled = figures(np.ones(len(labels), bool)) if len(labels) else {}
     sources = {"add_auc": errors["add"], "add_s_auc": errors["add_s"]}
     interval = {
-        k: list(metrics.class_mean_auc_interval(sources[k], labels)) for k in INTERVAL_METRICS
+        k: list(metrics.class_mean_auc_interval(sources[k], labels, images=images))
+        for k in INTERVAL_METRICS
     }
     return dict(classes=classes, class_mean=class_mean, pooled=pooled, class_mean_interval=interval)
 
@@ -305,7 +308,7 @@ def _results(rows, models, depth_rows, n_images, fps) -> dict[str, Any]:
     for key, t in (("refined", rows["t"]), ("unrefined", rows["t2"])):
         if len(labels):
             errs = pose_errors(rows["R_gt"], rows["t_gt"], rows["R"], t, labels, hit, points)
-            results[key] = summarise(errs, labels, models)
+            results[key] = summarise(errs, labels, models, images=np.asarray(rows["image"]))
             results[key]["errors"] = errs
         else:
             results[key] = dict(classes={}, class_mean={}, pooled={}, class_mean_interval={})
@@ -385,8 +388,7 @@ def format_tables(results: Mapping[str, Any]) -> str:
                          f"{pair[1][0]:.2f}–{pair[1][1]:.2f}")  # fmt: skip
     if spans:
         parts.append(
-            "Class mean, 95 % bootstrap interval (objects resampled within each class): "
-            + "; ".join(spans)
+            "Class mean, 95 % bootstrap interval (test images resampled): " + "; ".join(spans)
         )
     c = results["counts"]
     parts.append(

@@ -385,6 +385,7 @@ def class_mean_auc_interval(
     errors: ArrayLike,
     labels: ArrayLike,
     *,
+    images: ArrayLike | None = None,
     max_threshold: float = 0.1,
     level: float = 0.95,
     resamples: int = 1000,
@@ -392,13 +393,16 @@ def class_mean_auc_interval(
 ) -> tuple[float, float]:
     """Percentile bootstrap interval of the class-mean :func:`pose_auc` (percent).
 
-    Each resample draws, within every class, as many objects as the class has, with replacement
-    (stratified, so every class keeps its size), and recomputes the mean over the classes of their
-    AUCs; the interval holds the central ``level`` of those means. It measures how much the
-    figure would move on another test split of the same size drawn from the same scenes.
+    With ``images`` (the image of each object) every resample draws as many images as there are,
+    with replacement, and takes all their objects: the objects of one image share its lighting,
+    occlusions and detections, so they are not independent draws. Without, it draws within every
+    class as many objects as the class has (stratified). Each resample's figure is the mean over
+    the classes it contains of their AUCs; the interval holds the central ``level`` of them. It
+    is the test split's sampling noise for a trained model, not the spread over training runs.
 
     Args:
       errors: ``[N]`` ADD / ADD-S errors in metres (``inf`` = missed); labels: ``int [N]`` classes.
+      images: optional ``[N]`` image ids (any hashable numbers) to resample whole images.
       max_threshold: the AUC's end (m); level: in (0, 1); resamples: ≥ 10; seed: of the draws.
     Returns:
       ``(low, high)`` in [0, 100].
@@ -414,12 +418,25 @@ def class_mean_auc_interval(
             f"metrics.class_mean_auc_interval: resamples must be >= 10, got {resamples}"
         )
     rng = np.random.default_rng(seed)
-    groups = [e[lab == c] for c in np.unique(lab)]
+    if images is None:
+        units = [np.nonzero(lab == c)[0] for c in np.unique(lab)]
+    else:
+        img = np.asarray(images).reshape(-1)
+        if img.shape != e.shape:
+            raise ValueError(
+                f"metrics.class_mean_auc_interval: {img.size} image ids for {e.size} errors"
+            )
+        _, inverse = np.unique(img, return_inverse=True)
+        order = np.argsort(inverse, kind="stable")
+        units = np.split(order, np.cumsum(np.bincount(inverse))[:-1])
     means = np.empty(resamples)
     for r in range(resamples):
-        means[r] = np.mean(
-            [pose_auc(g[rng.integers(0, g.size, g.size)], max_threshold) for g in groups]
-        )
+        if images is None:
+            idx = np.concatenate([u[rng.integers(0, u.size, u.size)] for u in units])
+        else:
+            idx = np.concatenate([units[k] for k in rng.integers(0, len(units), len(units))])
+        e_r, lab_r = e[idx], lab[idx]
+        means[r] = np.mean([pose_auc(e_r[lab_r == c], max_threshold) for c in np.unique(lab_r)])
     low, high = np.quantile(means, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
     return float(low), float(high)
 

@@ -477,7 +477,8 @@ def models_info_entry(model: ObjectModel) -> dict:
 
 def write_ply(path: pathlib.Path, model: ObjectModel) -> None:
     """Write the model as an ASCII PLY in millimetres with vertex normals and vertex colours (the
-    class albedo at the vertices, default instance look), as BOP ``models/obj_XXXXXX.ply``."""
+    class albedo at the vertices with the default look, the texture the generator's
+    ``textures="model"`` renders), as BOP ``models/obj_XXXXXX.ply``."""
     mesh = model.mesh
     v = np.round(mesh.vertices * 1000.0, 5)
     n = mesh.vertex_normals

@@ -16,7 +16,8 @@
 
 Each image is its own random scene: a textured ground plane filling the view (so depth is dense),
 1..N objects of distinct classes in uniformly random orientations resting on it (touching it at
-their lowest point, spread so that they partly occlude each other), a random point light with
+their lowest point, spread so that they partly occlude each other; each wearing its class model's
+texture, or with ``textures="instance"`` a look of its own), a random point light with
 Lambertian shading plus ambient light, optional sensor noise. Rendering is exact ray casting
 (``render.py``): depth is the metric z of the first surface along each pixel-centre ray, the full
 mask is the object rendered alone (also beyond the image border, as BOP's ``bbox_obj`` /
