@@ -110,6 +110,7 @@ def _time_frames(size, count, root: pathlib.Path) -> _Clock:
             depth_noise=0.0,
             textures="model",
             poses="resting",
+            cues="natural",
         )
         for i in range(count + 1)
     ]

@@ -42,7 +42,7 @@ def get_config():
     c.data.update(
         root="data/fruit_synthetic", preset="fruit", num_images=(2400, 100, 200),
         render_size=(120, 160), image_size=(120, 160), max_objects=6, num_points=500,
-        batch_size=8, textures="model", poses="resting",
+        batch_size=8, textures="model", poses="resting", cues="natural",
     )  # fmt: skip
     # Trained from scratch (no download): every stage learns, at the full learning rate; the frozen
     # stem + layer1 of DETR only make sense for ImageNet weights (train.init_detector).

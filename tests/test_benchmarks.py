@@ -225,3 +225,42 @@ def test_generator_frame_benchmark_writes_frames(tmp_path):
     clock = bench_synthetic._time_frames((24, 32), 1, tmp_path)
     assert clock.wall > 0 and clock.cpu > 0
     assert len(list((tmp_path / "train" / "000000" / "rgb").glob("*.png"))) == 2
+
+
+def test_rotation_probe_crops_every_object_and_reports_each_class(tmp_path):
+    """The probe crops every ground-truth object visible enough (its box centre at the crop's
+    centre), trains for the given steps and reports every class's validation rotation error at the
+    five marks of the schedule."""
+    import rotation_probe
+
+    from transpose_jax.data import synthetic
+
+    root = synthetic.generate(
+        tmp_path / "ds", num_images=10, seed=2, image_size=(48, 64), objects_per_image=(2, 3),
+        split_fractions=(0.6, 0.4, 0.0), progress=False,
+    )  # fmt: skip
+    images, labels, rotations, ds = rotation_probe.crops(root, "train", 16, 0.3)
+    infos = [
+        info
+        for path in sorted((root / "train").glob("*/scene_gt_info.json"))
+        for entries in json.loads(path.read_text()).values()
+        for info in entries
+    ]
+    assert len(labels) == sum(i["visib_fract"] >= 0.3 for i in infos) > 6
+    assert images.shape == (len(labels), 16, 16, 3) and rotations.shape == (len(labels), 3, 3)
+    gram = rotations @ rotations.transpose(0, 2, 1)
+    np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3), gram.shape), atol=1e-5)
+    rec = ds[0]
+    x0, y0, x1, y1 = rec["boxes"][0]
+    centre = rec["image"][round((y0 + y1) / 2), round((x0 + x1) / 2)].astype(int)
+    assert np.abs(images[0, 8, 8].astype(int) - centre).max() < 60  # same surface, resampled
+    result = rotation_probe.probe(root, size=16, steps=8, batch=8, loss="matrix")
+    assert [row["step"] for row in result["rows"]] == [0, 2, 4, 6, 8]
+    assert result["classes"] == ["apple", "avocado", "banana", "lemon", "orange"]
+    for row in result["rows"]:
+        present = [e for e in row["val_rot_deg"] if not np.isnan(e)]
+        assert present and all(0.0 <= e <= 180.0 for e in present)
+    assert all(np.isfinite(row["train_loss"]) for row in result["rows"][1:])
+    assert "| 8 |" in rotation_probe.table(result)
+    with pytest.raises(ValueError, match="loss"):
+        rotation_probe.probe(root, loss="cosine")

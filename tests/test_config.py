@@ -123,14 +123,21 @@ def test_run_config_round_trips_with_types(tmp_path):
     assert from_cli.train.steps == 9
 
 
-def test_run_config_older_than_textures_and_poses_keeps_its_data(tmp_path):
-    """A run saved before data.textures / data.poses rendered per-instance looks / uniformly random
-    rotations; re-loading it must not silently switch its synthetic data to the new defaults."""
+def test_run_config_older_than_textures_poses_and_cues_keeps_its_data(tmp_path):
+    """A run saved before data.textures / data.poses / data.cues rendered per-instance looks /
+    uniformly random rotations / fruit without marks; re-loading it must not silently switch its
+    synthetic data to the new defaults."""
     saved = cfg.load_config(CONFIGS[0].parent / "tiny.py").to_dict()
-    assert (saved["data"]["textures"], saved["data"]["poses"]) == ("model", "resting")
+    data = saved["data"]
+    assert (data["textures"], data["poses"], data["cues"]) == ("model", "resting", "natural")
     (tmp_path / "config.json").write_text(json.dumps(saved, default=list))
     loaded = cfg.load_run_config(tmp_path).data
-    assert (loaded.textures, loaded.poses) == ("model", "resting")
+    assert (loaded.textures, loaded.poses, loaded.cues) == ("model", "resting", "natural")
+    del saved["data"]["cues"]
+    (tmp_path / "config.json").write_text(json.dumps(saved, default=list))
+    loaded = cfg.load_run_config(tmp_path).data
+    assert (loaded.textures, loaded.poses, loaded.cues) == ("model", "resting", "none")
+    assert cfg.load_run_config(tmp_path, ["data.cues=natural"]).data.cues == "natural"
     del saved["data"]["poses"]
     (tmp_path / "config.json").write_text(json.dumps(saved, default=list))
     loaded = cfg.load_run_config(tmp_path).data

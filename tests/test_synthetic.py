@@ -235,6 +235,68 @@ def test_declared_symmetries_hold_for_geometry_and_texture():
     assert np.abs(orange.albedo(points @ R.T, look) - orange.albedo(points, look)).max() > 0.01
 
 
+def test_fruit_marks_sit_on_their_meshes_and_only_there():
+    """cues="natural": every Spot centre lies on its mesh (within 2 mm of a vertex); the albedo is
+    the spot's colour at its centre and unchanged beyond its radius and outside any blush; a
+    blush pulls its side toward its colour and leaves the opposite side alone. cues="none" is
+    the pattern alone, and the ycbv objects are the same either way."""
+    natural = {m.name: m for m in meshes.load_preset("fruit")}
+    plain = {m.name: m for m in meshes.load_preset("fruit", "none")}
+    look = meshes.InstanceLook()
+    assert all(not m.appearance.marks for m in plain.values())
+    for name, marks in meshes.FRUIT_MARKS.items():
+        assert natural[name].appearance.marks == marks
+        vertices = natural[name].mesh.vertices
+        for mark in marks:
+            if not isinstance(mark, meshes.Spot):
+                continue
+            centre = np.asarray(mark.centre)[None]
+            assert cdist(centre, vertices).min() < 0.002, (name, mark)
+            colour = meshes.Appearance(mark.colour, mark.colour, "noise", strength=0.0)
+            expected = colour.albedo(centre, look)
+            assert np.abs(natural[name].albedo(centre, look) - expected).max() < 1e-6, name
+    banana_n, banana_p = natural["banana"], plain["banana"]  # spots only
+    far = np.all(
+        [
+            cdist(banana_n.mesh.vertices, [m.centre])[:, 0] > m.radius
+            for m in banana_n.appearance.marks
+        ],
+        axis=0,
+    )
+    assert 0.5 < far.mean() < 1.0
+    v = banana_n.mesh.vertices
+    assert np.array_equal(banana_n.albedo(v[far], look), banana_p.albedo(v[far], look))
+    assert np.abs(banana_n.albedo(v[~far], look) - banana_p.albedo(v[~far], look)).max() > 0.05
+    apple_n, apple_p = natural["apple"], plain["apple"]
+    blush = apple_n.appearance.marks[0]
+    assert isinstance(blush, meshes.Blush) and blush.direction == (-1.0, 0.0, 0.0)
+    v = apple_n.mesh.vertices
+    cos = -v[:, 0] / np.linalg.norm(v, axis=1)
+    tint = meshes.Appearance(blush.colour, blush.colour, "noise", strength=0.0).albedo(v[:1], look)
+    sunny, shaded = cos > np.cos(np.radians(blush.inner)), cos < np.cos(np.radians(blush.outer))
+    gap_n = np.abs(apple_n.albedo(v[sunny], look) - tint).mean()
+    gap_p = np.abs(apple_p.albedo(v[sunny], look) - tint).mean()
+    assert gap_n < 0.5 * gap_p
+    assert np.array_equal(apple_n.albedo(v[shaded], look), apple_p.albedo(v[shaded], look))
+    ycbv = zip(meshes.load_preset("ycbv"), meshes.load_preset("ycbv", "none"), strict=True)
+    assert all(a.appearance == b.appearance for a, b in ycbv)
+    with pytest.raises(ValueError, match="cues"):
+        meshes.load_preset("fruit", "painted")
+
+
+def test_marks_off_a_symmetry_axis_are_refused(monkeypatch):
+    """A mark on the avocado away from its symmetry axis would break the declared symmetry."""
+    off = (meshes.Spot((0.02, 0.0, 0.03), 0.005, (0.1, 0.1, 0.1)),)
+    monkeypatch.setitem(meshes.FRUIT_MARKS, "avocado", off)
+    meshes.load_preset.cache_clear()
+    try:
+        with pytest.raises(ValueError, match="avocado: continuous symmetry about axis 2"):
+            meshes.load_preset("fruit")
+    finally:
+        monkeypatch.undo()
+        meshes.load_preset.cache_clear()
+
+
 def test_ycbv_preset_has_the_21_classes():
     models = meshes.load_preset("ycbv")
     assert [m.name for m in models] == list(meshes.YCBV_CLASSES)
@@ -276,8 +338,8 @@ def test_help_documents_every_flag(capsys):
     text = capsys.readouterr().out
     flags = ["--out", "--preset", "--num-images", "--seed", "--image-size", "--objects",
              "--split-fractions", "--images-per-scene", "--rgb-noise", "--depth-noise", "--workers",
-             "--textures", "--poses", "--force", "--preview", "--preview-split", "--preview-count",
-             "--no-progress", "--verbosity"]  # fmt: skip
+             "--textures", "--poses", "--cues", "--force", "--preview", "--preview-split",
+             "--preview-count", "--no-progress", "--verbosity"]  # fmt: skip
     for flag in flags:
         assert flag in text
 
@@ -313,6 +375,24 @@ def test_model_textures_change_only_the_colours(dataset, tmp_path):
     params = json.loads((other / synthetic.MANIFEST).read_text())["params"]
     assert params["textures"] == "instance"
     assert json.loads((dataset / synthetic.MANIFEST).read_text())["params"]["textures"] == "model"
+
+
+def test_cues_change_only_the_colours(dataset, tmp_path):
+    """cues="none" (no fruit marks) draws the same scenes: poses, depth, masks and gt files are
+    byte-identical; the images and the models' PLY colours differ."""
+    other = synthetic.generate(tmp_path / "plain", **PARAMS, cues="none", progress=False)
+    rgb_differs = ply_differs = 0
+    for rel in sorted(p.relative_to(dataset) for p in dataset.rglob("*.*") if p.is_file()):
+        same = (dataset / rel).read_bytes() == (other / rel).read_bytes()
+        if rel.parent.name == "rgb":
+            rgb_differs += not same
+        elif rel.suffix == ".ply":
+            ply_differs += not same
+        elif rel.name != synthetic.MANIFEST:
+            assert same, rel
+    assert rgb_differs >= PARAMS["num_images"] - 1 and ply_differs == 5
+    assert json.loads((other / synthetic.MANIFEST).read_text())["params"]["cues"] == "none"
+    assert json.loads((dataset / synthetic.MANIFEST).read_text())["params"]["cues"] == "natural"
 
 
 def test_stable_poses_rest_on_a_hull_face():
@@ -404,6 +484,16 @@ def test_ensure_reuses_and_regenerates(tmp_path, monkeypatch):
         assert synthetic.ensure(root, **params, poses="uniform") == root
     synthetic.ensure(root, **params, progress=False)
     assert json.loads(manifest_path.read_text())["params"]["poses"] == "resting"
+    # ... and before `cues` existed, fruit without marks.
+    synthetic.ensure(root, **params, cues="none", progress=False)
+    old = json.loads(manifest_path.read_text())
+    del old["params"]["cues"]
+    manifest_path.write_text(json.dumps(old))
+    with monkeypatch.context() as patch:
+        patch.setattr(synthetic, "generate", fail)
+        assert synthetic.ensure(root, **params, cues="none") == root
+    synthetic.ensure(root, **params, progress=False)
+    assert json.loads(manifest_path.read_text())["params"]["cues"] == "natural"
     manifest = manifest_path.read_text()
     synthetic.ensure(root, **{**params, "seed": 2}, progress=False)
     assert json.loads((root / synthetic.MANIFEST).read_text())["params"]["seed"] == 2
@@ -422,6 +512,8 @@ def test_bad_input_names_the_parameter(tmp_path):
         synthetic.generate(tmp_path / "a", num_images=3, textures="painted")
     with pytest.raises(ValueError, match="poses"):
         synthetic.generate(tmp_path / "a", num_images=3, poses="floating")
+    with pytest.raises(ValueError, match="cues"):
+        synthetic.generate(tmp_path / "a", num_images=3, cues="painted")
     with pytest.raises(ValueError, match="num_images"):
         synthetic.generate(tmp_path / "a", num_images=2)
     with pytest.raises(TypeError, match="valid"):

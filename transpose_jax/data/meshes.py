@@ -177,6 +177,75 @@ class InstanceLook:
         )
 
 
+def _shade(colour: tuple[float, float, float], look: InstanceLook) -> np.ndarray:
+    """An sRGB colour after the instance's hue / saturation / value change, in linear RGB."""
+    h, s, v = colorsys.rgb_to_hsv(*colour)
+    rgb = colorsys.hsv_to_rgb(
+        (h + look.hue_shift) % 1.0, min(1.0, s * look.saturation), min(1.0, v * look.value)
+    )
+    return _to_linear(np.asarray(rgb, np.float32))
+
+
+def _smoothstep(lo: float, hi: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return (t * t * (3.0 - 2.0 * t)).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Spot:
+    """A round mark fixed on the surface — a stem, a calyx, a navel, a banana's tip.
+
+    Full `colour` within 0.6·`radius` of `centre`, fading to none at `radius` (3D distance, so the
+    mark follows the surface into a stem cavity).
+
+    Attributes:
+      centre: model-frame point on the surface (m).
+      radius: m.
+      colour: sRGB in [0, 1].
+    """
+
+    centre: tuple[float, float, float]
+    radius: float
+    colour: tuple[float, float, float]
+
+    def weight(self, points: np.ndarray) -> np.ndarray:
+        """Blend weight float32[N] in [0, 1] at model points [N, 3] (m)."""
+        d = np.linalg.norm(np.asarray(points, np.float64) - np.asarray(self.centre), axis=1)
+        return 1.0 - _smoothstep(0.6 * self.radius, self.radius, d)
+
+
+@dataclasses.dataclass(frozen=True)
+class Blush:
+    """One side of the object tinted — the sun side of an apple, the green side of a lemon.
+
+    Weight `strength` for surface directions within `inner` degrees of `direction` (seen from the
+    model origin), fading to none at `outer` degrees.
+
+    Attributes:
+      direction: model-frame direction (normalised here).
+      colour: sRGB in [0, 1].
+      inner, outer: degrees, inner < outer.
+      strength: maximum blend weight in [0, 1].
+    """
+
+    direction: tuple[float, float, float]
+    colour: tuple[float, float, float]
+    inner: float = 20.0
+    outer: float = 100.0
+    strength: float = 0.8
+
+    def weight(self, points: np.ndarray) -> np.ndarray:
+        """Blend weight float32[N] in [0, strength] at model points [N, 3] (m)."""
+        p = np.asarray(points, np.float64)
+        d = np.asarray(self.direction, np.float64)
+        cos = p @ (d / np.linalg.norm(d)) / np.maximum(np.linalg.norm(p, axis=1), 1e-12)
+        outer, inner = np.cos(np.radians([self.outer, self.inner]))
+        return self.strength * _smoothstep(outer, inner, cos)
+
+
+Mark = Spot | Blush
+
+
 @dataclasses.dataclass(frozen=True)
 class Appearance:
     """Procedural albedo of one class, a function of the model-frame surface point.
@@ -192,6 +261,8 @@ class Appearance:
       scale: pattern frequency in cycles per metre.
       strength: pattern contrast in [0, 1].
       axis: 0, 1, 2 = model x, y, z.
+      marks: :class:`Spot` and :class:`Blush` marks blended over the pattern in order, fixed in
+        the model frame whatever the instance look (see FRUIT_MARKS).
     """
 
     base: tuple[float, float, float]
@@ -200,6 +271,7 @@ class Appearance:
     scale: float = 50.0
     strength: float = 0.5
     axis: int = 2
+    marks: tuple[Mark, ...] = ()
 
     def __post_init__(self) -> None:
         if self.pattern not in PATTERNS:
@@ -209,17 +281,18 @@ class Appearance:
 
     def colours(self, look: InstanceLook) -> tuple[np.ndarray, np.ndarray]:
         """The two class colours after the instance's hue/saturation/value change, linear RGB."""
-        out = []
-        for c in (self.base, self.secondary):
-            h, s, v = colorsys.rgb_to_hsv(*c)
-            rgb = colorsys.hsv_to_rgb(
-                (h + look.hue_shift) % 1.0, min(1.0, s * look.saturation), min(1.0, v * look.value)
-            )
-            out.append(_to_linear(np.asarray(rgb, np.float32)))
-        return out[0], out[1]
+        return _shade(self.base, look), _shade(self.secondary, look)
 
     def albedo(self, points: np.ndarray, look: InstanceLook) -> np.ndarray:
-        """Linear-RGB albedo float32[N, 3] in [0, 1] at model-frame points float[N, 3] (m)."""
+        """Linear-RGB albedo float32[N, 3] in [0, 1] at model-frame points float[N, 3] (m): the
+        pattern, then each mark blended over it."""
+        rgb = self._pattern(points, look)
+        for mark in self.marks:
+            w = mark.weight(points)[:, None]
+            rgb = rgb * (1.0 - w) + _shade(mark.colour, look)[None] * w
+        return rgb.astype(np.float32)
+
+    def _pattern(self, points: np.ndarray, look: InstanceLook) -> np.ndarray:
         base, second = self.colours(look)
         p = np.asarray(points, np.float64)
         a = p[:, self.axis]
@@ -276,6 +349,36 @@ _FRUIT_LOOKS = {
     "lemon": Appearance((0.95, 0.85, 0.20), (0.80, 0.70, 0.12), "speckle", 260.0, 0.3),
     "orange": Appearance((0.96, 0.52, 0.06), (0.80, 0.38, 0.04), "speckle", 280.0, 0.35),
 }
+# The marks real fruit carry at fixed places, which make a round fruit's rotation visible at a
+# low resolution: stem and calyx (apple), stem scar and navel (orange), stem button and nipple at
+# the two tips (lemon), stalk and flower end (banana), the stem at the neck (avocado: on its
+# symmetry axis, so the symmetry holds), and a tinted side (apple, lemon, orange). Spot centres
+# are surface points of the meshes (the poles of the scans along their axes; tested).
+FRUIT_MARKS: dict[str, tuple[Mark, ...]] = {
+    "apple": (
+        Blush((-1.0, 0.0, 0.0), (0.78, 0.74, 0.28), inner=25.0, outer=110.0, strength=0.85),
+        Spot((0.0, 0.0, 0.0285), 0.009, (0.30, 0.20, 0.08)),
+        Spot((0.0, 0.0, -0.0281), 0.008, (0.25, 0.22, 0.10)),
+    ),
+    "avocado": (Spot((0.0, 0.0, 0.05), 0.007, (0.30, 0.22, 0.10)),),
+    "banana": (
+        Spot((0.0156, 0.0892, -0.0038), 0.012, (0.35, 0.35, 0.12)),
+        Spot((-0.0318, -0.0892, -0.0025), 0.008, (0.12, 0.09, 0.05)),
+    ),
+    "lemon": (
+        Blush((0.0, 1.0, 0.0), (0.62, 0.72, 0.18), inner=20.0, outer=95.0, strength=0.7),
+        Spot((0.0301, 0.0, 0.0), 0.007, (0.45, 0.55, 0.12)),
+        Spot((-0.0294, 0.0, 0.0), 0.006, (0.62, 0.60, 0.12)),
+    ),
+    "orange": (
+        Blush((1.0, 0.0, 0.0), (0.95, 0.78, 0.30), inner=20.0, outer=100.0, strength=0.8),
+        Spot((0.0, 0.0, 0.0351), 0.007, (0.30, 0.30, 0.08)),
+        Spot((0.0, 0.0, -0.0347), 0.008, (0.62, 0.32, 0.05)),
+    ),
+}
+# Appearance variants of load_preset: "natural" adds FRUIT_MARKS (the ycbv objects have none of
+# their own and are the same either way); "none" is the pattern alone (datasets made before).
+CUES = ("natural", "none")
 _YCBV_LOOKS = {
     "002_master_chef_can": Appearance((0.12, 0.30, 0.68), (0.85, 0.75, 0.40), "label", 60.0),
     "003_cracker_box": Appearance((0.78, 0.10, 0.08), (0.95, 0.82, 0.22), "blocks", 25.0, 0.8),
@@ -387,11 +490,12 @@ def _load_mesh(name: str, stem: str | None) -> tuple[trimesh.Trimesh, str]:
 
 
 @functools.cache
-def load_preset(preset: str) -> tuple[ObjectModel, ...]:
+def load_preset(preset: str, cues: str = "natural") -> tuple[ObjectModel, ...]:
     """The object models of a preset, in BOP obj-id order (cached per process).
 
     Args:
       preset: "fruit" or "ycbv".
+      cues: "natural" (the fruit wear FRUIT_MARKS) or "none" (their patterns only); see CUES.
     Returns:
       tuple of ObjectModel with obj_id 1..C.
     """
@@ -401,20 +505,36 @@ def load_preset(preset: str) -> tuple[ObjectModel, ...]:
         names, looks, stems = YCBV_CLASSES, _YCBV_LOOKS, {n: n for n in YCBV_CLASSES}
     else:
         raise ValueError(f"preset: {preset!r} is not one of {PRESETS}")
+    if cues not in CUES:
+        raise ValueError(f"cues: {cues!r} is not one of {CUES}")
     models = []
     for i, name in enumerate(names):
         mesh, source = _load_mesh(name, stems.get(name))
         axes = np.eye(3)[list(_CONTINUOUS.get(name, ()))].reshape(-1, 3)
         discrete = np.asarray(_DISCRETE.get(name, ()), np.float64).reshape(-1, 3, 3)
         appearance = looks[name]
+        if cues == "natural" and name in FRUIT_MARKS:
+            appearance = dataclasses.replace(appearance, marks=FRUIT_MARKS[name])
         for axis in _CONTINUOUS.get(name, ()):
             if appearance.pattern not in _AXIS_ONLY_PATTERNS or appearance.axis != axis:
                 raise ValueError(
                     f"{name}: continuous symmetry about axis {axis} needs a texture depending only "
                     f"on that axis, got pattern {appearance.pattern!r} along {appearance.axis}"
                 )
+            off_axis = [m for m in appearance.marks if not _on_axis(m, axis)]
+            if off_axis:
+                raise ValueError(
+                    f"{name}: continuous symmetry about axis {axis} needs marks on that axis, "
+                    f"got {off_axis}"
+                )
         models.append(ObjectModel(i + 1, name, source, mesh, appearance, axes, discrete))
     return tuple(models)
+
+
+def _on_axis(mark: Mark, axis: int) -> bool:
+    """Whether a mark is invariant to rotations about the model axis `axis`."""
+    v = np.asarray(mark.centre if isinstance(mark, Spot) else mark.direction, np.float64)
+    return bool(np.allclose(np.delete(v, axis), 0.0))
 
 
 # ----------------------------------------------------------------------------- resting poses

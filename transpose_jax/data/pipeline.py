@@ -504,7 +504,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
     - ``synthetic``: ``synthetic.ensure(root, preset, num_images, seed, image_size=render_size)``
       generates the BOP dataset when missing (``num_images`` a total or (train, val, test)
       counts; ``objects_per_image``, ``images_per_scene``, ``rgb_noise``, ``depth_noise``,
-      ``textures``, ``poses`` passed when set), then it is opened as ``bop`` with ``split`` (train | val | test).
+      ``textures``, ``poses``, ``cues`` passed when set), then it is opened as ``bop`` with ``split`` (train | val | test).
 
     Keys that a config does not set (or sets to None) take the readers' defaults.
     """
@@ -536,6 +536,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
                 "depth_noise",
                 "textures",
                 "poses",
+                "cues",
             )
             for key in keys:
                 if _cfg_get(data_cfg, key) is not None:

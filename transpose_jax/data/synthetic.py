@@ -20,7 +20,9 @@ drawn with its toppling probability, turned about the table normal at random —
 simulation gives objects dropped on a table, as in BOP's PBR training images; with
 ``poses="uniform"`` uniformly random orientations touching the plane at their lowest point), spread
 so that they partly occlude each other, each wearing its class model's texture (or with
-``textures="instance"`` a look of its own), a random point light with
+``textures="instance"`` a look of its own; the fruit also carry the marks of real fruit at fixed
+places of their models — stem, calyx or navel, tips, a tinted side — unless ``cues="none"``), a
+random point light with
 Lambertian shading plus ambient light, optional sensor noise. Rendering is exact ray casting
 (``render.py``): depth is the metric z of the first surface along each pixel-centre ray, the full
 mask is the object rendered alone (also beyond the image border, as BOP's ``bbox_obj`` /
@@ -347,11 +349,14 @@ class _Job:
     depth_noise: float
     textures: str
     poses: str
+    cues: str
 
 
 @functools.cache
-def _preset_state(preset: str) -> tuple[tuple[meshes.ObjectModel, ...], list[render.RayCaster]]:
-    models = meshes.load_preset(preset)
+def _preset_state(
+    preset: str, cues: str = "natural"
+) -> tuple[tuple[meshes.ObjectModel, ...], list[render.RayCaster]]:
+    models = meshes.load_preset(preset, cues)
     return models, [render.RayCaster(m.mesh) for m in models]
 
 
@@ -388,7 +393,7 @@ def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
 def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
     """Render, write the image files of one frame and return its (scene_camera, scene_gt,
     scene_gt_info) entries."""
-    models, casters = _preset_state(job.preset)
+    models, casters = _preset_state(job.preset, job.cues)
     rng = np.random.default_rng([job.seed, job.split_index, job.index])
     K = camera_matrix(job.image_size)
     H, W = job.image_size
@@ -500,6 +505,8 @@ def _params(**params) -> dict:
         raise ValueError(f"textures: {bound['textures']!r} is not one of {TEXTURES}")
     if bound["poses"] not in POSES:
         raise ValueError(f"poses: {bound['poses']!r} is not one of {POSES}")
+    if bound["cues"] not in meshes.CUES:
+        raise ValueError(f"cues: {bound['cues']!r} is not one of {meshes.CUES}")
     if bound["rgb_noise"] < 0 or bound["depth_noise"] < 0:
         raise ValueError("rgb_noise and depth_noise must be ≥ 0")
     bound["image_size"] = list(size)
@@ -537,6 +544,7 @@ def generate(
     depth_noise: float = 0.0,
     textures: str = "model",
     poses: str = "resting",
+    cues: str = "natural",
     workers: int = 1,
     progress: bool = True,
 ) -> pathlib.Path:
@@ -559,6 +567,9 @@ def generate(
         barely visible); see TEXTURES.
       poses: "resting" (stable resting poses on the table, turned at random about its normal) or
         "uniform" (uniformly random rotations, touching the table at the lowest point); see POSES.
+      cues: "natural" (the fruit wear the marks of real fruit at fixed places — stem, calyx or
+        navel, tips, a tinted side — so a round fruit's rotation shows) or "none" (their patterns
+        only, as datasets made before this option); see meshes.CUES.
       workers: processes rendering in parallel (output does not depend on it).
       progress: show a tqdm progress bar.
     Returns:
@@ -576,8 +587,9 @@ def generate(
         depth_noise=depth_noise,
         textures=textures,
         poses=poses,
+        cues=cues,
     )
-    models, _ = _preset_state(preset)
+    models, _ = _preset_state(preset, params["cues"])
     if params["objects_per_image"][1] > len(models):
         raise ValueError(
             f"objects_per_image: max {params['objects_per_image'][1]} > {len(models)} classes "
@@ -616,6 +628,7 @@ def generate(
                     params["depth_noise"],
                     params["textures"],
                     params["poses"],
+                    params["cues"],
                 )
             )
     meshes.write_models(tmp / "models", models)
@@ -688,9 +701,9 @@ def ensure(out_dir: str | pathlib.Path, **params) -> pathlib.Path:
     root = pathlib.Path(out_dir)
     wanted = _params(**params)
     manifest = _read_manifest(root) if root.is_dir() else None
-    # Manifests written before the `textures` / `poses` parameters existed used per-instance looks
-    # and uniformly random rotations.
-    older = {"textures": "instance", "poses": "uniform"}
+    # Manifests written before the `textures` / `poses` / `cues` parameters existed used
+    # per-instance looks, uniformly random rotations and no marks.
+    older = {"textures": "instance", "poses": "uniform", "cues": "none"}
     stored = {**older, **manifest.get("params", {})} if manifest else None
     if (
         manifest is not None
@@ -859,6 +872,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="resting",
         help="resting: stable poses on the table, turned at random; uniform: random rotations",
     )
+    parser.add_argument(
+        "--cues",
+        choices=meshes.CUES,
+        default="natural",
+        help="natural: the fruit wear stems, calyxes, tips and a tinted side; none: patterns only",
+    )
     parser.add_argument("--workers", type=int, default=1, help="rendering processes")
     parser.add_argument(
         "--force",
@@ -897,6 +916,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         depth_noise=args.depth_noise,
         textures=args.textures,
         poses=args.poses,
+        cues=args.cues,
         workers=args.workers,
         progress=not args.no_progress,
     )
