@@ -110,7 +110,7 @@ def _time_frames(size, count, root: pathlib.Path) -> _Clock:
             depth_noise=0.0,
             textures="model",
             poses="resting",
-            cues="natural",
+            cues="none",
         )
         for i in range(count + 1)
     ]

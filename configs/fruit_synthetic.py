@@ -39,10 +39,14 @@ def get_config():
     # table in resting poses (poses="resting", as physics leaves dropped objects): test ADD 44.8,
     # ADD-S 87.6 against 41.9, 83.1 with uniformly random rotations (poses="uniform"); the banana's
     # rotation starts to learn, the round fruit's stays at chance (BENCHMARKS.md "make demo runs").
+    # With the natural marks of real fruit (cues="natural": stems, calyxes, tips, tinted sides)
+    # the same scenes score ADD 42.4, ADD-S 83.3 (fruit_long: 47.2, 89.7 against 47.5, 90.6):
+    # the rotations stay at chance level in these budgets, although a crop probe learns them
+    # with the marks and not without (BENCHMARKS.md "What limits ADD"); so the default stays none.
     c.data.update(
         root="data/fruit_synthetic", preset="fruit", num_images=(2400, 100, 200),
         render_size=(120, 160), image_size=(120, 160), max_objects=6, num_points=500,
-        batch_size=8, textures="model", poses="resting", cues="natural",
+        batch_size=8, textures="model", poses="resting", cues="none",
     )  # fmt: skip
     # Trained from scratch (no download): every stage learns, at the full learning rate; the frozen
     # stem + layer1 of DETR only make sense for ImageNet weights (train.init_detector).

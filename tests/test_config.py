@@ -127,7 +127,7 @@ def test_run_config_older_than_textures_poses_and_cues_keeps_its_data(tmp_path):
     """A run saved before data.textures / data.poses / data.cues rendered per-instance looks /
     uniformly random rotations / fruit without marks; re-loading it must not silently switch its
     synthetic data to the new defaults."""
-    saved = cfg.load_config(CONFIGS[0].parent / "tiny.py").to_dict()
+    saved = cfg.load_config(CONFIGS[0].parent / "tiny.py", ["data.cues=natural"]).to_dict()
     data = saved["data"]
     assert (data["textures"], data["poses"], data["cues"]) == ("model", "resting", "natural")
     (tmp_path / "config.json").write_text(json.dumps(saved, default=list))

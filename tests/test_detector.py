@@ -94,6 +94,7 @@ def test_paper_configuration_parameter_count():
         dict(rotation="quaternion"),
         dict(translation="centre_depth"),
         dict(pre_norm=True, dilation=True, dtype="bfloat16"),
+        dict(rotation_input="roi", dtype="bfloat16"),
     ],
 )
 def test_options_keep_the_output_contract(options):
@@ -197,6 +198,7 @@ def test_train_mode_needs_a_dropout_rng():
         (dict(translation="centre_depth"), (1, 64, 64, 3), {}, "needs K"),
         (dict(rotation="euler"), (1, 64, 64, 3), {}, "rotation='euler'"),
         (dict(num_heads=5), (1, 64, 64, 3), {}, "num_heads=5"),
+        (dict(rotation_input="crop"), (1, 64, 64, 3), {}, "rotation_input='crop'"),
         (dict(query_selection="anchors"), (1, 64, 64, 3), {}, "query_selection='anchors'"),
         (
             dict(query_selection="encoder", d_model=36, num_heads=4),
@@ -210,3 +212,31 @@ def test_bad_input_raises(options, image_shape, kwargs, match):
     model = TransPose(**{**TINY, **options})
     with pytest.raises(ValueError, match=match):
         jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros(image_shape), **kwargs))
+
+
+def test_roi_rotation_input_reads_the_box_features():
+    """rotation_input="roi": the rotation FFN reads the query and its box's C3 features (8 x 8
+    samples, two convolutions, a projection to d_model); the rotation depends on those parameters
+    and gets a gradient through them, the other outputs do not depend on them."""
+    model = TransPose(**{**TINY, "rotation_input": "roi"})
+    image = jnp.asarray(np.random.default_rng(2).normal(size=(2, 64, 64, 3)), jnp.float32)
+    variables = jax.jit(model.init)(jax.random.key(0), image)
+    roi = variables["params"]["rotation_roi"]
+    c3 = 8 * 2  # backbone_width 8, basic blocks: C3 = 2 · width
+    assert roi["conv_0"]["kernel"].shape == (3, 3, c3, c3)
+    assert roi["proj"]["kernel"].shape == (c3 * (detector.ROI_SIZE // 2) ** 2, 32)
+    assert variables["params"]["rotation_embed"]["layers_0"]["kernel"].shape == (64, 32)
+    apply = jax.jit(model.apply)
+    out = apply(variables, image)
+    changed = jax.tree.map(lambda x: x, variables)
+    changed["params"]["rotation_roi"]["proj"]["bias"] = roi["proj"]["bias"] + 1.0
+    other = apply(changed, image)
+    assert np.abs(np.asarray(other["R"]) - np.asarray(out["R"])).max() > 1e-4
+    for k in ("logits", "boxes", "t"):
+        np.testing.assert_array_equal(other[k], out[k])
+
+    def rotation_sum(params):
+        return model.apply({**variables, "params": params}, image)["R"][..., 0, 0].sum()
+
+    grads = jax.grad(rotation_sum)(variables["params"])
+    assert float(jnp.abs(grads["rotation_roi"]["conv_0"]["kernel"]).max()) > 0

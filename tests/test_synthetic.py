@@ -240,8 +240,8 @@ def test_fruit_marks_sit_on_their_meshes_and_only_there():
     the spot's colour at its centre and unchanged beyond its radius and outside any blush; a
     blush pulls its side toward its colour and leaves the opposite side alone. cues="none" is
     the pattern alone, and the ycbv objects are the same either way."""
-    natural = {m.name: m for m in meshes.load_preset("fruit")}
-    plain = {m.name: m for m in meshes.load_preset("fruit", "none")}
+    natural = {m.name: m for m in meshes.load_preset("fruit", "natural")}
+    plain = {m.name: m for m in meshes.load_preset("fruit")}
     look = meshes.InstanceLook()
     assert all(not m.appearance.marks for m in plain.values())
     for name, marks in meshes.FRUIT_MARKS.items():
@@ -278,7 +278,7 @@ def test_fruit_marks_sit_on_their_meshes_and_only_there():
     gap_p = np.abs(apple_p.albedo(v[sunny], look) - tint).mean()
     assert gap_n < 0.5 * gap_p
     assert np.array_equal(apple_n.albedo(v[shaded], look), apple_p.albedo(v[shaded], look))
-    ycbv = zip(meshes.load_preset("ycbv"), meshes.load_preset("ycbv", "none"), strict=True)
+    ycbv = zip(meshes.load_preset("ycbv"), meshes.load_preset("ycbv", "natural"), strict=True)
     assert all(a.appearance == b.appearance for a, b in ycbv)
     with pytest.raises(ValueError, match="cues"):
         meshes.load_preset("fruit", "painted")
@@ -291,7 +291,7 @@ def test_marks_off_a_symmetry_axis_are_refused(monkeypatch):
     meshes.load_preset.cache_clear()
     try:
         with pytest.raises(ValueError, match="avocado: continuous symmetry about axis 2"):
-            meshes.load_preset("fruit")
+            meshes.load_preset("fruit", "natural")
     finally:
         monkeypatch.undo()
         meshes.load_preset.cache_clear()
@@ -378,9 +378,9 @@ def test_model_textures_change_only_the_colours(dataset, tmp_path):
 
 
 def test_cues_change_only_the_colours(dataset, tmp_path):
-    """cues="none" (no fruit marks) draws the same scenes: poses, depth, masks and gt files are
-    byte-identical; the images and the models' PLY colours differ."""
-    other = synthetic.generate(tmp_path / "plain", **PARAMS, cues="none", progress=False)
+    """cues="natural" (fruit marks) draws the same scenes as the default "none": poses, depth,
+    masks and gt files are byte-identical; the images and the models' PLY colours differ."""
+    other = synthetic.generate(tmp_path / "marked", **PARAMS, cues="natural", progress=False)
     rgb_differs = ply_differs = 0
     for rel in sorted(p.relative_to(dataset) for p in dataset.rglob("*.*") if p.is_file()):
         same = (dataset / rel).read_bytes() == (other / rel).read_bytes()
@@ -391,8 +391,8 @@ def test_cues_change_only_the_colours(dataset, tmp_path):
         elif rel.name != synthetic.MANIFEST:
             assert same, rel
     assert rgb_differs >= PARAMS["num_images"] - 1 and ply_differs == 5
-    assert json.loads((other / synthetic.MANIFEST).read_text())["params"]["cues"] == "none"
-    assert json.loads((dataset / synthetic.MANIFEST).read_text())["params"]["cues"] == "natural"
+    assert json.loads((other / synthetic.MANIFEST).read_text())["params"]["cues"] == "natural"
+    assert json.loads((dataset / synthetic.MANIFEST).read_text())["params"]["cues"] == "none"
 
 
 def test_stable_poses_rest_on_a_hull_face():
@@ -484,15 +484,14 @@ def test_ensure_reuses_and_regenerates(tmp_path, monkeypatch):
         assert synthetic.ensure(root, **params, poses="uniform") == root
     synthetic.ensure(root, **params, progress=False)
     assert json.loads(manifest_path.read_text())["params"]["poses"] == "resting"
-    # ... and before `cues` existed, fruit without marks.
-    synthetic.ensure(root, **params, cues="none", progress=False)
+    # ... and before `cues` existed, fruit without marks (the default).
     old = json.loads(manifest_path.read_text())
     del old["params"]["cues"]
     manifest_path.write_text(json.dumps(old))
     with monkeypatch.context() as patch:
         patch.setattr(synthetic, "generate", fail)
-        assert synthetic.ensure(root, **params, cues="none") == root
-    synthetic.ensure(root, **params, progress=False)
+        assert synthetic.ensure(root, **params) == root
+    synthetic.ensure(root, **params, cues="natural", progress=False)
     assert json.loads(manifest_path.read_text())["params"]["cues"] == "natural"
     manifest = manifest_path.read_text()
     synthetic.ensure(root, **{**params, "seed": 2}, progress=False)

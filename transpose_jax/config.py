@@ -81,7 +81,7 @@ def default_config() -> ml_collections.ConfigDict:
         render_size=(120, 160),  # synthetic: rendered (H, W)
         textures="model",  # synthetic: model (the PLY's texture) | instance (a look per object)
         poses="resting",  # synthetic: resting (stable poses on the table) | uniform (any rotation)
-        cues="natural",  # synthetic fruit: natural (stems, calyxes, tips, tinted sides) | none
+        cues="none",  # synthetic fruit: none (patterns) | natural (+ stems, calyxes, tints)
         seed=0,  # synthetic scenes and pipeline order
         splits=("train", "val", "test"),  # split names for train / validation / test
         image_size=(120, 160),  # network input (H, W); images are resized and K updated
@@ -184,8 +184,8 @@ def load_run_config(
     The saved values are laid over :func:`default_config`, so the types (tuples, floats) are the
     defaults'; a key the defaults no longer have is an error naming it. A saved config without
     ``data.textures`` (older than that key) rendered per-instance looks and gets ``"instance"``;
-    one without ``data.poses`` rendered uniformly random rotations and gets ``"uniform"``; one
-    without ``data.cues`` rendered the fruit without marks and gets ``"none"``.
+    one without ``data.poses`` rendered uniformly random rotations and gets ``"uniform"``. (One
+    without ``data.cues`` rendered the fruit without marks: the default, ``"none"``.)
     """
     path = pathlib.Path(workdir) / "config.json"
     if not path.is_file():
@@ -202,9 +202,6 @@ def load_run_config(
     if "poses" not in saved.get("data", {}):
         # Saved before data.poses existed: its synthetic objects had uniformly random rotations.
         config.data.poses = "uniform"
-    if "cues" not in saved.get("data", {}):
-        # Saved before data.cues existed: its fruit had no stems, calyxes or tinted sides.
-        config.data.cues = "none"
     for item in overrides:
         apply_override(config, item)
     config.lock()

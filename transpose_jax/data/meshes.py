@@ -376,9 +376,9 @@ FRUIT_MARKS: dict[str, tuple[Mark, ...]] = {
         Spot((0.0, 0.0, -0.0347), 0.008, (0.62, 0.32, 0.05)),
     ),
 }
-# Appearance variants of load_preset: "natural" adds FRUIT_MARKS (the ycbv objects have none of
-# their own and are the same either way); "none" is the pattern alone (datasets made before).
-CUES = ("natural", "none")
+# Appearance variants of load_preset: "none" is the pattern alone (the default); "natural" adds
+# FRUIT_MARKS (the ycbv objects have none of their own and are the same either way).
+CUES = ("none", "natural")
 _YCBV_LOOKS = {
     "002_master_chef_can": Appearance((0.12, 0.30, 0.68), (0.85, 0.75, 0.40), "label", 60.0),
     "003_cracker_box": Appearance((0.78, 0.10, 0.08), (0.95, 0.82, 0.22), "blocks", 25.0, 0.8),
@@ -490,12 +490,12 @@ def _load_mesh(name: str, stem: str | None) -> tuple[trimesh.Trimesh, str]:
 
 
 @functools.cache
-def load_preset(preset: str, cues: str = "natural") -> tuple[ObjectModel, ...]:
+def load_preset(preset: str, cues: str = "none") -> tuple[ObjectModel, ...]:
     """The object models of a preset, in BOP obj-id order (cached per process).
 
     Args:
       preset: "fruit" or "ycbv".
-      cues: "natural" (the fruit wear FRUIT_MARKS) or "none" (their patterns only); see CUES.
+      cues: "none" (the fruit wear their patterns only) or "natural" (also FRUIT_MARKS); see CUES.
     Returns:
       tuple of ObjectModel with obj_id 1..C.
     """

@@ -20,8 +20,8 @@ drawn with its toppling probability, turned about the table normal at random —
 simulation gives objects dropped on a table, as in BOP's PBR training images; with
 ``poses="uniform"`` uniformly random orientations touching the plane at their lowest point), spread
 so that they partly occlude each other, each wearing its class model's texture (or with
-``textures="instance"`` a look of its own; the fruit also carry the marks of real fruit at fixed
-places of their models — stem, calyx or navel, tips, a tinted side — unless ``cues="none"``), a
+``textures="instance"`` a look of its own; with ``cues="natural"`` the fruit also carry the marks
+of real fruit at fixed places of their models — stem, calyx or navel, tips, a tinted side), a
 random point light with
 Lambertian shading plus ambient light, optional sensor noise. Rendering is exact ray casting
 (``render.py``): depth is the metric z of the first surface along each pixel-centre ray, the full
@@ -354,7 +354,7 @@ class _Job:
 
 @functools.cache
 def _preset_state(
-    preset: str, cues: str = "natural"
+    preset: str, cues: str = "none"
 ) -> tuple[tuple[meshes.ObjectModel, ...], list[render.RayCaster]]:
     models = meshes.load_preset(preset, cues)
     return models, [render.RayCaster(m.mesh) for m in models]
@@ -544,7 +544,7 @@ def generate(
     depth_noise: float = 0.0,
     textures: str = "model",
     poses: str = "resting",
-    cues: str = "natural",
+    cues: str = "none",
     workers: int = 1,
     progress: bool = True,
 ) -> pathlib.Path:
@@ -567,9 +567,9 @@ def generate(
         barely visible); see TEXTURES.
       poses: "resting" (stable resting poses on the table, turned at random about its normal) or
         "uniform" (uniformly random rotations, touching the table at the lowest point); see POSES.
-      cues: "natural" (the fruit wear the marks of real fruit at fixed places — stem, calyx or
-        navel, tips, a tinted side — so a round fruit's rotation shows) or "none" (their patterns
-        only, as datasets made before this option); see meshes.CUES.
+      cues: "none" (the fruit wear their patterns only) or "natural" (also the marks of real
+        fruit at fixed places — stem, calyx or navel, tips, a tinted side — which make a round
+        fruit's rotation visible); see meshes.CUES.
       workers: processes rendering in parallel (output does not depend on it).
       progress: show a tqdm progress bar.
     Returns:
@@ -875,8 +875,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--cues",
         choices=meshes.CUES,
-        default="natural",
-        help="natural: the fruit wear stems, calyxes, tips and a tinted side; none: patterns only",
+        default="none",
+        help="none: the fruit's patterns only; natural: also stems, calyxes, tips, a tinted side",
     )
     parser.add_argument("--workers", type=int, default=1, help="rendering processes")
     parser.add_argument(

@@ -10,7 +10,9 @@ layer (the last gives the prediction, the others the auxiliary outputs):
 - ``rotation_embed``: 3-layer MLP → ``"6d"`` (Zhou et al. 2019; the paper's choice) through
   :func:`geometry.rot6d_to_matrix`, or ``"quaternion"`` through
   :func:`geometry.quaternion_to_matrix`; the output is always ``R [..., 3, 3]``. The last bias
-  starts at the identity rotation;
+  starts at the identity rotation. With ``rotation_input="roi"`` (an option; the paper's head
+  reads the query alone) its input is the query's output concatenated with
+  :class:`RoIRotationFeatures` of the query's box;
 - ``translation_embed``: 3-layer MLP → ``t`` in metres (the paper's t2, eq. 13 fuses it with the
   depth-based t1). ``"xyz"`` (default) regresses ``t`` directly, K-free; the last bias starts at
   ``(0, 0, 1)`` so initial predictions sit 1 m in front of the camera. ``"centre_depth"`` predicts
@@ -53,11 +55,16 @@ import numpy as np
 from transpose_jax import geometry
 from transpose_jax.models.position import box_sine_encoding, sine_position_encoding
 from transpose_jax.models.resnet import ResNet, check_image, feature_mask, output_stride
+from transpose_jax.models.roi import roi_align
 from transpose_jax.models.transformer import Transformer
 
 ROTATION_SIZES = {"6d": 6, "quaternion": 4}
 TRANSLATIONS = ("xyz", "centre_depth")
 QUERY_SELECTIONS = ("learned", "encoder")
+ROTATION_INPUTS = ("query", "roi")
+#: Grid side and feature stride (C3) of ``rotation_input="roi"``.
+ROI_SIZE = 8
+ROI_STRIDE = 8
 #: Side of a token's anchor box in feature cells (``query_selection="encoder"``).
 ANCHOR_CELLS = 2.0
 _LOGIT_EPS = 1e-4
@@ -106,6 +113,9 @@ class TransPose(nn.Module):
       query_selection: ``"learned"`` (DETR, the paper) or ``"encoder"`` (queries chosen from the
         encoder's token proposals, see the module doc).
       rotation: ``"6d"`` or ``"quaternion"`` head parametrisation.
+      rotation_input: ``"query"`` (the paper: the rotation FFN reads the decoder output) or
+        ``"roi"`` (it also reads :class:`RoIRotationFeatures` of the query's box from C3, so it
+        sees the object at stride 8 rather than through a query vector).
       translation: ``"xyz"`` (K-free) or ``"centre_depth"`` (needs ``K``, see the module doc).
       dtype: compute dtype (``"float32"``/``"bfloat16"``); parameters and outputs stay float32.
     """
@@ -124,6 +134,7 @@ class TransPose(nn.Module):
     pre_norm: bool = False
     query_selection: str = "learned"
     rotation: str = "6d"
+    rotation_input: str = "query"
     translation: str = "xyz"
     dtype: str = "float32"
 
@@ -131,6 +142,11 @@ class TransPose(nn.Module):
         if self.rotation not in ROTATION_SIZES:
             raise ValueError(
                 f"TransPose.rotation={self.rotation!r}: choose one of {sorted(ROTATION_SIZES)}"
+            )
+        if self.rotation_input not in ROTATION_INPUTS:
+            raise ValueError(
+                f"TransPose.rotation_input={self.rotation_input!r}: choose one of "
+                f"{list(ROTATION_INPUTS)}"
             )
         if self.translation not in TRANSLATIONS:
             raise ValueError(
@@ -230,10 +246,16 @@ class TransPose(nn.Module):
             no_object = jnp.full(self.num_classes + 1, _RULED_OUT_LOGIT).at[-1].set(0.0)
             logits = jnp.where(extra["query_valid"][None, ..., None], logits, no_object)
         boxes = jax.nn.sigmoid(box_logits)
+        rot_in = hs
+        if self.rotation_input == "roi":
+            roi = RoIRotationFeatures(self.d_model, dt, name="rotation_roi")(
+                feats["C3"].astype(dt), boxes, _unpadded_size(image, mask)
+            )
+            rot_in = jnp.concatenate([hs, roi.astype(hs.dtype)], axis=-1)
         rot = MLP(
             self.d_model, ROTATION_SIZES[self.rotation], 3, _IDENTITY[self.rotation], dt,
             name="rotation_embed",
-        )(hs).astype(f32)  # fmt: skip
+        )(rot_in).astype(f32)  # fmt: skip
         if self.rotation == "6d":
             R = geometry.rot6d_to_matrix(rot)
         else:
@@ -322,17 +344,42 @@ def _inverse_sigmoid(x: jax.Array) -> jax.Array:
     return jnp.log(x) - jnp.log1p(-x)
 
 
+def _unpadded_size(image: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """``(W, H)`` of each image's real pixels, ``float32[B, 2]`` (padding at the bottom/right)."""
+    if mask is None:
+        return jnp.broadcast_to(jnp.asarray(image.shape[2:0:-1], jnp.float32), (image.shape[0], 2))
+    width = jnp.sum(jnp.any(mask, axis=1), axis=-1)
+    height = jnp.sum(jnp.any(mask, axis=2), axis=-1)
+    return jnp.stack([width, height], axis=-1).astype(jnp.float32)
+
+
+class RoIRotationFeatures(nn.Module):
+    """``rotation_input="roi"``: the decoder's boxes (gradient stopped) sampled from C3 (stride 8)
+    on an ``ROI_SIZE²`` grid (:func:`~transpose_jax.models.roi.roi_align`), two 3×3 convolutions
+    (the second strided) with ReLU and a dense layer → ``[..., d_model]`` per query."""
+
+    d_model: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, c3: jax.Array, boxes: jax.Array, size: jax.Array) -> jax.Array:
+        """``c3 [B, h, w, C]``, ``boxes [L, B, Q, 4]``, ``size [B, 2]`` → ``[L, B, Q, d_model]``."""
+        x = roi_align(c3, jax.lax.stop_gradient(boxes), size, ROI_STRIDE, ROI_SIZE)
+        lead = x.shape[:-3]
+        x = x.reshape(-1, *x.shape[-3:])
+        width = c3.shape[-1]
+        x = nn.relu(nn.Conv(width, (3, 3), dtype=self.dtype, name="conv_0")(x))
+        x = nn.relu(nn.Conv(width, (3, 3), strides=2, dtype=self.dtype, name="conv_1")(x))
+        x = nn.Dense(self.d_model, dtype=self.dtype, name="proj")(x.reshape(x.shape[0], -1))
+        return nn.relu(x).reshape(*lead, self.d_model)
+
+
 def _centre_depth(
     raw: jax.Array, image: jax.Array, mask: jax.Array | None, K: jax.Array
 ) -> jax.Array:
     """``raw [L, B, Q, 3]`` → ``t [L, B, Q, 3]``: ``uv = sigmoid(raw[:2]) · (W, H)`` of the unpadded
     image, ``z = exp(clip(raw[2], ±6))``, ``t = backproject(uv, z, K)`` (paper eq. 11–12)."""
-    if mask is None:
-        size = jnp.broadcast_to(jnp.asarray(image.shape[2:0:-1], jnp.float32), (image.shape[0], 2))
-    else:
-        width = jnp.sum(jnp.any(mask, axis=1), axis=-1)
-        height = jnp.sum(jnp.any(mask, axis=2), axis=-1)
-        size = jnp.stack([width, height], axis=-1).astype(jnp.float32)  # [B, 2]
+    size = _unpadded_size(image, mask)
     uv = jax.nn.sigmoid(raw[..., :2]) * size[None, :, None, :]
     z = jnp.exp(jnp.clip(raw[..., 2], -_LOG_DEPTH_CLIP, _LOG_DEPTH_CLIP))
     return geometry.backproject(uv, z, jnp.asarray(K, jnp.float32)[None, :, None])
