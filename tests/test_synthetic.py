@@ -451,10 +451,10 @@ def test_resting_poses_lie_on_the_table(dataset):
 
 
 # ---------------------------------------------------------------------------- cache and bad input
-def test_ensure_reuses_and_regenerates(tmp_path, monkeypatch):
+def test_ensure_reuses_refuses_and_replaces(tmp_path, monkeypatch):
     params = dict(num_images=3, seed=1, image_size=(24, 32), objects_per_image=(1, 2))
     root = synthetic.ensure(tmp_path / "ds", **params, progress=False)
-    manifest = (root / synthetic.MANIFEST).read_text()
+    manifest_path = root / synthetic.MANIFEST
 
     def fail(*args, **kwargs):
         raise AssertionError("ensure regenerated a matching dataset")
@@ -462,42 +462,59 @@ def test_ensure_reuses_and_regenerates(tmp_path, monkeypatch):
     with monkeypatch.context() as patch:
         patch.setattr(synthetic, "generate", fail)
         assert synthetic.ensure(root, **params, workers=2) == root
-    # A manifest written before `textures` existed describes per-instance looks: reused for
-    # textures="instance", regenerated for the default "model".
-    manifest_path = root / synthetic.MANIFEST
-    synthetic.ensure(root, **params, textures="instance", progress=False)
+        assert synthetic.ensure(root, **params, replace=True) == root  # matching: reused
+        # Other settings: refused, naming each difference, and the files are left as they are.
+        before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
+        with pytest.raises(synthetic.DatasetMismatch) as info:
+            synthetic.ensure(root, **{**params, "seed": 2}, cues="natural")
+        assert info.value.root == root
+        assert info.value.differences == {"cues": ("none", "natural"), "seed": (1, 2)}
+        assert "seed: 1 there, 2 wanted" in str(info.value) and str(root) in str(info.value)
+        assert {p: p.read_bytes() for p in root.rglob("*") if p.is_file()} == before
+        # Another generator version's files are refused the same way.
+        stored = json.loads(manifest_path.read_text())
+        manifest_path.write_text(json.dumps({**stored, "format_version": 0}))
+        with pytest.raises(synthetic.DatasetMismatch, match="format_version: 0 there"):
+            synthetic.ensure(root, **params)
+        manifest_path.write_text(json.dumps(stored))
+    # Manifests written before `textures`, `poses` and `cues` existed describe per-instance looks,
+    # uniformly random rotations and no marks: reused for those, a mismatch for the others.
+    synthetic.ensure(root, **params, textures="instance", poses="uniform", replace=True)
     old = json.loads(manifest_path.read_text())
-    del old["params"]["textures"]
+    for key in ("textures", "poses", "cues"):
+        del old["params"][key]
     manifest_path.write_text(json.dumps(old))
     with monkeypatch.context() as patch:
         patch.setattr(synthetic, "generate", fail)
-        assert synthetic.ensure(root, **params, textures="instance") == root
-    synthetic.ensure(root, **params, progress=False)
-    assert json.loads(manifest_path.read_text())["params"]["textures"] == "model"
-    # ... and before `poses` existed, uniformly random rotations.
-    synthetic.ensure(root, **params, poses="uniform", progress=False)
-    old = json.loads(manifest_path.read_text())
-    del old["params"]["poses"]
-    manifest_path.write_text(json.dumps(old))
-    with monkeypatch.context() as patch:
-        patch.setattr(synthetic, "generate", fail)
-        assert synthetic.ensure(root, **params, poses="uniform") == root
-    synthetic.ensure(root, **params, progress=False)
-    assert json.loads(manifest_path.read_text())["params"]["poses"] == "resting"
-    # ... and before `cues` existed, fruit without marks (the default).
-    old = json.loads(manifest_path.read_text())
-    del old["params"]["cues"]
-    manifest_path.write_text(json.dumps(old))
-    with monkeypatch.context() as patch:
-        patch.setattr(synthetic, "generate", fail)
-        assert synthetic.ensure(root, **params) == root
-    synthetic.ensure(root, **params, cues="natural", progress=False)
-    assert json.loads(manifest_path.read_text())["params"]["cues"] == "natural"
-    manifest = manifest_path.read_text()
-    synthetic.ensure(root, **{**params, "seed": 2}, progress=False)
-    assert json.loads((root / synthetic.MANIFEST).read_text())["params"]["seed"] == 2
-    assert (root / synthetic.MANIFEST).read_text() != manifest
+        assert synthetic.ensure(root, **params, textures="instance", poses="uniform") == root
+        with pytest.raises(synthetic.DatasetMismatch) as info:
+            synthetic.ensure(root, **params)
+        assert info.value.differences == {
+            "poses": ("uniform", "resting"), "textures": ("instance", "model")
+        }  # fmt: skip
+    # replace=True regenerates a mismatching dataset.
+    synthetic.ensure(root, **{**params, "seed": 2}, replace=True, progress=False)
+    stored = json.loads(manifest_path.read_text())["params"]
+    assert (stored["seed"], stored["textures"], stored["poses"]) == (2, "model", "resting")
     assert not (tmp_path / "ds.partial").exists()
+
+
+def test_pipeline_names_the_config_key_of_a_mismatching_dataset(tmp_path):
+    from transpose_jax.config import ConfigError, default_config
+    from transpose_jax.data import pipeline
+
+    data = default_config().data
+    data.update(root=str(tmp_path / "ds"), num_images=(2, 1, 1), render_size=(24, 32))
+    data.update(objects_per_image=(1, 2))
+    pipeline.build_dataset(data, "train")
+    data.update(seed=3)
+    with pytest.raises(
+        ConfigError, match=r"data\.root=.*seed: 0 there, 3 wanted.*data\.regenerate"
+    ):
+        pipeline.build_dataset(data, "val")
+    data.update(regenerate=True)
+    assert len(pipeline.build_dataset(data, "val")) == 1
+    assert json.loads((tmp_path / "ds" / synthetic.MANIFEST).read_text())["params"]["seed"] == 3
 
 
 def test_bad_input_names_the_parameter(tmp_path):

@@ -82,6 +82,7 @@ def default_config() -> ml_collections.ConfigDict:
         textures="model",  # synthetic: model (the PLY's texture) | instance (a look per object)
         poses="resting",  # synthetic: resting (stable poses on the table) | uniform (any rotation)
         cues="none",  # synthetic fruit: none (patterns) | natural (+ stems, calyxes, tints)
+        regenerate=False,  # synthetic: replace a dataset in root made with other settings
         seed=0,  # synthetic scenes and pipeline order
         splits=("train", "val", "test"),  # split names for train / validation / test
         image_size=(120, 160),  # network input (H, W); images are resized and K updated

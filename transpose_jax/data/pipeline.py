@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from transpose_jax import boxes as box_ops
+from transpose_jax.config import ConfigError
 from transpose_jax.data.models import sample_surface, subsample_points
 
 log = logging.getLogger(__name__)
@@ -504,7 +505,9 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
     - ``synthetic``: ``synthetic.ensure(root, preset, num_images, seed, image_size=render_size)``
       generates the BOP dataset when missing (``num_images`` a total or (train, val, test)
       counts; ``objects_per_image``, ``images_per_scene``, ``rgb_noise``, ``depth_noise``,
-      ``textures``, ``poses``, ``cues`` passed when set), then it is opened as ``bop`` with ``split`` (train | val | test).
+      ``textures``, ``poses``, ``cues`` passed when set), then it is opened as ``bop`` with
+      ``split`` (train | val | test). A dataset there made with other settings is replaced only with
+      ``regenerate`` True; otherwise :class:`ConfigError` names the differences.
 
     Keys that a config does not set (or sets to None) take the readers' defaults.
     """
@@ -541,14 +544,22 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
             for key in keys:
                 if _cfg_get(data_cfg, key) is not None:
                     extra[key] = data_cfg[key]
-            synthetic.ensure(
-                root,
-                preset=data_cfg["preset"],
-                num_images=num_images,
-                seed=data_cfg["seed"],
-                image_size=tuple(data_cfg["render_size"]),
-                **extra,
-            )
+            try:
+                synthetic.ensure(
+                    root,
+                    replace=bool(_cfg_get(data_cfg, "regenerate", False)),
+                    preset=data_cfg["preset"],
+                    num_images=num_images,
+                    seed=data_cfg["seed"],
+                    image_size=tuple(data_cfg["render_size"]),
+                    **extra,
+                )
+            except synthetic.DatasetMismatch as e:
+                raise ConfigError(
+                    f"data.root={str(root)!r} holds a synthetic dataset made with other settings "
+                    f"({e.what}); choose another data.root, or set data.regenerate=True to "
+                    "replace it (other runs reading it would see the new data)"
+                ) from e
         return BOPDataset(
             root,
             split,
