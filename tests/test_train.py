@@ -122,8 +122,23 @@ class NaNDataset(BoxesDataset):
         return rec
 
 
-def _data(train=None) -> dict:
-    return {"train": train or BoxesDataset(), "val": BoxesDataset(n=4, seed=1)}
+class BrokenDataset(BoxesDataset):
+    """Record ``index`` raises OSError (an unreadable file) the ``on_read``-th time it is read."""
+
+    def __init__(self, index: int, on_read: int, **kw):
+        super().__init__(**kw)
+        self.index, self.on_read, self.reads = index, on_read, 0
+
+    def __getitem__(self, i: int) -> dict:
+        if i == self.index:
+            self.reads += 1
+            if self.reads == self.on_read:
+                raise OSError(f"boxes/{i:06d}: unreadable")
+        return super().__getitem__(i)
+
+
+def _data(train=None, val=None) -> dict:
+    return {"train": train or BoxesDataset(), "val": val or BoxesDataset(n=4, seed=1)}
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +210,7 @@ def test_interrupt_then_resume_equals_straight_run(tiny, two_devices, tmp_path):
     assert {"loss", "add_s_auc", "add_auc", "accuracy_01d", "depth_abs_rel"} <= set(val[-1])
     assert 0 <= val[-1]["add_s_auc"] <= 100
     calibration = json.loads((tmp_path / "b" / "calibration.json").read_text())
-    assert calibration == meta_b["calibration"] == meta_a["calibration"]
+    assert calibration == json.loads((tmp_path / "a" / "calibration.json").read_text())
     assert 0 <= calibration["w1"] <= 1 and calibration["objects"] > 0
     assert (tmp_path / "b" / "models.json").is_file()
 
@@ -239,6 +254,61 @@ def test_nan_in_a_batch_stops_and_keeps_last_checkpoint(tiny, tmp_path):
     ck.close()
     state, _ = _final_state(tmp_path / "nan", task, 5)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.params))
+
+
+def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path):
+    """An unreadable training image mid-run: the last finished step is saved before the error
+    propagates, and the rerun resumes there. An error in the calibration after the last step: the
+    final state is already saved, and the rerun only calibrates."""
+    config, task = tiny
+    extra = ("train.calibrate_bn=false", "train.checkpoint_every=100")
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra))
+    workdir = tmp_path / "run"
+    broken = BrokenDataset(index=5, on_read=3)  # third epoch: steps 9..12, 4 per epoch
+    with pytest.raises(OSError, match="boxes/000005: unreadable"):
+        train_lib.train(config, workdir, task=task, datasets=_data(broken))
+    ck = Checkpointer(workdir / "checkpoints", keep=3)
+    saved = ck.all_steps()
+    ck.close()
+    assert len(saved) == 1 and 8 <= saved[0] <= 11, saved  # no periodic save before step 100
+
+    # Validation reads each val image at steps 10 and 20; the third read is the calibration's.
+    val = BrokenDataset(index=0, on_read=3, n=4, seed=1)
+    with pytest.raises(OSError, match="boxes/000000: unreadable"):
+        train_lib.train(config, workdir, task=task, datasets=_data(val=val))
+    assert not (workdir / "calibration.json").exists()
+    ck = Checkpointer(workdir / "checkpoints", keep=3)
+    assert ck.latest_step() == 20
+    ck.close()
+    rows_before = (workdir / "metrics.jsonl").read_text()
+    result = train_lib.train(config, workdir, task=task, datasets=_data())
+    assert result["status"] == "done" and result["step"] == 20
+    assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
+    assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained again
+
+
+def test_sigterm_requests_a_save_like_ctrl_c():
+    previous = signal.getsignal(signal.SIGTERM)
+    with train_lib._Interrupt() as interrupt:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert interrupt.requested
+    assert signal.getsignal(signal.SIGTERM) is previous
+
+
+@pytest.mark.parametrize("key, value", [("log_every", 0), ("checkpoint_every", 0),
+                                        ("plot_every", -1), ("eval_every", -1)])  # fmt: skip
+def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, f"train.{key}={value}"))
+    with pytest.raises(train_lib.config_lib.ConfigError, match=f"config.train.{key}={value}"):
+        train_lib.train(config, tmp_path / "run", task=tiny[1], datasets=_data())
+    assert not (tmp_path / "run" / "config.json").exists()
+
+
+def test_a_validation_split_smaller_than_a_batch_is_refused(tiny, tmp_path):
+    config, task = tiny
+    small = BoxesDataset(n=1, seed=1)
+    with pytest.raises(train_lib.config_lib.ConfigError, match=r"config.data.splits\[1\]"):
+        train_lib.train(config, tmp_path / "run", task=task, datasets=_data(val=small))
 
 
 def test_nan_pixel_reaches_the_step_metrics(tiny):

@@ -127,7 +127,7 @@ def default_config() -> ml_collections.ConfigDict:
         log_every=10,  # metrics.jsonl row (average of the interval) and progress bar
         eval_every=200,  # validation loss + ADD(-S) AUC on eval_batches val batches (0 = off)
         eval_batches=4,
-        checkpoint_every=200,  # also saved at the end and on Ctrl-C
+        checkpoint_every=200,  # also saved at the end, on Ctrl-C / SIGTERM and on an error
         keep_checkpoints=3,
         plot_every=100,  # redraw plots/loss.png and plots/accuracy.png
         tensorboard=False,  # also write TensorBoard events (needs tensorboardX installed)

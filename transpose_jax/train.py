@@ -4,8 +4,11 @@
 ``config.train.stage`` and writes everything under ``DIR``: ``checkpoints/``, ``metrics.jsonl``,
 ``plots/`` (:mod:`transpose_jax.monitor`), ``config.json``, ``models.json`` and, when both
 networks train, ``calibration.json``. Running the same command again resumes from the newest
-checkpoint, with the data position and the rng, so an interrupted run (Ctrl-C saves first) ends
-with the same parameters as an uninterrupted one.
+checkpoint, with the data position and the rng, so an interrupted run (Ctrl-C or SIGTERM saves
+first) ends with the same parameters as an uninterrupted one. An error inside the loop (an
+unreadable image, a full disk) saves the last finished step before it propagates; the final step
+is saved before the refinement's calibration, and a rerun of a run without ``calibration.json``
+only calibrates.
 
 Stages (``config.train.stage``):
 
@@ -594,26 +597,30 @@ def calibrate_batch_stats(
 
 
 class _Interrupt:
-    """Ctrl-C (SIGINT) sets a flag the loop checks after each step; a second one aborts."""
+    """Ctrl-C (SIGINT) or SIGTERM (what Slurm and Kubernetes send before a kill) sets a flag the
+    loop checks after each step; a second one aborts."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self.requested = False
-        self._previous: Any = None
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> _Interrupt:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
         return self
 
     def _handle(self, signum: int, frame: Any) -> None:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        log.warning("interrupt: saving a checkpoint after this step (Ctrl-C again to abort)")
+        log.warning("%s: saving a checkpoint after this step (again to abort)",
+                    signal.Signals(signum).name)  # fmt: skip
 
     def __exit__(self, *exc: object) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, previous in self._previous.items():
+            signal.signal(s, previous)
 
 
 def _host_copy(state: TrainState) -> TrainState:
@@ -757,6 +764,8 @@ def train(
     Raises:
       NonFiniteLossError: a step's loss or gradients went non-finite (nothing was saved after
         the last good checkpoint).
+      ConfigError: an interval ``train.*_every`` < 1 (``eval_every`` < 0), a batch size that does
+        not split over the devices, a validation split smaller than one batch.
     """
     from transpose_jax.data import pipeline
 
@@ -764,8 +773,15 @@ def train(
     primary = jax.process_index() == 0
     if primary:
         workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
     steps = int(config.train.steps)
+    every = {k: int(config.train[k]) for k in ("log_every", "eval_every", "checkpoint_every",
+                                               "plot_every")}  # fmt: skip
+    for key, value in every.items():
+        if value < (0 if key == "eval_every" else 1):
+            raise config_lib.ConfigError(
+                f"config.train.{key}={value}: must be ≥ {0 if key == 'eval_every' else 1}"
+                + (" (0 = no validation)" if key == "eval_every" else " (steps)")
+            )
     mesh = make_mesh()
     global_batch = int(config.data.batch_size)
     if global_batch % mesh.size or global_batch % jax.process_count():
@@ -783,6 +799,13 @@ def train(
     refinement = "detector" in networks and "depth" in networks
     if "val" not in datasets and (int(config.train.eval_every) > 0 or refinement):
         datasets["val"] = pipeline.build_dataset(data_cfg, data_cfg["splits"][1])
+    per_process = global_batch // jax.process_count()
+    if "val" in datasets and len(datasets["val"]) < per_process * jax.process_count():
+        raise config_lib.ConfigError(
+            f"the validation split (config.data.splits[1]={data_cfg['splits'][1]!r}) has "
+            f"{len(datasets['val'])} images, fewer than one batch of config.data.batch_size="
+            f"{global_batch}: validation and the refinement's calibration need at least one"
+        )
     models_np = {}
     if "detector" in networks:
         models_np = pipeline.model_arrays(
@@ -823,6 +846,8 @@ def train(
         loader.restore(meta["data"])
         _warn_config_changes(meta.get("config", {}), config)
         log.info("resumed from %s at step %d of %d", ckpt.directory, start, steps)
+    if primary:  # after a successful restore: a refused resume leaves the run's own config
+        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
     train_step = make_train_step(config, task=task, mesh=mesh)
     eval_step = make_eval_step(config, task=task, mesh=mesh)
     monitor = Monitor(
@@ -833,8 +858,6 @@ def train(
         tensorboard=bool(config.train.tensorboard),
         enabled=primary,
     )
-    every = {k: int(config.train[k]) for k in ("log_every", "eval_every", "checkpoint_every",
-                                               "plot_every")}  # fmt: skip
     last = {"train": {}, "val": {}}
     saved_step = start
     pending: _Pending | None = None
@@ -909,28 +932,30 @@ def train(
                     break
             else:
                 resolve()
-                extra = {}
-                if refinement and start < steps:
-                    extra["calibration"] = calibrate_refinement(
+                if start < steps:
+                    save(steps)
+                    ckpt.wait()  # the trained state is on disk before the calibration runs
+                else:
+                    log.info("already trained to step %d (config.train.steps=%d)", start, steps)
+                calibration_file = workdir / "calibration.json"
+                if refinement and (start < steps or not calibration_file.is_file()):
+                    calibration = calibrate_refinement(
                         eval_step, state, _val_batches(config, datasets["val"], None), models,
                         mesh, num_classes=int(config.model.num_classes),
                         per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
                     )  # fmt: skip
                     if primary:
-                        (workdir / "calibration.json").write_text(
-                            json.dumps(extra["calibration"], indent=1) + "\n"
-                        )
-                    log.info("refinement calibrated on the validation split: w1 %s, depth "
-                             "offset %s m", extra["calibration"]["w1"],
-                             extra["calibration"]["depth_offset"])  # fmt: skip
-                if start < steps:
-                    save(steps, extra)
-                else:
-                    log.info("already trained to step %d (config.train.steps=%d): nothing to do",
-                             start, steps)  # fmt: skip
+                        calibration_file.write_text(json.dumps(calibration, indent=1) + "\n")
+                    log.info("refinement calibrated on the validation split (%d objects): w1 %s, "
+                             "depth offset %s m", calibration["objects"], calibration["w1"],
+                             calibration["depth_offset"])  # fmt: skip
         ckpt.wait()
         monitor.plot()
         final_step = int(jax.device_get(state.step))
+    except Exception as error:
+        if not isinstance(error, NonFiniteLossError):
+            _save_after_failure(error, resolve, save, state, saved_step, ckpt)
+        raise
     finally:
         loader.close()
         monitor.close()
@@ -938,6 +963,31 @@ def train(
     if status == "done" and last["train"]:
         log.info("training done at step %d: %s", final_step, _summary(last["train"]))
     return {"status": status, "step": final_step, **last}
+
+
+def _save_after_failure(
+    error: Exception,
+    resolve: Callable[[], None],
+    save: Callable[[int], None],
+    state: TrainState,
+    saved_step: int,
+    ckpt: Checkpointer,
+) -> None:
+    """On an error inside the loop (a loader or disk failure, a bug in a custom term), save the
+    last good state if it is newer than the newest checkpoint, so a rerun resumes from there.
+    Nothing is saved if that state's metrics are not finite or its buffers were donated to the
+    step that failed; the original error is raised either way."""
+    try:
+        resolve()  # the last dispatched step's metrics must be finite before it is saved
+        done = int(jax.device_get(state.step))
+        if done > saved_step:
+            save(done)
+            ckpt.wait()
+            log.error("%s at step %d: its state saved in %s; the same command resumes from it",
+                      type(error).__name__, done, ckpt.directory)  # fmt: skip
+    except Exception as e:  # never mask the original error
+        log.error("%s: no checkpoint saved after it (%s: %s); the newest is step %d",
+                  type(error).__name__, type(e).__name__, e, saved_step)  # fmt: skip
 
 
 def _summary(row: Mapping[str, float]) -> str:
