@@ -3,6 +3,7 @@ the fusion weight, evaluate (tables, plots, results.json, BOP CSV) and predict f
 
 import json
 import pathlib
+import re
 
 import pytest
 
@@ -77,6 +78,7 @@ def test_evaluation_writes_tables_plots_and_results(run):
             assert 0.0 <= low <= high <= 100.0
     assert set(saved["depth"]) == set(evaluate.DEPTH_METRICS)
     assert saved["counts"]["images"] == 4 and saved["counts"]["objects"] > 0
+    assert saved["counts"]["depth_images"] == 4
     assert results["counts"] == saved["counts"]
     for name in (
         "tables.md",
@@ -93,6 +95,21 @@ def test_evaluation_writes_tables_plots_and_results(run):
     assert header == "scene_id,im_id,obj_id,score,R,t,time"
     assert "Table III" in (out / "tables.md").read_text()
     assert "95 % bootstrap interval" in (out / "tables.md").read_text()
+
+
+@pytest.mark.slow
+def test_images_without_depth_in_range_are_left_out_of_table_i(run, tmp_path, caplog):
+    """Ground truth beyond depth.max_depth everywhere (the synthetic fruit lie 0.3–1.2 m away):
+    no depth row is NaN; those images are counted and named in the log."""
+    config, workdir = run
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+        config.depth.max_depth = 0.05
+    results = evaluate.evaluate(config, workdir, split="test", max_images=2, out_dir=tmp_path)
+    assert results["depth"] == {} and results["counts"]["depth_images"] == 0
+    assert "2 of 2 images with ground-truth depth have no pixel inside" in caplog.text
+    assert not (tmp_path / "table_depth.csv").exists()
+    assert not re.search(r"\bnan\b", (tmp_path / "tables.md").read_text(), re.IGNORECASE)
 
 
 @pytest.mark.slow

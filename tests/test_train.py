@@ -304,6 +304,21 @@ def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
     assert not (tmp_path / "run" / "config.json").exists()
 
 
+def test_class_count_and_object_count_against_the_model(tiny, tmp_path):
+    config, task = tiny
+
+    class ThreeClasses(BoxesDataset):
+        num_classes = 3
+
+    with pytest.raises(train_lib.config_lib.ConfigError,
+                       match=r"'train'.* 3 classes .*config.model.num_classes=5"):  # fmt: skip
+        train_lib.train(config, tmp_path / "a", task=task, datasets=_data(ThreeClasses()))
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "data.max_objects=7"))
+    message = r"config.data.max_objects=7 exceeds config.model.num_queries=6"
+    with pytest.raises(train_lib.config_lib.ConfigError, match=message):
+        train_lib.train(config, tmp_path / "b", task=task, datasets=_data())
+
+
 def test_a_validation_split_smaller_than_a_batch_is_refused(tiny, tmp_path):
     config, task = tiny
     small = BoxesDataset(n=1, seed=1)

@@ -24,6 +24,7 @@ import argparse
 import csv
 import json
 import logging
+import math
 import pathlib
 import time
 from collections.abc import Mapping, Sequence
@@ -175,6 +176,7 @@ def evaluate(
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split}"
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = pipeline.build_dataset(data_cfg, split)
+    pipeline.check_classes(dataset.models, int(config.model.num_classes), split)
     if max_images is not None and max_images < len(dataset):
         dataset = _Subset(dataset, max_images)
     models = pipeline.model_arrays(
@@ -209,6 +211,7 @@ def evaluate(
         )
     }
     depth_rows: list[dict[str, float]] = []
+    depth_skipped = 0
     samples: list[dict[str, Any]] = []
     n_images, start = 0, time.perf_counter()
     bar = tqdm(total=len(dataset), desc=f"evaluate {split}", unit="img", dynamic_ncols=True)
@@ -232,7 +235,11 @@ def evaluate(
                         batch["mask"][b],
                         max_depth=float(config.depth.max_depth),
                     )
-                    depth_rows.append({k: float(errs[k]) for k in DEPTH_METRICS})
+                    row = {k: float(errs[k]) for k in DEPTH_METRICS}
+                    if all(math.isfinite(v) for v in row.values()):
+                        depth_rows.append(row)
+                    else:  # ground truth only outside (min_depth, depth.max_depth)
+                        depth_skipped += 1
                 if len(samples) < int(config.eval.num_plot_frames):
                     samples.append(_sample(batch, out, b, pred_depth))
             n_images += n
@@ -241,7 +248,14 @@ def evaluate(
     bar.close()
     fps = n_images / (time.perf_counter() - start)
     rows_np = {k: np.asarray(v) for k, v in rows.items()}
+    if depth_skipped:
+        log.warning(
+            "%d of %d images with ground-truth depth have no pixel inside the depth range "
+            "(config.depth.max_depth=%s): left out of the depth errors",
+            depth_skipped, depth_skipped + len(depth_rows), config.depth.max_depth,
+        )  # fmt: skip
     results = _results(rows_np, models, depth_rows, n_images, fps)
+    results["counts"]["depth_images"] = len(depth_rows)
     _write_all(out_dir, results, rows_np, models, samples, dataset, split)
     log.info("evaluation of %d images (%.1f frames/s) written to %s", n_images, fps, out_dir)
     return results

@@ -808,6 +808,15 @@ def train(
         )
     models_np = {}
     if "detector" in networks:
+        for name, ds in datasets.items():
+            pipeline.check_classes(ds.models, int(config.model.num_classes), name)
+        if int(data_cfg["max_objects"]) > int(config.model.num_queries):
+            raise config_lib.ConfigError(
+                f"config.data.max_objects={data_cfg['max_objects']} exceeds "
+                f"config.model.num_queries={config.model.num_queries}: objects beyond the "
+                "queries would get no loss; lower data.max_objects (images with more objects "
+                "then follow data.overflow, which warns) or raise model.num_queries"
+            )
         models_np = pipeline.model_arrays(
             train_ds.models, int(data_cfg["num_points"]), int(data_cfg["seed"])
         )

@@ -48,6 +48,26 @@ DEFAULT_AUGMENT = dict(brightness=0.25, contrast=0.25, saturation=0.25, hue=0.02
 DATASETS = ("bop", "ycbv", "kitti", "synthetic")
 
 
+def check_classes(models: Mapping[str, Any], num_classes: int, split: str) -> None:
+    """Refuse a dataset whose class count is not the detector's ``num_classes``: a label ≥ C
+    would be scored as no-object (= C) or read out of range, and names would not line up.
+
+    Args:
+      models: the dataset's ``models`` (``names`` in class order).
+      num_classes: ``config.model.num_classes``.
+      split: the split's name, for the message.
+    Raises:
+      ConfigError: naming both counts and the keys that change either.
+    """
+    names = list(models["names"])
+    if len(names) != int(num_classes):
+        raise ConfigError(
+            f"split {split!r}: the dataset has {len(names)} classes ({', '.join(map(str, names))}) "
+            f"but config.model.num_classes={num_classes}; set model.num_classes={len(names)}, or "
+            "choose the classes with data.obj_ids / data.class_names"
+        )
+
+
 def model_arrays(models: Mapping[str, Any], num_points: int, seed: int) -> dict[str, np.ndarray]:
     """Per-class model arrays for the losses and metrics (jit-safe: numpy only, no names).
 
