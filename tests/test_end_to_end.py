@@ -113,6 +113,37 @@ def test_images_without_depth_in_range_are_left_out_of_table_i(run, tmp_path, ca
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("stage", ["detector", "depth"])
+def test_a_run_of_one_network_evaluates(run, tmp_path, stage):
+    """train.stage=detector: Tables II/III of t2 alone; depth (as configs/kitti_depth.py): Table I
+    alone. Two steps from the demo's toy data; the scores need not be good, only present."""
+    config, _ = run
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+        config.train.update(stage=stage, steps=2, eval_every=0, checkpoint_every=2, plot_every=2)
+    train.train(config, tmp_path / "run")
+    assert not (tmp_path / "run" / "calibration.json").exists()
+    results = evaluate.evaluate(config, tmp_path / "run", split="test", max_images=2)
+    out = tmp_path / "run" / "eval_test"
+    tables = (out / "tables.md").read_text()
+    if stage == "detector":
+        assert results["counts"]["refinement"] is False and results["depth"] == {}
+        assert results["refined"]["class_mean"] == results["unrefined"]["class_mean"]
+        assert "Table III" in tables and "Table I:" not in tables
+        assert "the refined t is the regressed t2" in tables
+        assert (out / "bop_results.csv").is_file() and (out / "overlays.png").is_file()
+        assert not (out / "depth.png").exists()
+    else:
+        assert set(results) == {"depth", "counts"} and results["counts"]["depth_images"] == 2
+        assert set(results["depth"]) == set(evaluate.DEPTH_METRICS)
+        assert "Table I:" in tables and "Table II" not in tables
+        assert (out / "table_depth.csv").is_file() and (out / "depth.png").is_file()
+        assert not (out / "bop_results.csv").exists() and not (out / "overlays.png").exists()
+    with pytest.raises(ValueError, match=r"train\.stage=both"):
+        predict.Predictor(config, tmp_path / "run")
+
+
+@pytest.mark.slow
 def test_predict_cli_on_a_test_image(run, tmp_path):
     config, workdir = run
     scene = next((pathlib.Path(config.data.root) / "test").iterdir())

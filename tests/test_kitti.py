@@ -259,3 +259,15 @@ def test_bad_calib_scan_and_image(raw_root):
 def test_object_layout_rejects_png_source(obj_root):
     with pytest.raises(ValueError, match="object layout has no depth PNGs"):
         KITTIDepth(obj_root, source="png")
+
+
+def test_pipeline_finds_the_split_list_beside_the_data_or_names_where_it_goes(raw_root):
+    from transpose_jax.config import ConfigError
+    from transpose_jax.data import pipeline
+
+    data = dict(dataset="kitti", root=str(raw_root), split_files={})
+    with pytest.raises(ConfigError, match=r"split 'val'.*val\.txt.*data\.split_files\['val'\]"):
+        pipeline.build_dataset(data, "val")
+    shutil.copy(raw_root / "test_files.txt", raw_root / "val.txt")
+    ds = pipeline.build_dataset(data, "val")
+    assert len(ds) == 1 and ds[0]["id"] == f"{DRIVE}/image_02/{FRAME}"

@@ -35,8 +35,9 @@ def write_plots(
     if len(rows["label"]):
         written.append(accuracy_curves(out_dir / "accuracy_curves.png", results, rows, models))
         written += pose_traces(out_dir / "traces", rows, models)
-    if samples:
+    if samples and "labels" in samples[0]:
         written.append(overlay_grid(out_dir / "overlays.png", samples, models))
+    if samples and samples[0]["pred_depth"] is not None:
         written.append(depth_rows(out_dir / "depth.png", samples))
     return written
 

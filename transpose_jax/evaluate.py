@@ -163,7 +163,11 @@ def evaluate(
     out_dir: str | pathlib.Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate the newest checkpoint of ``workdir`` on ``split`` (default: the config's test
-    split) and write the results, tables and plots; returns the ``results.json`` content."""
+    split) and write the results, tables and plots; returns the ``results.json`` content.
+
+    A run of ``train.stage=both`` gets Tables I–III with and without the refinement; a
+    ``detector`` run Tables II–III of its regressed t2 (``counts.refinement`` False); a ``depth``
+    run Table I alone."""
     from tqdm import tqdm
 
     from transpose_jax.data import pipeline
@@ -176,7 +180,10 @@ def evaluate(
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split}"
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = pipeline.build_dataset(data_cfg, split)
-    pipeline.check_classes(dataset.models, int(config.model.num_classes), split)
+    stage = str(config.train.stage)
+    has_detector, has_depth = stage in ("detector", "both"), stage in ("depth", "both")
+    if has_detector:
+        pipeline.check_classes(dataset.models, int(config.model.num_classes), split)
     if max_images is not None and max_images < len(dataset):
         dataset = _Subset(dataset, max_images)
     models = pipeline.model_arrays(
@@ -185,8 +192,8 @@ def evaluate(
     models["names"] = list(dataset.models["names"])
     variables = predict.load_run(config, workdir)
     fn = predict.make_predict_fn(
-        TransPose(**config.model.to_dict()),
-        DepthNetwork(**config.depth.to_dict()),
+        TransPose(**config.model.to_dict()) if has_detector else None,
+        DepthNetwork(**config.depth.to_dict()) if has_depth else None,
         window=int(config.refine.window),
     )
     batch_size = int(config.eval.batch_size)
@@ -197,6 +204,7 @@ def evaluate(
         k: []
         for k in (
             "image",
+            "id",
             "label",
             "R_gt",
             "t_gt",
@@ -221,14 +229,19 @@ def evaluate(
             t0 = time.perf_counter()
             out = jax.device_get(fn(variables, batch["image"], batch["K"], batch["mask"]))
             per_image_s = (time.perf_counter() - t0) / n
-            pick = pick_detections(batch["labels"], batch["valid"], out["labels"], out["scores"])
-            for b in range(n):
-                _collect(rows, batch, out, pick, b, n_images + b, per_image_s)
-                gt_depth = batch["depth"][b]
-                pred_depth = cv2.resize(
-                    out["depth"][b], gt_depth.shape[::-1], interpolation=cv2.INTER_LINEAR
+            if has_detector:
+                pick = pick_detections(
+                    batch["labels"], batch["valid"], out["labels"], out["scores"]
                 )
-                if (gt_depth > 0).any():
+            for b in range(n):
+                if has_detector:
+                    _collect(rows, batch, out, pick, b, n_images + b, per_image_s)
+                gt_depth, pred_depth = batch["depth"][b], None
+                if has_depth:
+                    pred_depth = cv2.resize(
+                        out["depth"][b], gt_depth.shape[::-1], interpolation=cv2.INTER_LINEAR
+                    )
+                if has_depth and (gt_depth > 0).any():
                     errs = metrics.depth_errors(
                         gt_depth,
                         pred_depth,
@@ -254,7 +267,12 @@ def evaluate(
             "(config.depth.max_depth=%s): left out of the depth errors",
             depth_skipped, depth_skipped + len(depth_rows), config.depth.max_depth,
         )  # fmt: skip
-    results = _results(rows_np, models, depth_rows, n_images, fps)
+    if has_detector:
+        results = _results(rows_np, models, depth_rows, n_images, fps)
+        results["counts"]["refinement"] = has_depth
+    else:
+        results = dict(depth=_mean_depth(depth_rows),
+                       counts=dict(images=int(n_images), frames_per_second=float(fps)))  # fmt: skip
     results["counts"]["depth_images"] = len(depth_rows)
     _write_all(out_dir, results, rows_np, models, samples, dataset, split)
     log.info("evaluation of %d images (%.1f frames/s) written to %s", n_images, fps, out_dir)
@@ -284,6 +302,7 @@ def _collect(rows, batch, out, pick, b, image_index, per_image_s) -> None:
         hit = q >= 0
         q = max(q, 0)
         rows["image"].append(image_index)
+        rows["id"].append(str(batch["id"][b]))
         rows["label"].append(int(batch["labels"][b, m]))
         rows["R_gt"].append(batch["R"][b, m])
         rows["t_gt"].append(batch["t"][b, m])
@@ -298,20 +317,26 @@ def _collect(rows, batch, out, pick, b, image_index, per_image_s) -> None:
 
 
 def _sample(batch, out, b, pred_depth) -> dict[str, Any]:
-    return dict(
+    """One frame for the plots: its image and depth, and its detections when there are any."""
+    sample = dict(
         id=batch["id"][b],
         image=batch["image"][b],
         mask=batch["mask"][b],
         K=batch["K"][b],
         gt_depth=batch["depth"][b],
         pred_depth=pred_depth,
-        labels=out["labels"][b],
-        scores=out["scores"][b],
-        boxes=out["boxes"][b],
-        R=out["R"][b],
-        t=out["t"][b],
         gt_labels=batch["labels"][b][batch["valid"][b]],
     )
+    if "labels" in out:
+        sample.update({k: out[k][b] for k in ("labels", "scores", "boxes", "R", "t")})
+    return sample
+
+
+def _mean_depth(depth_rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    """Table I: each depth error averaged over the images (each image's own mean first)."""
+    if not depth_rows:
+        return {}
+    return {k: float(np.mean([r[k] for r in depth_rows])) for k in DEPTH_METRICS}
 
 
 def _results(rows, models, depth_rows, n_images, fps) -> dict[str, Any]:
@@ -326,9 +351,7 @@ def _results(rows, models, depth_rows, n_images, fps) -> dict[str, Any]:
             results[key]["errors"] = errs
         else:
             results[key] = dict(classes={}, class_mean={}, pooled={}, class_mean_interval={})
-    results["depth"] = (
-        {k: float(np.mean([r[k] for r in depth_rows])) for k in DEPTH_METRICS} if depth_rows else {}
-    )
+    results["depth"] = _mean_depth(depth_rows)
     results["counts"] = dict(
         images=int(n_images),
         objects=len(labels),
@@ -386,12 +409,18 @@ def format_tables(results: Mapping[str, Any]) -> str:
     if results["depth"]:
         parts.append("Table I: depth errors (Eigen et al.; relative errors divide by the GT)")
         parts.append(_table(DEPTH_METRICS, [[results["depth"][k] for k in DEPTH_METRICS]]))
+    c = results["counts"]
+    if "refined" not in results:  # a depth network's run
+        parts.append(f"{c['images']} images, {c['frames_per_second']:.1f} frames/s")
+        return "\n\n".join(parts)
     for title, metric in (
         ("Table II: ADD AUC (%)", "add_auc"),
         ("Table III: ADD-S AUC (%)", "add_s_auc"),
     ):
         parts.append(title)
         parts.append(_table(*pose_table(results, metric)))
+    if not c.get("refinement", True):
+        parts.append("No depth network in this run: the refined t is the regressed t2.")
     spans = []
     for metric, name in (("add_auc", "ADD"), ("add_s_auc", "ADD-S")):
         pair = [
@@ -404,7 +433,6 @@ def format_tables(results: Mapping[str, Any]) -> str:
         parts.append(
             "Class mean, 95 % bootstrap interval (test images resampled): " + "; ".join(spans)
         )
-    c = results["counts"]
     parts.append(
         f"{c['images']} images, {c['objects']} objects, {c['misses']} missed, "
         f"{c['t1_fallbacks']} depth fallbacks to t2, {c['frames_per_second']:.1f} frames/s"
@@ -424,6 +452,8 @@ def _write_all(out_dir, results, rows, models, samples, dataset, split) -> None:
     (out_dir / "tables.md").write_text(text + "\n")
     print(text)
     for name, metric in (("table_add", "add_auc"), ("table_add_s", "add_s_auc")):
+        if "refined" not in public:
+            break
         headers, body = pose_table(public, metric)
         with open(out_dir / f"{name}.csv", "w", newline="") as f:
             csv.writer(f).writerows([headers, *body])
@@ -434,7 +464,8 @@ def _write_all(out_dir, results, rows, models, samples, dataset, split) -> None:
         with open(out_dir / "table_depth.csv", "w", newline="") as f:
             csv.writer(f).writerows([DEPTH_METRICS, [public["depth"][k] for k in DEPTH_METRICS]])
         (out_dir / "table_depth.json").write_text(json.dumps(public["depth"], indent=1))
-    _write_bop_csv(out_dir / "bop_results.csv", rows, dataset)
+    if "refined" in public:
+        _write_bop_csv(out_dir / "bop_results.csv", rows, dataset)
     eval_plots.write_plots(out_dir, results, rows, models, samples)
 
 
@@ -442,13 +473,11 @@ def _write_bop_csv(path: pathlib.Path, rows: Mapping[str, np.ndarray], dataset: 
     """The BOP challenge results format: scene_id,im_id,obj_id,score,R,t,time (R row-major,
     space-separated; t in mm; time in seconds per image)."""
     obj_ids = getattr(dataset, "obj_ids", None)
-    ids = [dataset[int(i)]["id"] for i in np.unique(rows["image"])] if len(rows["image"]) else []
-    id_of = dict(zip(np.unique(rows["image"]).tolist(), ids, strict=True))
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
         for i in np.nonzero(rows["hit"])[0] if len(rows["hit"]) else []:
-            parts = str(id_of[int(rows["image"][i])]).split("/")
+            parts = str(rows["id"][i]).split("/")
             scene, im = (int(parts[-2]), int(parts[-1])) if len(parts) >= 2 else (0, i)
             label = int(rows["label"][i])
             obj = obj_ids[label] if obj_ids is not None else label + 1

@@ -41,13 +41,17 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 
 
 def make_predict_fn(
-    detector: Any,
-    depth_net: Any,
+    detector: Any | None,
+    depth_net: Any | None,
     *,
     window: int = 5,
     top_k: int | None = None,
 ) -> Callable[..., dict[str, jax.Array]]:
     """The full pipeline as one jitted function ``predict(variables, image, K, mask=None)``.
+
+    Either network may be None, for a run that trained one (``train.stage``): without the depth
+    network there is no refinement (``t`` = ``t1`` = ``t2``, ``t1_valid`` False, no ``depth``);
+    without the detector only ``depth`` is returned.
 
     Args:
       detector: a ``TransPose`` module; depth_net: a ``DepthNetwork`` module.
@@ -63,10 +67,16 @@ def make_predict_fn(
       t1_valid [B,k] bool, depth [B,H/4,W/4])``.
     """
 
+    if detector is None and depth_net is None:
+        raise ValueError("make_predict_fn: give a detector, a depth network or both")
+
     def predict(variables, image, K, mask=None):
         b, h, w, _ = image.shape
+        if depth_net is not None:
+            depth = depth_net.apply(variables["depth"], image, train=False)
+            if detector is None:
+                return dict(depth=depth)
         out = detector.apply(variables["detector"], image, mask, train=False, K=K)
-        depth = depth_net.apply(variables["depth"], image, train=False)
         probs = jax.nn.softmax(out["logits"], axis=-1)[..., :-1]
         scores, labels = probs.max(-1), probs.argmax(-1).astype(jnp.int32)
         if mask is None:
@@ -76,13 +86,16 @@ def make_predict_fn(
         scale = jnp.concatenate([real_hw[:, ::-1], real_hw[:, ::-1]], -1)[:, None, :]
         xyxy = box_ops.cxcywh_to_xyxy(out["boxes"]) * scale
         t2 = out["t"]
-        w1 = jnp.asarray(variables["w1"], jnp.float32)[labels]
-        offset = jnp.asarray(variables["depth_offset"], jnp.float32)[labels]
-        t, t1, ok = jax.vmap(
-            lambda bx, d, k, t2_i, w_i, o_i: refine.refine_translation(
-                bx, d, k, (h, w), t2_i, w_i, window=window, depth_offset=o_i
-            )
-        )(xyxy, depth, K, t2, w1, offset)
+        if depth_net is None:
+            t, t1, ok = t2, t2, jnp.zeros(t2.shape[:2], bool)
+        else:
+            w1 = jnp.asarray(variables["w1"], jnp.float32)[labels]
+            offset = jnp.asarray(variables["depth_offset"], jnp.float32)[labels]
+            t, t1, ok = jax.vmap(
+                lambda bx, d, k, t2_i, w_i, o_i: refine.refine_translation(
+                    bx, d, k, (h, w), t2_i, w_i, window=window, depth_offset=o_i
+                )
+            )(xyxy, depth, K, t2, w1, offset)
         k = scores.shape[1] if top_k is None else min(top_k, scores.shape[1])
         order = jnp.argsort(-scores, axis=1)[:, :k]
 
@@ -91,7 +104,7 @@ def make_predict_fn(
             return jnp.take_along_axis(x, idx, axis=1)
 
         R = take(out["R"])
-        return dict(
+        result = dict(
             scores=take(scores),
             labels=take(labels),
             boxes=take(xyxy),
@@ -101,8 +114,10 @@ def make_predict_fn(
             t1=take(t1),
             t2=take(t2),
             t1_valid=take(ok),
-            depth=depth,
         )
+        if depth_net is not None:
+            result["depth"] = depth
+        return result
 
     return jax.jit(predict)
 
@@ -193,7 +208,9 @@ def load_intrinsics(path: str | pathlib.Path, image_id: int | None = None) -> np
 
 
 def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) -> dict[str, Any]:
-    """The inference variables of a training run: ``dict(detector, depth, w1, depth_offset)``.
+    """The inference variables of a training run: ``dict(detector, depth, w1, depth_offset)``,
+    with only the networks the run trained (``config.train.stage``) and the refinement's
+    ``w1`` / ``depth_offset`` only when it trained both.
 
     Restores the newest (or ``step``) checkpoint of ``workdir`` and the refinement calibration
     (``w1`` and ``depth_offset`` per class) from ``workdir/calibration.json``, written at the end
@@ -204,29 +221,21 @@ def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) 
     from transpose_jax.checkpoint import Checkpointer
 
     workdir = pathlib.Path(workdir)
-    task = train_lib.build_task(_with_stage(config, "both"))
+    task = train_lib.build_task(config)
     mesh = train_lib.make_mesh(jax.local_devices()[:1])
     ckpt = Checkpointer(workdir / "checkpoints", keep=1000, async_save=False)
     try:
         state, _ = ckpt.restore(train_lib.abstract_state(task, mesh), step)
     finally:
         ckpt.close()
-    w1, offset = _calibration(config, workdir, int(config.model.num_classes))
-    return dict(
-        detector=dict(params=state.params["detector"], batch_stats=state.batch_stats["detector"]),
-        depth=dict(params=state.params["depth"], batch_stats=state.batch_stats["depth"]),
-        w1=jnp.asarray(w1, jnp.float32),
-        depth_offset=jnp.asarray(offset, jnp.float32),
-    )
-
-
-def _with_stage(config: Any, stage: str) -> Any:
-    if config.train.stage == stage:
-        return config
-    c = config.copy_and_resolve_references()
-    with c.unlocked():
-        c.train.stage = stage
-    return c
+    out: dict[str, Any] = {
+        name: dict(params=state.params[name], batch_stats=state.batch_stats[name])
+        for name in task.modules
+    }
+    if "detector" in out and "depth" in out:
+        w1, offset = _calibration(config, workdir, int(config.model.num_classes))
+        out.update(w1=jnp.asarray(w1, jnp.float32), depth_offset=jnp.asarray(offset, jnp.float32))
+    return out
 
 
 def _calibration(
@@ -385,6 +394,12 @@ class Predictor:
         self.config = config
         self.image_size = tuple(int(s) for s in config.data.image_size)
         self.score_threshold = score_threshold
+        if config.train.stage != "both":
+            raise ValueError(
+                f"{workdir}: trained config.train.stage={config.train.stage!r}; prediction needs "
+                "a run that trained both networks (train.stage=both); bin/evaluate scores "
+                "either network alone"
+            )
         self.info = load_model_info(workdir)
         self.variables = load_run(config, workdir)
         self.fn = make_predict_fn(

@@ -138,6 +138,10 @@ def read_split(path: PathLike) -> list[tuple[str, str | None]]:
     return entries
 
 
+class MissingSplitList(DatasetError):
+    """A ``raw``-layout folder opened without the frame list that selects its images."""
+
+
 class KITTIDepth:
     """KITTI frames with metric depth as a sequence of records (no objects).
 
@@ -184,7 +188,9 @@ class KITTIDepth:
             self._items = self._object_items(files)
         else:
             if files is None:
-                raise ValueError(f"{self.root}: the raw layout needs files= (an Eigen-split list)")
+                raise MissingSplitList(
+                    f"{self.root}: the raw layout needs an Eigen-split list (files=)"
+                )
             depth_root = pathlib.Path(depth_root or self.root / "data_depth_annotated")
             self._items = self._raw_items(files, depth_root)
 

@@ -521,7 +521,8 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
       class_names, box)``; ``split`` is the BOP split folder (``test``, ``train_pbr``, …).
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
       classes, symmetric, box)``.
-    - ``kitti``: ``KITTIDepth(root, files=split_files.get(split), depth_root, source)``.
+    - ``kitti``: ``KITTIDepth(root, files=split_files[split] or root/<split>.txt, depth_root,
+      source)``.
     - ``synthetic``: ``synthetic.ensure(root, preset, num_images, seed, image_size=render_size)``
       generates the BOP dataset when missing (``num_images`` a total or (train, val, test)
       counts; ``objects_per_image``, ``images_per_scene``, ``rgb_noise``, ``depth_noise``,
@@ -532,7 +533,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
     Keys that a config does not set (or sets to None) take the readers' defaults.
     """
     from transpose_jax.data.bop import BOPDataset
-    from transpose_jax.data.kitti import KITTIDepth
+    from transpose_jax.data.kitti import KITTIDepth, MissingSplitList
     from transpose_jax.data.ycbv import YCBVideo
 
     kind = data_cfg["dataset"]
@@ -599,12 +600,22 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
             symmetric=_cfg_get(data_cfg, "symmetric", "ycbv"),
             box=_cfg_get(data_cfg, "box", "visible"),
         )
-    return KITTIDepth(
-        root,
-        files=split_files.get(split),
-        depth_root=_cfg_get(data_cfg, "depth_root"),
-        source=_cfg_get(data_cfg, "depth_source"),
-    )
+    files = split_files.get(split)
+    if files is None and (root / f"{split}.txt").is_file():
+        files = root / f"{split}.txt"
+    try:
+        return KITTIDepth(
+            root,
+            files=files,
+            depth_root=_cfg_get(data_cfg, "depth_root"),
+            source=_cfg_get(data_cfg, "depth_source"),
+        )
+    except MissingSplitList as e:
+        raise ConfigError(
+            f"data.dataset=kitti, split {split!r}: {e}; put the list (BTS/AdaBins lines "
+            f"'<image> <depth> <focal>' or monodepth2 lines '<date>/<drive> <frame> l|r') at "
+            f"{root / (split + '.txt')}, or name it in data.split_files[{split!r}] in a config file"
+        ) from e
 
 
 def build_loader(
