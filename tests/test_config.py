@@ -3,6 +3,7 @@
 import argparse
 import json
 import pathlib
+import textwrap
 
 import pytest
 
@@ -95,6 +96,42 @@ def test_missing_file_and_missing_get_config(tmp_path):
     bad.write_text("X = 1\n")
     with pytest.raises(cfg.ConfigError, match="defines no get_config"):
         cfg.load_config(bad)
+
+
+def test_a_misspelt_key_in_a_config_file_is_refused(tmp_path):
+    bad = tmp_path / "typo.py"
+    bad.write_text(
+        textwrap.dedent("""
+        from transpose_jax.config import default_config
+
+        def get_config():
+            c = default_config()
+            c.data.update(max_objets=10)
+            return c
+    """)
+    )
+    with pytest.raises(cfg.ConfigError, match=r"typo\.py: config\.data\.max_objets is not a "
+                       r"config key; did you mean config\.data\.max_objects"):  # fmt: skip
+        cfg.load_config(bad)
+    good = tmp_path / "own_names.py"
+    good.write_text(
+        textwrap.dedent("""
+        from transpose_jax.config import default_config
+
+        def get_config():
+            c = default_config()
+            c.loss.weights.centre = 2.0
+            c.data.split_files = dict(train="lists/train.txt")
+            c.data.rgb_noise = 0.0
+            return c
+    """)
+    )
+    c = cfg.load_config(good, ["data.split_files.val=lists/val.txt", "loss.weights.extra=0.5"])
+    assert c.loss.weights.centre == 2.0 and c.loss.weights.extra == 0.5
+    assert dict(c.data.split_files) == {"train": "lists/train.txt", "val": "lists/val.txt"}
+    assert c.data.rgb_noise == 0.0
+    with pytest.raises(cfg.ConfigError, match=r"unknown config key config\.data\.split_file\.val"):
+        cfg.load_config(good, ["data.split_file.val=x"])
 
 
 def test_parse_args_reports_bad_flags_in_one_line(capsys):

@@ -83,6 +83,11 @@ def default_config() -> ml_collections.ConfigDict:
         poses="resting",  # synthetic: resting (stable poses on the table) | uniform (any rotation)
         cues="none",  # synthetic fruit: none (patterns) | natural (+ stems, calyxes, tints)
         regenerate=False,  # synthetic: replace a dataset in root made with other settings
+        # synthetic generator options (None = its default; see data/synthetic.generate)
+        objects_per_image=None,  # (min, max) objects per image
+        images_per_scene=None,  # images per BOP scene folder
+        rgb_noise=None,  # std of Gaussian RGB noise, 8-bit levels
+        depth_noise=None,  # depth noise std at 1 m (m), growing with z²
         seed=0,  # synthetic scenes and pipeline order
         splits=("train", "val", "test"),  # split names for train / validation / test
         image_size=(120, 160),  # network input (H, W); images are resized and K updated
@@ -171,6 +176,7 @@ def load_config(
     config = module.get_config()
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not ConfigDict")
+    _check_keys(config, default_config(), path)
     for item in overrides:
         apply_override(config, item)
     config.lock()
@@ -207,6 +213,25 @@ def load_run_config(
         apply_override(config, item)
     config.lock()
     return config
+
+
+#: Sections whose keys are the user's own names (loss terms, split names) or checked where they
+#: are read (augmentation strengths), not fixed fields; overrides may add keys to them.
+FREE_SECTIONS = ("loss.weights", "data.split_files", "data.augment")
+
+
+def _check_keys(
+    config: ml_collections.ConfigDict, reference: ml_collections.ConfigDict, path: pathlib.Path
+) -> None:
+    """Refuse keys a config file set that :func:`default_config` does not have (a misspelt key
+    would otherwise be carried along unread), suggesting the close ones."""
+    known = set(_flat_keys(reference))
+    for key in _flat_keys(config):
+        if key in known or any(key.startswith(f + ".") for f in FREE_SECTIONS):
+            continue
+        close = difflib.get_close_matches(key, sorted(known), n=3, cutoff=0.6)
+        hint = f"; did you mean {', '.join('config.' + c for c in close)}?" if close else ""
+        raise ConfigError(f"{path}: config.{key} is not a config key{hint}")
 
 
 def _lay_over(node: ml_collections.ConfigDict, saved: dict, path: pathlib.Path, where: str) -> None:
@@ -270,7 +295,11 @@ def apply_override(config: ml_collections.ConfigDict, item: str) -> None:
     key, raw = text.split("=", 1)
     node = config
     parts = key.split(".")
+    free = len(parts) > 1 and ".".join(parts[:-1]) in FREE_SECTIONS  # a new name may join
     for depth, part in enumerate(parts):
+        last = depth == len(parts) - 1
+        if free and last and isinstance(node, ml_collections.ConfigDict) and part not in node:
+            break
         if not isinstance(node, ml_collections.ConfigDict) or part not in node:
             where = ".".join(parts[:depth])
             valid = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
@@ -287,7 +316,7 @@ def apply_override(config: ml_collections.ConfigDict, item: str) -> None:
             )
         if depth < len(parts) - 1:
             node = node[part]
-    current = node[parts[-1]]
+    current = node[parts[-1]] if parts[-1] in node else None
     if isinstance(current, ml_collections.ConfigDict):
         raise ConfigError(f"config.{key} is a section; override one of its keys")
     value = _parse_value(key, raw, current)
