@@ -16,9 +16,11 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from transpose_jax import losses
 from transpose_jax import train as train_lib
 from transpose_jax.checkpoint import Checkpointer
 from transpose_jax.config import load_config
@@ -285,6 +287,32 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path):
     assert result["status"] == "done" and result["step"] == 20
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
     assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained again
+
+
+def test_own_loss_term_joins_training_by_name(tiny):
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "loss.weights.centre=2.0"))
+    with pytest.raises(train_lib.config_lib.ConfigError, match="no loss term named centre"):
+        train_lib.build_task(config)
+
+    def centre_term(outputs, targets, indices, models):
+        pred = losses.gather_matched(outputs["boxes"], indices)
+        err = jnp.abs(pred[..., :2] - targets["boxes"][..., :2]).sum(-1)
+        return losses.TermValues(err, losses.matched_mask(targets, indices))
+
+    task = train_lib.build_task(config, terms={"centre": centre_term})
+    mesh = train_lib.make_mesh()
+    ds = BoxesDataset(n=2)
+    with pipeline.build_loader(ds, config.data.to_dict(), train=False) as loader:
+        batch = train_lib.device_batch(next(iter(loader)), mesh)
+    models = train_lib.device_models(pipeline.model_arrays(ds.models, 64, 0), mesh)
+    state = train_lib.abstract_state(task, mesh)  # traced, not compiled
+    _, metrics, _ = jax.eval_shape(
+        lambda p, s: train_lib.forward_losses(
+            task, p, s, batch, models, jax.random.key(0), train=False
+        ),
+        state.params, state.batch_stats,
+    )  # fmt: skip
+    assert {"centre", "centre_weighted", "centre_aux_0"} <= set(metrics), sorted(metrics)
 
 
 def test_sigterm_requests_a_save_like_ctrl_c():

@@ -35,6 +35,7 @@ from transpose_jax import matching
 from transpose_jax.matching import DEFAULT_MATCHER
 
 __all__ = [
+    "BUILTIN_TERMS",
     "DEFAULT_MATCHER",
     "TermValues",
     "class_term",
@@ -316,6 +317,10 @@ def pose_term(
         "rot": TermValues(rot, mask),
         "trans": TermValues(trans, mask),
     }
+
+
+#: Names of the built-in terms (:func:`class_term`, :func:`patch_term`, :func:`pose_term`).
+BUILTIN_TERMS = ("class", "patch", "pose")
 
 
 def _builtin_terms(

@@ -120,6 +120,9 @@ class Task:
     image_size: tuple[int, int]
     seed: int
     refine_window: int
+    #: the user's own loss terms by name (``losses.hungarian_loss``'s ``terms``), weighted in
+    #: ``config.loss.weights`` like the built-in ones.
+    terms: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
     #: jitted steps already built for this task, by (kind, mesh): a run and its resumption in one
     #: process, or training then evaluation, compile once.
     compiled: dict[Any, Callable] = dataclasses.field(default_factory=dict, repr=False)
@@ -172,7 +175,10 @@ def _init_variables(
 
 
 def build_task(
-    config: ml_collections.ConfigDict, modules: Mapping[str, nn.Module] | None = None
+    config: ml_collections.ConfigDict,
+    modules: Mapping[str, nn.Module] | None = None,
+    *,
+    terms: Mapping[str, Callable] | None = None,
 ) -> Task:
     """Modules, optimiser and loss settings of ``config``.
 
@@ -180,7 +186,21 @@ def build_task(
       config: a full config (``config_lib.load_config``).
       modules: networks to train instead of the config's (same call signatures); for tests and
         custom models.
+      terms: your own loss terms, ``fn(outputs, targets, indices, models) -> TermValues`` by name
+        (:mod:`transpose_jax.losses`); each needs a weight in ``config.loss.weights``.
+    Raises:
+      ConfigError: a ``config.loss.weights`` name that is neither built in nor in ``terms``.
     """
+    from transpose_jax import losses
+
+    terms = dict(terms or {})
+    known = {*losses.BUILTIN_TERMS, *terms}
+    unknown = sorted(set(config.loss.weights) - known)
+    if unknown:
+        raise config_lib.ConfigError(
+            f"config.loss.weights: no loss term named {', '.join(unknown)} (built in: "
+            f"{', '.join(losses.BUILTIN_TERMS)}; your own join through build_task(terms=...))"
+        )
     modules = dict(modules) if modules is not None else build_modules(config)
     image_size = tuple(int(s) for s in config.data.image_size)
     seed = int(config.train.seed)
@@ -201,6 +221,7 @@ def build_task(
         image_size=image_size,
         seed=seed,
         refine_window=int(config.refine.window),
+        terms=terms,
     )
 
 
@@ -283,7 +304,7 @@ def forward_losses(
             )
             targets = {k: batch[k] for k in TARGET_KEYS}
             det, terms = losses.detection_loss(
-                out, targets, models, matcher=task.matcher, loss=task.loss
+                out, targets, models, matcher=task.matcher, loss=task.loss, terms=task.terms
             )
             metrics["detection"] = det
             metrics.update(terms)
