@@ -4,6 +4,8 @@ The paper's YCB-Video setting: 21 classes, 640x480, ResNet-101, 6 + 6 layers, d_
 FFN 2048, N_c = 21 queries, AdamW lr 1e-3 with step decay, batch 16, σ1 = 2, σ2 = 5,
 λ_pose = 0.05. ``data.dataset="bop"`` reads the BOP layout (train_real / train_synt / test);
 ``data.dataset="ycbv"`` with ``data.splits`` naming image-set files reads the original layout.
+Validation and the refinement's calibration use four training videos held out of training
+(train_real scenes 44-47), never the test videos (48-59) the tables report.
 """
 
 from transpose_jax.config import default_config
@@ -14,7 +16,7 @@ def get_config():
     c.model.update(num_classes=21, num_queries=21, backbone_depth=101)
     c.depth.update(backbone_depth=101)
     c.data.update(
-        dataset="bop", root="data/ycbv", splits=("train_real", "test", "test"),
+        dataset="bop", root="data/ycbv", splits=("train_real:0-43,60-91", "train_real:44-47", "test"),
         image_size=(480, 640), max_objects=10, num_points=1000, batch_size=16,
     )  # fmt: skip
     c.optimizer.update(

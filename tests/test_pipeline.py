@@ -358,3 +358,21 @@ def test_build_loader_reads_the_data_section(records):
     assert batch["image"].shape == (2, 48, 64, 3) and batch["valid"].shape == (2, 4)
     with pytest.raises(ValueError, match="augment='yes'"):
         _loader(records, augment="yes")
+
+
+def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path):
+    from transpose_jax.config import ConfigError, default_config
+
+    assert pipeline.split_scenes("test") == ("test", None)
+    assert pipeline.split_scenes("train_real:0-2,60,62-63") == ("train_real", [0, 1, 2, 60, 62, 63])
+    for bad in ("train_real:", "train_real:a-b", "train_real:5-3"):
+        with pytest.raises(ConfigError, match=r"data\.splits entry"):
+            pipeline.split_scenes(bad)
+    data = default_config().data
+    data.update(root=str(tmp_path / "ds"), num_images=(6, 1, 1), render_size=(24, 32))
+    data.update(objects_per_image=(1, 2), images_per_scene=2)  # train scenes 0, 1, 2
+    everything = pipeline.build_dataset(data, "train")
+    held_out = pipeline.build_dataset(data, "train:2")
+    rest = pipeline.build_dataset(data, "train:0-1")
+    assert len(everything) == 6 and len(held_out) == 2 and len(rest) == 4
+    assert {r["id"] for r in (held_out[0], held_out[1])}.isdisjoint(rest[i]["id"] for i in range(4))

@@ -820,6 +820,10 @@ def train(
     refinement = "detector" in networks and "depth" in networks
     if "val" not in datasets and (int(config.train.eval_every) > 0 or refinement):
         datasets["val"] = pipeline.build_dataset(data_cfg, data_cfg["splits"][1])
+    if refinement and data_cfg["splits"][1] == data_cfg["splits"][2]:
+        log.warning("config.data.splits: the refinement is calibrated on %r, the split the "
+                    "tables report; hold out training scenes instead (e.g. 'train_real:44-47')",
+                    data_cfg["splits"][1])  # fmt: skip
     per_process = global_batch // jax.process_count()
     if "val" in datasets and len(datasets["val"]) < per_process * jax.process_count():
         raise config_lib.ConfigError(

@@ -48,6 +48,33 @@ DEFAULT_AUGMENT = dict(brightness=0.25, contrast=0.25, saturation=0.25, hue=0.02
 DATASETS = ("bop", "ycbv", "kitti", "synthetic")
 
 
+def split_scenes(split: str) -> tuple[str, list[int] | None]:
+    """A BOP split name with an optional scene selection: ``"train_real:0-43,60-91"`` →
+    ``("train_real", [0, …, 43, 60, …, 91])``; ``"test"`` → ``("test", None)``. Lets the
+    training and validation splits be disjoint scenes of one BOP split folder.
+
+    Raises:
+      ConfigError: a selection that is not comma-separated scene ids or ``a-b`` ranges.
+    """
+    folder, sep, spec = split.partition(":")
+    if not sep:
+        return split, None
+    scenes: list[int] = []
+    try:
+        for part in spec.split(","):
+            low, dash, high = part.strip().partition("-")
+            first, last = int(low), int(high) if dash else int(low)
+            if last < first:
+                raise ValueError(part)
+            scenes.extend(range(first, last + 1))
+    except ValueError:
+        raise ConfigError(
+            f"data.splits entry {split!r}: expected <folder>:<scenes>, scenes as ids and "
+            "ranges such as 0-43,60-91"
+        ) from None
+    return folder, scenes
+
+
 def check_classes(models: Mapping[str, Any], num_classes: int, split: str) -> None:
     """Refuse a dataset whose class count is not the detector's ``num_classes``: a label ≥ C
     would be scored as no-object (= C) or read out of range, and names would not line up.
@@ -518,7 +545,8 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
     ``data.dataset`` selects the reader:
 
     - ``bop``: ``BOPDataset(root, split, scenes, image_ids, min_visib_fract, obj_ids,
-      class_names, box)``; ``split`` is the BOP split folder (``test``, ``train_pbr``, …).
+      class_names, box)``; ``split`` is the BOP split folder (``test``, ``train_pbr``, …),
+      optionally with its own scenes (``train_real:44-47``, :func:`split_scenes`).
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
       classes, symmetric, box)``.
     - ``kitti``: ``KITTIDepth(root, files=split_files[split] or root/<split>.txt, depth_root,
@@ -581,10 +609,11 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
                     f"({e.what}); choose another data.root, or set data.regenerate=True to "
                     "replace it (other runs reading it would see the new data)"
                 ) from e
+        folder, scenes = split_scenes(split)
         return BOPDataset(
             root,
-            split,
-            scenes=_cfg_get(data_cfg, "scenes"),
+            folder,
+            scenes=scenes if scenes is not None else _cfg_get(data_cfg, "scenes"),
             image_ids=_cfg_get(data_cfg, "image_ids"),
             min_visib_fract=_cfg_get(data_cfg, "min_visib_fract", 0.0),
             obj_ids=_cfg_get(data_cfg, "obj_ids"),
