@@ -18,6 +18,24 @@ def test_pick_detections_takes_the_best_query_of_the_class():
     )
 
 
+def test_pick_detections_shares_out_instances_of_one_class():
+    """Two apples and one banana: the two best apple queries go one to each apple (the nearer
+    translation), the weak third apple query to none; the banana keeps its best query."""
+    labels_gt = np.array([[0, 0, 1]])
+    valid = np.ones((1, 3), bool)
+    t_gt = np.array([[[0.0, 0, 1], [0.3, 0, 1], [0, 0.2, 1]]])
+    labels_pred = np.array([[0, 0, 1, 0, 1]])
+    scores = np.array([[0.9, 0.8, 0.7, 0.2, 0.3]])
+    t_pred = np.array([[[0.31, 0, 1], [0.01, 0, 1], [0, 0.2, 1], [0, 0, 1], [0, 0, 0]]])
+    picked = evaluate.pick_detections(labels_gt, valid, labels_pred, scores, t_gt, t_pred)
+    np.testing.assert_array_equal(picked, [[1, 0, 2]])
+    no_t = evaluate.pick_detections(labels_gt, valid, labels_pred, scores)
+    np.testing.assert_array_equal(no_t, [[0, 1, 2]])
+    one_query = evaluate.pick_detections(labels_gt, valid, np.array([[0, 1]]),
+                                         np.array([[0.5, 0.5]]))  # fmt: skip
+    assert sorted(one_query[0, :2].tolist()) == [-1, 0] and one_query[0, 2] == 1
+
+
 @pytest.fixture(scope="module")
 def ycbv_objects(shared_data):
     ds = YCBVideo(

@@ -41,6 +41,8 @@ log = logging.getLogger(__name__)
 POSE_METRICS = ("add_auc", "add_s_auc", "add_or_add_s_auc", "add_01d")
 #: Class-mean AUCs that get a 95 % bootstrap interval (``class_mean_interval``).
 INTERVAL_METRICS = ("add_auc", "add_s_auc")
+#: Ground-truth objects per image the evaluation holds (more is an error naming the image).
+EVAL_MAX_OBJECTS = 64
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -48,22 +50,47 @@ DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
 def pick_detections(
-    labels_gt: np.ndarray, valid: np.ndarray, labels_pred: np.ndarray, scores: np.ndarray
+    labels_gt: np.ndarray,
+    valid: np.ndarray,
+    labels_pred: np.ndarray,
+    scores: np.ndarray,
+    t_gt: np.ndarray | None = None,
+    t_pred: np.ndarray | None = None,
 ) -> np.ndarray:
     """For every ground-truth object, the highest-scoring query of its class in its image.
 
+    That is the YCB-Video protocol (one instance per class and image). Where an image holds k
+    instances of one class, its k best queries of that class are shared out one each, to the
+    instance nearest their translation (a Hungarian assignment on ``‖t̂ − t‖``, when ``t_gt`` and
+    ``t_pred`` are given; else in score order), so no detection is scored twice.
+
     Args:
       labels_gt: int ``[B, M]``; valid: bool ``[B, M]``; labels_pred: int ``[B, Q]``;
-      scores: ``[B, Q]``.
+      scores: ``[B, Q]``; t_gt: ``[B, M, 3]`` m; t_pred: ``[B, Q, 3]`` m.
     Returns:
       int ``[B, M]``: the query index, ``-1`` where no query predicts the class (a miss) or the
       target is padding.
     """
-    same = labels_pred[:, None, :] == labels_gt[:, :, None]  # [B, M, Q]
-    masked = np.where(same, scores[:, None, :], -np.inf)
-    best = masked.argmax(-1)
-    hit = np.isfinite(np.take_along_axis(masked, best[..., None], -1)[..., 0]) & valid
-    return np.where(hit, best, -1)
+    from scipy.optimize import linear_sum_assignment
+
+    out = np.full(labels_gt.shape, -1, np.int64)
+    for b in range(labels_gt.shape[0]):
+        for c in np.unique(labels_gt[b][valid[b]]):
+            targets = np.nonzero(valid[b] & (labels_gt[b] == c))[0]
+            queries = np.nonzero(labels_pred[b] == c)[0]
+            queries = queries[np.argsort(-scores[b, queries], kind="stable")][: len(targets)]
+            if queries.size == 0:
+                continue
+            if len(targets) == 1:
+                out[b, targets[0]] = queries[0]
+                continue
+            if t_gt is None or t_pred is None:
+                rows, cols = np.arange(len(queries)), np.arange(len(queries))
+            else:
+                cost = np.linalg.norm(t_pred[b, queries][:, None] - t_gt[b, targets][None], axis=-1)
+                rows, cols = linear_sum_assignment(cost)
+            out[b, targets[cols]] = queries[rows]
+    return out
 
 
 def pose_errors(
@@ -197,9 +224,11 @@ def evaluate(
         window=int(config.refine.window),
     )
     batch_size = int(config.eval.batch_size)
+    # Every ground-truth object is scored: no cap at the training's data.max_objects.
     loader = pipeline.build_loader(
-        dataset, data_cfg, train=False, batch_size=batch_size, drop_remainder=False, prefetch=2
-    )
+        dataset, data_cfg, train=False, batch_size=batch_size, drop_remainder=False, prefetch=2,
+        max_objects=max(int(data_cfg["max_objects"]), EVAL_MAX_OBJECTS), overflow="error",
+    )  # fmt: skip
     rows: dict[str, list] = {
         k: []
         for k in (
@@ -231,8 +260,9 @@ def evaluate(
             per_image_s = (time.perf_counter() - t0) / n
             if has_detector:
                 pick = pick_detections(
-                    batch["labels"], batch["valid"], out["labels"], out["scores"]
-                )
+                    batch["labels"], batch["valid"], out["labels"], out["scores"],
+                    batch["t"], out["t"],
+                )  # fmt: skip
             for b in range(n):
                 if has_detector:
                     _collect(rows, batch, out, pick, b, n_images + b, per_image_s)

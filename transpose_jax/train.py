@@ -375,6 +375,8 @@ def _pose_errors(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], m
 
     Each target of class ``c`` is paired with the highest-scoring query whose predicted class is
     ``c`` (one instance per class and image); a target no query predicts is a miss (``inf``).
+    A quick in-jit proxy: where an image holds several instances of a class they share that
+    query here, while ``evaluate.pick_detections`` gives each its own.
     Returns ``dict(add, add_s [B, M] m, valid [B, M], diameter [B, M], symmetric [B, M])``.
     """
     from transpose_jax import metrics
