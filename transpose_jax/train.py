@@ -681,6 +681,26 @@ def _warn_config_changes(saved: Mapping[str, Any], config: ml_collections.Config
         )
 
 
+#: Conversion settings that leave every tensor's shape alone but change what it computes.
+SHAPELESS_SETTINGS = ("num_heads", "dilation", "pre_norm")
+
+
+def _check_conversion_settings(path: str, meta: Mapping[str, Any], module: Any, name: str) -> None:
+    """Refuse converted weights whose head count, DC5 dilation or norm placement differ from the
+    network they are loaded into: the shapes agree, the features would not."""
+    section = "model" if name == "detector" else "depth"
+    for key in SHAPELESS_SETTINGS:
+        if key not in meta.get("kwargs", {}) or not hasattr(module, key):
+            continue
+        converted, configured = meta["kwargs"][key], getattr(module, key)
+        if converted != configured:
+            raise config_lib.ConfigError(
+                f"{path}: the weights were converted with {key}={converted!r}, but "
+                f"config.{section}.{key}={configured!r}; set --config.{section}.{key}="
+                f"{converted!r} (or convert them again)"
+            )
+
+
 def load_pretrained(
     state: TrainState, paths: Mapping[str, str], task: Task, mesh: Mesh
 ) -> TrainState:
@@ -706,6 +726,7 @@ def load_pretrained(
         if name not in params:
             raise ValueError(f"config.train.init_{name}={path!r}: stage trains no {name} network")
         variables, meta = convert.load_variables(path)
+        _check_conversion_settings(path, meta, task.modules[name], name)
         prefix = ("backbone",) if meta.get("model") == "ResNet" else ()
         loaded = 0
         for collection, target in (("params", params[name]), ("batch_stats", batch_stats[name])):
