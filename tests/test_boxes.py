@@ -30,10 +30,3 @@ def test_giou_finite_for_degenerate_boxes():
     for x, y in [(z, z), (point, z), (z, np.array([[0.0, 0.0, 1.0, 1.0]]))]:
         g = np.asarray(boxes.generalized_box_iou(x, y))
         assert np.isfinite(g).all() and (g >= -1 - 1e-6).all() and (g <= 1 + 1e-6).all()
-
-
-def test_normalized_to_pixels():
-    np.testing.assert_allclose(
-        boxes.normalized_to_pixels(np.array([0.5, 0.5, 0.5, 0.25]), (480, 640)),
-        [160.0, 180.0, 480.0, 300.0],
-    )

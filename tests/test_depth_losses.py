@@ -11,7 +11,6 @@ import pytest
 import scipy.ndimage
 
 from transpose_jax.depth_losses import (
-    check_depth_size,
     depth_loss,
     downsample_depth,
     downsample_factor,
@@ -141,11 +140,3 @@ def test_sizes_that_do_not_match_name_both() -> None:
         depth_loss(jnp.ones((4, 5)), jnp.ones((1, 16, 20)))
     assert downsample_factor((481, 640), (121, 160)) == 4
     assert downsample_factor((64, 9), (16, 3)) == 4
-
-
-def test_check_depth_size_names_both_sizes() -> None:
-    check_depth_size(np.zeros((2, 48, 64)), np.zeros((2, 48, 64, 3)))
-    with pytest.raises(
-        ValueError, match=r"000001\.png: depth map size 480x640 .* image size 48x64"
-    ):
-        check_depth_size(np.zeros((480, 640)), np.zeros((48, 64, 3)), where="000001.png")

@@ -2,7 +2,6 @@
 
 import jax
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
 from transpose_jax import geometry
@@ -43,13 +42,3 @@ def test_project_backproject_roundtrip_and_principal_point():
     uv = geometry.project(pts, K)
     np.testing.assert_allclose(geometry.backproject(uv, pts[:, 2], K), pts, atol=1e-5)
     np.testing.assert_allclose(geometry.project(np.array([0.0, 0.0, 1.0]), K), K[:2, 2], atol=1e-6)
-
-
-@pytest.mark.parametrize("shape", [(3,), (4, 5)])
-def test_transform_points_batches(shape):
-    R = Rotation.random(int(np.prod(shape)), random_state=1).as_matrix().reshape(*shape, 3, 3)
-    t = RNG.normal(size=(*shape, 3))
-    p = RNG.normal(size=(*shape, 7, 3))
-    out = np.asarray(geometry.transform_points(R, t, p))
-    ref = np.einsum("...ij,...pj->...pi", R, p) + t[..., None, :]
-    np.testing.assert_allclose(out, ref, atol=1e-5)

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from transpose_jax import convert
-from transpose_jax.config import default_config
 from transpose_jax.models import resnet
 from transpose_jax.models.resnet import ResNet
 
@@ -234,7 +233,6 @@ def test_frozen_patterns_select_stem_and_layer1():
         patterns = resnet.frozen_param_patterns(prefix)
         frozen = {n for n in names if any(re.search(rx, head + n) for rx in patterns)}
         assert frozen == expected, prefix
-    assert resnet.frozen_param_patterns() == tuple(default_config().optimizer.frozen_patterns)
 
 
 @pytest.mark.parametrize(

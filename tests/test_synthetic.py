@@ -208,6 +208,12 @@ def test_models_info_from_vertices(dataset):
     assert 95 < info["2"]["diameter"] < 105 and 190 < info["3"]["diameter"] < 205
 
 
+def _turns_about(axis: np.ndarray, count: int) -> np.ndarray:
+    """``count`` rotations ``[count, 3, 3]`` about a unit axis by 360°·k/(count + 1), k ≥ 1."""
+    angles = 2.0 * np.pi * np.arange(1, count + 1) / (count + 1)
+    return np.stack([trimesh.transformations.rotation_matrix(a, axis)[:3, :3] for a in angles])
+
+
 def test_declared_symmetries_hold_for_geometry_and_texture():
     """Every declared symmetry keeps the mesh within SYMMETRY_TOLERANCE · diameter and the albedo
     exactly; undeclared near-symmetries (the orange's z axis) are broken by the texture."""
@@ -217,9 +223,7 @@ def test_declared_symmetries_hold_for_geometry_and_texture():
     assert declared == {"avocado", "024_bowl", "036_wood_block", "061_foam_brick"}
     for name in sorted(declared):
         m = models[name]
-        rotations = [*m.discrete] + [
-            r for a in m.continuous_axes for r in meshes.continuous_rotations(a, count=5)
-        ]
+        rotations = [*m.discrete] + [r for a in m.continuous_axes for r in _turns_about(a, count=5)]
         d = meshes.diameter(m.mesh.vertices)
         deviation = meshes.symmetry_deviation(m.mesh, rotations, samples=30_000)
         assert deviation < meshes.SYMMETRY_TOLERANCE * d, (name, deviation / d)
@@ -230,7 +234,7 @@ def test_declared_symmetries_hold_for_geometry_and_texture():
             assert np.abs(moved - m.albedo(points, look)).max() < 1e-5, name
     orange = models["orange"]
     points, _ = trimesh.sample.sample_surface(orange.mesh, 2000, seed=1)
-    R = meshes.continuous_rotations(np.array([0.0, 0.0, 1.0]), count=1)[0]
+    R = _turns_about(np.array([0.0, 0.0, 1.0]), count=1)[0]
     look = meshes.InstanceLook.sample(rng)
     assert np.abs(orange.albedo(points @ R.T, look) - orange.albedo(points, look)).max() > 0.01
 

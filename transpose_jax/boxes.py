@@ -86,10 +86,3 @@ def from_patch(p: ArrayLike) -> jnp.ndarray:
     p = jnp.asarray(p)
     bx, by, h, w = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
     return jnp.stack([bx, by - h, bx + w, by], axis=-1)
-
-
-def normalized_to_pixels(b: ArrayLike, image_hw: tuple[int, int]) -> jnp.ndarray:
-    """Normalised cxcywh ``[..., 4]`` of an ``(H, W)`` image -> pixel xyxy ``[..., 4]``."""
-    h, w = image_hw
-    scale = jnp.asarray([w, h, w, h], dtype=jnp.result_type(b, jnp.float32))
-    return cxcywh_to_xyxy(b) * scale

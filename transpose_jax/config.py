@@ -64,7 +64,7 @@ def function_defaults(fn: Callable[..., Any]) -> dict[str, Any]:
 def default_config() -> ml_collections.ConfigDict:
     """The full default tree; config files start from it and change what they need."""
     from transpose_jax import depth_losses, losses
-    from transpose_jax.models import depth, detector
+    from transpose_jax.models import depth, detector, resnet
 
     c = ml_collections.ConfigDict()
     c.model = module_defaults(detector.TransPose)
@@ -123,7 +123,7 @@ def default_config() -> ml_collections.ConfigDict:
         # regexes searched in parameter paths such as "detector/backbone/layer2_0/conv1/kernel";
         # a pattern that matches no parameter is an error
         backbone_patterns=("backbone/",),
-        frozen_patterns=("backbone/conv1/", "backbone/layer1_"),  # stem + layer1 (BN is frozen)
+        frozen_patterns=resnet.frozen_param_patterns(),  # stem + layer1 (BN is frozen)
     )
     c.train = dict(
         stage="detector",  # detector | depth | both (both: one step on the summed losses)

@@ -20,28 +20,9 @@ block with no valid pixel is invalid. Depth-map pixel (i, j) therefore covers im
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import jax
 import jax.numpy as jnp
-
-
-def check_depth_size(depth: Any, image: Any, *, where: str = "batch") -> None:
-    """Raise ValueError unless a ground-truth depth map matches its image's size.
-
-    Args:
-      depth: ``[..., H, W]`` (array or anything with ``.shape``).
-      image: ``[..., H, W, 3]``.
-      where: names the source in the message (a file name, a dataset record id, "batch").
-    """
-    d_hw = tuple(depth.shape[-2:])
-    i_hw = tuple(image.shape[-3:-1])
-    if len(depth.shape) < 2 or len(image.shape) < 3 or d_hw != i_hw:
-        raise ValueError(
-            f"{where}: depth map size {'x'.join(map(str, d_hw))} (HxW, depth shape "
-            f"{tuple(depth.shape)}) does not match image size {'x'.join(map(str, i_hw))} "
-            f"(image shape {tuple(image.shape)})"
-        )
 
 
 def downsample_factor(gt_hw: tuple[int, int], pred_hw: tuple[int, int]) -> int:

@@ -110,9 +110,3 @@ def backproject(uv: ArrayLike, z: ArrayLike, K: ArrayLike) -> jnp.ndarray:
     y = z * (uv[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
     x = (z * (uv[..., 0] - K[..., 0, 2]) - K[..., 0, 1] * y) / K[..., 0, 0]
     return jnp.stack([x, y, z], axis=-1)
-
-
-def transform_points(R: ArrayLike, t: ArrayLike, points: ArrayLike) -> jnp.ndarray:
-    """Apply a pose ``R [..., 3, 3]``, ``t [..., 3]`` to ``points [..., P, 3]``; same shape out."""
-    R, t, points = jnp.asarray(R), jnp.asarray(t), jnp.asarray(points)
-    return jnp.einsum("...ij,...pj->...pi", R, points) + t[..., None, :]

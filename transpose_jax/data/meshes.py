@@ -584,12 +584,6 @@ def symmetry_deviation(
     return max(float(tree.query(mesh.vertices @ np.asarray(R).T)[0].max()) for R in rotations)
 
 
-def continuous_rotations(axis: np.ndarray, count: int = 8) -> np.ndarray:
-    """`count` rotations [count, 3, 3] about a unit axis by 360°·k/(count+1), k = 1..count."""
-    angles = 2.0 * np.pi * np.arange(1, count + 1) / (count + 1)
-    return np.stack([trimesh.transformations.rotation_matrix(a, axis)[:3, :3] for a in angles])
-
-
 # ----------------------------------------------------------------------------- BOP model files
 def models_info_entry(model: ObjectModel) -> dict:
     """The BOP ``models_info.json`` entry (mm): diameter from the vertices, bbox min/size,
