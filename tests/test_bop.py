@@ -17,6 +17,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from transpose_jax.data import synthetic
 from transpose_jax.data.bop import BOPDataset, read_targets
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.models import diameter, load_mesh
@@ -338,7 +339,6 @@ def test_bad_models(broken):
 
 
 def test_synthetic_output_round_trips(tmp_path):
-    synthetic = pytest.importorskip("transpose_jax.data.synthetic", reason="generator not present")
     root = synthetic.generate(
         tmp_path / "fruit", preset="fruit", num_images=3, seed=0, image_size=(60, 80),
         split_fractions=(1 / 3, 1 / 3, 1 / 3), progress=False,

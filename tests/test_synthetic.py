@@ -14,7 +14,7 @@ import trimesh
 from scipy.spatial import Delaunay
 from scipy.spatial.distance import cdist
 
-from transpose_jax.data import meshes, render, synthetic
+from transpose_jax.data import bop, meshes, render, synthetic
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PARAMS = dict(preset="fruit", num_images=6, seed=3, image_size=(96, 128), objects_per_image=(2, 5))
@@ -548,7 +548,6 @@ def test_bad_input_names_the_parameter(tmp_path):
 
 # ---------------------------------------------------------------------------- the BOP reader
 def test_round_trip_through_the_bop_reader(dataset):
-    bop = pytest.importorskip("transpose_jax.data.bop", reason="BOP reader not present")
     ds = bop.BOPDataset(dataset, "train")
     assert len(ds) == 4
     assert ds.class_names == list(meshes.FRUIT_CLASSES)
