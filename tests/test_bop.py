@@ -328,6 +328,15 @@ def test_bad_models(broken):
     _edit(broken / "models" / "models_info.json", lambda d: d["2"].pop("diameter"))
     with pytest.raises(DatasetError, match=r"models_info\.json: obj_id 2 missing field 'diameter'"):
         _ = BOPDataset(broken, "test").models
+    # A diameter 1000 times the model's span: a PLY in metres, or a wrong models_info entry.
+    _edit(broken / "models" / "models_info.json", lambda d: d["2"].update(diameter=1.5e5))
+    with pytest.raises(DatasetError, match=r"obj_000002\.ply: the model spans .* mm .*"
+                       r"diameter 1\.5e\+05 mm: BOP models are in millimetres"):  # fmt: skip
+        _ = BOPDataset(broken, "test").models
+    flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], process=False)
+    flat.export(broken / "models" / "obj_000002.ply")
+    with pytest.raises(DatasetError, match=r"obj_000002\.ply: every triangle of the model has "):
+        _ = BOPDataset(broken, "test", obj_ids=[2]).models
     (broken / "models" / "obj_000001.ply").unlink()
     with pytest.raises(DatasetError, match=r"obj_000001\.ply: model file not found"):
         _ = BOPDataset(broken, "test", obj_ids=[1]).models

@@ -47,6 +47,20 @@ def read_targets(path: PathLike) -> list[tuple[int, int]]:
     return sorted(pairs)
 
 
+def _check_units(
+    path: pathlib.Path, vertices: np.ndarray, diameter_m: float, info_path: pathlib.Path
+) -> None:
+    """A model's bounding-box diagonal lies between its diameter and √3 times it; far outside
+    that, the PLY is not in the millimetres BOP prescribes (or models_info.json disagrees)."""
+    diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    if not 0.5 * diameter_m <= diagonal <= 3.0 * diameter_m:
+        raise DatasetError(
+            f"{path}: the model spans {diagonal * 1000:.4g} mm (bounding-box diagonal, read as "
+            f"mm) but {info_path} gives diameter {diameter_m * 1000:.4g} mm: BOP models are in "
+            "millimetres (a model in metres reads 1000 times too small)"
+        )
+
+
 class BOPDataset:
     """A BOP split as a sequence of records.
 
@@ -192,7 +206,9 @@ class BOPDataset:
                     bool(entry.get("symmetries_discrete"))
                     or bool(entry.get("symmetries_continuous"))
                 )
-                meshes.append(load_mesh(self._models_dir / f"obj_{o:06d}.ply", scale=1e-3))
+                path = self._models_dir / f"obj_{o:06d}.ply"
+                meshes.append(load_mesh(path, scale=1e-3))
+                _check_units(path, meshes[-1][0], diameters[-1], self._info_path)
             self._models = make_models(
                 self.class_names,
                 point_sets=[None] * len(meshes),

@@ -34,7 +34,7 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
       path: the mesh file.
       scale: multiplies the vertices (BOP models are in millimetres: pass 0.001 for metres).
     Raises:
-      DatasetError: the file is missing, unreadable or holds no triangles.
+      DatasetError: the file is missing, unreadable or holds no triangles of non-zero area.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -47,6 +47,9 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise DatasetError(f"{path}: model has no triangle faces")
+    tri = vertices[faces]
+    if not np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1).any():
+        raise DatasetError(f"{path}: every triangle of the model has zero area")
     return (vertices * scale).astype(np.float32), faces.astype(np.int32)
 
 
