@@ -178,6 +178,16 @@ def test_boxes_visible_and_full(paths, records):
     assert np.all(rec["boxes"][:, 2:] >= vis["boxes"][:, 2:] - 3)
 
 
+def test_min_visib_fract_leaves_out_the_occluded(paths, records):
+    fracs = np.concatenate([r["visib_fract"] for r in records])
+    threshold = float(np.median(fracs))
+    strict = YCBVideo(paths["root"], classes=paths["classes"], min_visib_fract=threshold)
+    kept = [strict[i] for i in range(len(strict))]
+    assert sum(len(r["labels"]) for r in kept) == int((fracs >= threshold).sum()) < len(fracs)
+    for r, full in zip(kept, records, strict=True):
+        np.testing.assert_array_equal(r["labels"], full["labels"][full["visib_fract"] >= threshold])
+
+
 def test_keyframe_list(paths):
     frames = read_frame_list(paths["keyframes"])
     assert len(frames) == 2949 and frames[0] == "0048/000001"

@@ -548,7 +548,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
       class_names, box)``; ``split`` is the BOP split folder (``test``, ``train_pbr``, …),
       optionally with its own scenes (``train_real:44-47``, :func:`split_scenes`).
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
-      classes, symmetric, box)``.
+      classes, symmetric, box, min_visib_fract)``.
     - ``kitti``: ``KITTIDepth(root, files=split_files[split] or root/<split>.txt, depth_root,
       source)``.
     - ``synthetic``: ``synthetic.ensure(root, preset, num_images, seed, image_size=render_size)``
@@ -628,6 +628,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
             classes=_cfg_get(data_cfg, "class_names"),
             symmetric=_cfg_get(data_cfg, "symmetric", "ycbv"),
             box=_cfg_get(data_cfg, "box", "visible"),
+            min_visib_fract=_cfg_get(data_cfg, "min_visib_fract", 0.0),
         )
     files = split_files.get(split)
     if files is None and (root / f"{split}.txt").is_file():

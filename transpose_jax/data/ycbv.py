@@ -163,6 +163,7 @@ class YCBVideo:
         ``classes.txt`` in ``root``.
       symmetric: ``"ycbv"`` (the protocol's five objects) or ``"bop"`` (the toolkit's eight).
       box: ``visible`` or ``full``.
+      min_visib_fract: objects less visible than this (``visib_fract``) are left out.
       num_model_points: P of ``models["points"]``; None = the smallest points.xyz (2,620), so
         no point repeats.
       model_seed: seed of the point subsampling.
@@ -176,10 +177,12 @@ class YCBVideo:
         classes: Sequence[str] | PathLike | None = None,
         symmetric: str = "ycbv",
         box: str = "visible",
+        min_visib_fract: float = 0.0,
         num_model_points: int | None = None,
         model_seed: int = 0,
     ) -> None:
         self.root = pathlib.Path(root)
+        self.min_visib_fract = float(min_visib_fract)
         if symmetric not in SYMMETRIC_SETS:
             raise ValueError(f"symmetric={symmetric!r}: expected one of {tuple(SYMMETRIC_SETS)}")
         if box not in BOX_SOURCES:
@@ -280,6 +283,9 @@ class YCBVideo:
             R, t = meta["poses"][j][:, :3], meta["poses"][j][:, 3]
             cam = points[cls - 1] @ R.T + t
             visible = np.count_nonzero(mask)
+            frac = visible / _full_area(cam, K, mask, self._spacing[cls - 1])
+            if frac < self.min_visib_fract:
+                continue
             if self.box == "visible":
                 boxes.append([cols[0], rows[0], cols[-1], rows[-1]])
             else:
@@ -290,7 +296,7 @@ class YCBVideo:
             Rs.append(R)
             ts.append(t)
             masks.append(mask)
-            fracs.append(visible / _full_area(cam, K, mask, self._spacing[cls - 1]))
+            fracs.append(frac)
         n = len(labels)
         return dict(
             id=frame,
