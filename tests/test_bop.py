@@ -334,6 +334,7 @@ def test_bad_models(broken):
                        r"diameter 1\.5e\+05 mm: BOP models are in millimetres"):  # fmt: skip
         _ = BOPDataset(broken, "test").models
     flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], process=False)
+    (broken / "models" / "obj_000002.ply").unlink()  # a link to the shared sample: not through it
     flat.export(broken / "models" / "obj_000002.ply")
     with pytest.raises(DatasetError, match=r"obj_000002\.ply: every triangle of the model has "):
         _ = BOPDataset(broken, "test", obj_ids=[2]).models

@@ -492,12 +492,17 @@ def test_load_pretrained_backbone_and_errors(tiny, tmp_path):
     convert.save_variables(tmp_path / "bad", backbone, {"model": "ResNet", "kwargs": {}})
     with pytest.raises(ValueError, match=r"params/backbone/conv1/kernel is \(3, 3, 3, 8\)"):
         train_lib.load_pretrained(state, {"detector": str(tmp_path / "bad")}, task, mesh)
-    # DC5 weights (same shapes) into an undilated backbone, or the reverse: named, refused.
+    # DETR-DC5 weights (same shapes) into an undilated detector, or the reverse: named, refused;
+    # an ImageNet ResNet fills a backbone with or without DC5.
     dilated = not task.modules["detector"].dilation
-    meta = {"model": "ResNet", "kwargs": {"dilation": dilated}}
-    convert.save_variables(tmp_path / "dc5", backbone, meta)
+    convert.save_variables(tmp_path / "dc5", backbone,
+                           {"model": "TransPose", "kwargs": {"dilation": dilated}})  # fmt: skip
     with pytest.raises(ValueError, match=f"dilation={dilated}, but config.model.dilation="):
         train_lib.load_pretrained(state, {"detector": str(tmp_path / "dc5")}, task, mesh)
+    good, _ = convert.load_variables(tmp_path / "r18")
+    convert.save_variables(tmp_path / "r18_dc5", good,
+                           {"model": "ResNet", "kwargs": {"dilation": dilated}})  # fmt: skip
+    train_lib.load_pretrained(state, {"detector": str(tmp_path / "r18_dc5")}, task, mesh)
 
 
 def test_detr_weights_into_encoder_queries_name_the_setting(tmp_path):

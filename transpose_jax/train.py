@@ -686,8 +686,11 @@ SHAPELESS_SETTINGS = ("num_heads", "dilation", "pre_norm")
 
 
 def _check_conversion_settings(path: str, meta: Mapping[str, Any], module: Any, name: str) -> None:
-    """Refuse converted weights whose head count, DC5 dilation or norm placement differ from the
-    network they are loaded into: the shapes agree, the features would not."""
+    """Refuse converted DETR weights whose head count, DC5 dilation or norm placement differ from
+    the detector they are loaded into: the shapes agree, the features would not. (An ImageNet
+    ResNet serves a backbone with or without DC5, as DETR-DC5 starts from it.)"""
+    if meta.get("model") != "TransPose":
+        return
     section = "model" if name == "detector" else "depth"
     for key in SHAPELESS_SETTINGS:
         if key not in meta.get("kwargs", {}) or not hasattr(module, key):
