@@ -167,3 +167,21 @@ def test_overlay_draws_inside_the_box_and_depth_colours():
     d = np.array([[0.0, 1.0], [2.0, 4.0]], np.float32)
     rgb = predict.colour_depth(d)
     assert rgb.dtype == np.uint8 and (rgb[0, 0] == 0).all() and rgb[1, 1].any()
+
+
+@pytest.mark.parametrize("mode", ["fit", "crop"])
+def test_boxes_map_back_through_either_resize_mode(mode):
+    """Boxes resized into the network input (pipeline.resize, as training saw them) come back to
+    the original image's pixels, the crop window's offset included."""
+    from transpose_jax.data import pipeline
+
+    K = np.array([[500.0, 0, 330.5], [0, 510.0, 241.0], [0, 0, 1]])
+    boxes = np.array([[250.0, 180.0, 400.0, 300.0], [300.0, 200.0, 340.0, 260.0]])
+    record = dict(
+        id="r", image=np.zeros((480, 640, 3), np.uint8), depth=np.zeros((480, 640), np.float32),
+        K=K, boxes=boxes, labels=np.zeros(2, np.int64), R=np.tile(np.eye(3), (2, 1, 1)),
+        t=np.zeros((2, 3)), visib_fract=np.ones(2),
+    )  # fmt: skip
+    resized, _ = pipeline.resize(record, (120, 120), mode)
+    back = predict.input_to_image(resized["boxes"], K, resized["K"])
+    np.testing.assert_allclose(back, boxes, atol=1e-6)

@@ -378,6 +378,19 @@ def colour_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarra
 # ------------------------------------------------------------------------------ the predictor
 
 
+def input_to_image(boxes: np.ndarray, K_image: np.ndarray, K_input: np.ndarray) -> np.ndarray:
+    """Pixel boxes ``[..., 4]`` (xyxy) of the resized network input back to the original image.
+
+    The resize (``pipeline.resize``) maps ``u' = (u + ½)·s − ½ − o``; ``s`` and the crop offset
+    ``o`` are read off the two intrinsics (``fx' = s·fx``, ``cx' = (cx + ½)·s − ½ − o``), so it
+    serves ``fit`` (o = 0) and ``crop`` alike.
+    """
+    s = np.array([K_input[0, 0] / K_image[0, 0], K_input[1, 1] / K_image[1, 1]])
+    o = (np.array([K_image[0, 2], K_image[1, 2]]) + 0.5) * s - 0.5 - K_input[:2, 2]
+    s4, o4 = np.tile(s, 2), np.tile(o, 2)
+    return (np.asarray(boxes, np.float64) + 0.5 + o4) / s4 - 0.5
+
+
 class Predictor:
     """A trained run ready for images of any size: resize with K updated, predict, map back.
 
@@ -394,6 +407,7 @@ class Predictor:
         self.config = config
         self.image_size = tuple(int(s) for s in config.data.image_size)
         self.score_threshold = score_threshold
+        self.resize_mode = str(config.data.resize_mode)
         if config.train.stage != "both":
             raise ValueError(
                 f"{workdir}: trained config.train.stage={config.train.stage!r}; prediction needs "
@@ -408,10 +422,9 @@ class Predictor:
             window=int(config.refine.window),
         )
 
-    def prepare(
-        self, image: np.ndarray, K: np.ndarray
-    ) -> tuple[dict[str, Any], tuple[float, float]]:
-        """Resize (keeping the aspect ratio, padding bottom/right) and normalise one image."""
+    def prepare(self, image: np.ndarray, K: np.ndarray) -> dict[str, Any]:
+        """Resize one image as training did (``config.data.resize_mode``: ``fit`` keeps all of it,
+        padding bottom/right; ``crop`` keeps the centre window) and normalise it."""
         from transpose_jax.data import pipeline
 
         record = dict(
@@ -425,10 +438,9 @@ class Predictor:
             t=np.zeros((0, 3)),
             visib_fract=np.zeros(0),
         )
-        example = pipeline.make_example(record, image_size=self.image_size, max_objects=1)
-        sx = example["K"][0, 0] / K[0, 0]
-        sy = example["K"][1, 1] / K[1, 1]
-        return example, (float(sx), float(sy))
+        return pipeline.make_example(
+            record, image_size=self.image_size, max_objects=1, resize_mode=self.resize_mode
+        )
 
     def __call__(self, image: np.ndarray, K: np.ndarray) -> tuple[list[dict[str, Any]], np.ndarray]:
         """Detections (above the threshold, best first) and the depth map of one RGB image.
@@ -441,7 +453,7 @@ class Predictor:
           quaternion (w, x, y, z), t, t1, t2 (metres), t1_valid; the depth map [H/4, W/4] of
           the network input, metres).
         """
-        example, (sx, sy) = self.prepare(image, K)
+        example = self.prepare(image, K)
         out = self.fn(
             self.variables, example["image"][None], example["K"][None], example["mask"][None]
         )
@@ -451,13 +463,7 @@ class Predictor:
             score = float(out["scores"][0, q])
             if score < self.score_threshold:
                 break
-            x1, y1, x2, y2 = out["boxes"][0, q]
-            box = [
-                (x1 + 0.5) / sx - 0.5,
-                (y1 + 0.5) / sy - 0.5,
-                (x2 + 0.5) / sx - 0.5,
-                (y2 + 0.5) / sy - 0.5,
-            ]
+            box = input_to_image(out["boxes"][0, q], K, example["K"])
             label = int(out["labels"][0, q])
             dets.append(
                 dict(
