@@ -24,6 +24,9 @@ starts with ``TURN_WARMUP`` untimed steps: the first step after the other worker
 switch cost that training never pays. Shapes too large
 for both workers to be resident at once run one framework after the other (``--sequential`` forces
 that). ``--threads N`` pins every worker to N cores (and sets torch's thread count to N).
+``--host-memory keep`` (the default) makes every worker, the PyTorch ones too, keep freed host
+memory as training does on CPU (``transpose_jax/host_memory.py``); ``system`` leaves glibc's
+defaults.
 
 ``--json FILE`` writes ``{figure: value}``; ``--out-dir DIR`` also writes ``table.txt`` and
 ``figures.json`` there. On a GPU (``benchmarks/gpu.sh``) the same code runs on JAX's default
@@ -314,6 +317,7 @@ class Worker:
         cmd += ["--dtype", args.dtype, "--warmup", str(args.warmup), "--steps", str(args.steps)]
         if args.threads:
             cmd += ["--threads", str(args.threads)]
+        cmd += ["--host-memory", args.host_memory]
         for flag in ("quick", "smoke"):
             if getattr(args, flag):
                 cmd.append(f"--{flag}")
@@ -532,6 +536,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.worker:
         _pin(args.threads)
+        if args.host_memory == "keep":  # both frameworks under the same C-library setting
+            from transpose_jax import host_memory
+
+            host_memory.keep_freed_memory()
         WORKERS[args.worker](args)
         return 0
     _pin(args.threads)
@@ -539,6 +547,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("benchmark environment:")
     env = common.environment()
     common.print_environment(env)
+    print(f"  host memory: {args.host_memory} (every worker, JAX and PyTorch alike)")
     load, usable = float(env.get("loadavg_1m", 0)), int(env.get("usable_cores", 1))
     if load > usable and args.threads != 1:
         print(f"WARNING: load average {load:.1f} > {usable} usable cores: timings are noisy, and "
@@ -652,6 +661,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pause", type=float, default=0.3, help="seconds between turns")
     p.add_argument("--threads", type=int, help="pin every worker to this many cores")
     p.add_argument("--sequential", action="store_true", help="never interleave the frameworks")
+    p.add_argument("--host-memory", choices=("keep", "system"), default="keep",
+                   help="keep: every worker keeps freed buffers (transpose_jax/host_memory.py, "
+                        "what training does on CPU); system: the C library's defaults")  # fmt: skip
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
                    help="compute dtype of the JAX models (parameters stay float32)")  # fmt: skip
     p.add_argument("--pipeline", action=argparse.BooleanOptionalAction, default=None,

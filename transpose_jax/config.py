@@ -139,6 +139,7 @@ def default_config() -> ml_collections.ConfigDict:
         init_detector="",  # bin/convert-weights output (DETR or ResNet) to start the detector from
         init_depth="",  # same for the depth network (an ImageNet ResNet fills its backbone)
         calibrate_bn=True,  # networks without init_* weights: frozen BN stats from one batch
+        keep_host_memory=True,  # CPU: freed step buffers stay in the process (host_memory.py)
     )
     c.refine = dict(
         window=5,  # depth window (pixels of the depth map) for the robust centre depth; 1 = paper

@@ -61,7 +61,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from transpose_jax import config as config_lib
-from transpose_jax import logs, optim
+from transpose_jax import host_memory, logs, optim
 from transpose_jax.checkpoint import Checkpointer
 from transpose_jax.monitor import Monitor
 
@@ -830,6 +830,8 @@ def train(
                 + (" (0 = no validation)" if key == "eval_every" else " (steps)")
             )
     mesh = make_mesh()
+    if config.train.keep_host_memory and jax.default_backend() == "cpu":
+        host_memory.keep_freed_memory()  # no page faults on the step's buffers (~10 % of a step)
     global_batch = int(config.data.batch_size)
     if global_batch % mesh.size or global_batch % jax.process_count():
         raise config_lib.ConfigError(

@@ -1,0 +1,73 @@
+"""host_memory: with it, a large buffer freed and allocated again is not page-faulted in again.
+
+Each case runs in its own interpreter, since the setting is process-wide: the same loop of
+64 MiB allocations is measured with the C library's defaults (every allocation is mapped afresh
+and faults all its pages in) and after ``keep_freed_memory()`` (the freed block is reused).
+numpy asks the kernel for 2 MiB pages for large arrays, so an allocation mapped afresh faults at
+least once per 2 MiB (4 KiB pages: once per 4 KiB).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import platform
+import subprocess
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+MIB = 64
+ROUNDS = 5
+#: Faults of ROUNDS fresh mappings of MIB each, at least (one per 2 MiB page).
+FRESH_FAULTS = ROUNDS * MIB // 2
+PROGRAM = f"""
+import json, resource, sys
+import numpy as np
+from transpose_jax import host_memory
+applied = host_memory.keep_freed_memory() if sys.argv[1] == "keep" else None
+np.ones({MIB} * 2**20 // 8)  # allocated, written and freed once
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range({ROUNDS}):
+    np.ones({MIB} * 2**20 // 8)
+after = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+print(json.dumps(dict(applied=applied, faults=after - before)))
+"""
+
+glibc_only = pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
+    reason="host_memory tunes glibc's malloc; this C library is not glibc",
+)
+
+
+def _faults(mode: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", PROGRAM, mode], cwd=REPO, capture_output=True, text=True,
+        check=True, timeout=120,
+    )  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@glibc_only
+def test_default_malloc_faults_every_large_buffer_in_again() -> None:
+    result = _faults("system")
+    assert result["faults"] >= FRESH_FAULTS, result
+
+
+@glibc_only
+def test_keep_freed_memory_reuses_the_buffer() -> None:
+    result = _faults("keep")
+    assert result["applied"] is True
+    assert result["faults"] < FRESH_FAULTS / 20, result
+
+
+def test_keep_freed_memory_is_a_no_op_without_mallopt(monkeypatch: pytest.MonkeyPatch) -> None:
+    from transpose_jax import host_memory
+
+    class NoMallopt:
+        def __init__(self, name: object) -> None:
+            pass
+
+    monkeypatch.setattr(host_memory.ctypes, "CDLL", NoMallopt)
+    assert host_memory.keep_freed_memory() is False
