@@ -199,6 +199,7 @@ def test_train_mode_needs_a_dropout_rng():
         (dict(rotation="euler"), (1, 64, 64, 3), {}, "rotation='euler'"),
         (dict(num_heads=5), (1, 64, 64, 3), {}, "num_heads=5"),
         (dict(rotation_input="crop"), (1, 64, 64, 3), {}, "rotation_input='crop'"),
+        (dict(rotation_input="roi", roi_level="C4"), (1, 64, 64, 3), {}, "roi_level='C4'"),
         (dict(query_selection="anchors"), (1, 64, 64, 3), {}, "query_selection='anchors'"),
         (
             dict(query_selection="encoder", d_model=36, num_heads=4),
@@ -214,17 +215,18 @@ def test_bad_input_raises(options, image_shape, kwargs, match):
         jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros(image_shape), **kwargs))
 
 
-def test_roi_rotation_input_reads_the_box_features():
-    """rotation_input="roi": the rotation FFN reads the query and its box's C3 features (8 x 8
-    samples, two convolutions, a projection to d_model); the rotation depends on those parameters
-    and gets a gradient through them, the other outputs do not depend on them."""
-    model = TransPose(**{**TINY, "rotation_input": "roi"})
+@pytest.mark.parametrize("level,channels", [("C3", 8 * 2), ("C2", 8)])
+def test_roi_rotation_input_reads_the_box_features(level, channels):
+    """rotation_input="roi": the rotation FFN reads the query and its box's C3 (or C2) features
+    (8 x 8 samples, two convolutions, a projection to d_model); the rotation depends on those
+    parameters and gets a gradient through them, the other outputs do not depend on them."""
+    model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": level})
     image = jnp.asarray(np.random.default_rng(2).normal(size=(2, 64, 64, 3)), jnp.float32)
     variables = jax.jit(model.init)(jax.random.key(0), image)
     roi = variables["params"]["rotation_roi"]
-    c3 = 8 * 2  # backbone_width 8, basic blocks: C3 = 2 · width
-    assert roi["conv_0"]["kernel"].shape == (3, 3, c3, c3)
-    assert roi["proj"]["kernel"].shape == (c3 * (detector.ROI_SIZE // 2) ** 2, 32)
+    # backbone_width 8, basic blocks: C2 = width, C3 = 2 · width
+    assert roi["conv_0"]["kernel"].shape == (3, 3, channels, channels)
+    assert roi["proj"]["kernel"].shape == (channels * (detector.ROI_SIZE // 2) ** 2, 32)
     assert variables["params"]["rotation_embed"]["layers_0"]["kernel"].shape == (64, 32)
     apply = jax.jit(model.apply)
     out = apply(variables, image)

@@ -62,9 +62,9 @@ ROTATION_SIZES = {"6d": 6, "quaternion": 4}
 TRANSLATIONS = ("xyz", "centre_depth")
 QUERY_SELECTIONS = ("learned", "encoder")
 ROTATION_INPUTS = ("query", "roi")
-#: Grid side and feature stride (C3) of ``rotation_input="roi"``.
+#: Grid side of ``rotation_input="roi"``, and the backbone maps it may read (name -> stride).
 ROI_SIZE = 8
-ROI_STRIDE = 8
+ROI_LEVELS = {"C2": 4, "C3": 8}
 #: Side of a token's anchor box in feature cells (``query_selection="encoder"``).
 ANCHOR_CELLS = 2.0
 _LOGIT_EPS = 1e-4
@@ -114,8 +114,10 @@ class TransPose(nn.Module):
         encoder's token proposals, see the module doc).
       rotation: ``"6d"`` or ``"quaternion"`` head parametrisation.
       rotation_input: ``"query"`` (the paper: the rotation FFN reads the decoder output) or
-        ``"roi"`` (it also reads :class:`RoIRotationFeatures` of the query's box from C3, so it
-        sees the object at stride 8 rather than through a query vector).
+        ``"roi"`` (it also reads :class:`RoIRotationFeatures` of the query's box, so it sees the
+        object at the backbone's resolution rather than through a query vector).
+      roi_level: the backbone map ``"roi"`` samples: ``"C3"`` (stride 8, default) or ``"C2"``
+        (stride 4: twice the detail on small objects, fewer channels).
       translation: ``"xyz"`` (K-free) or ``"centre_depth"`` (needs ``K``, see the module doc).
       dtype: compute dtype (``"float32"``/``"bfloat16"``); parameters and outputs stay float32.
     """
@@ -135,6 +137,7 @@ class TransPose(nn.Module):
     query_selection: str = "learned"
     rotation: str = "6d"
     rotation_input: str = "query"
+    roi_level: str = "C3"
     translation: str = "xyz"
     dtype: str = "float32"
 
@@ -147,6 +150,10 @@ class TransPose(nn.Module):
             raise ValueError(
                 f"TransPose.rotation_input={self.rotation_input!r}: choose one of "
                 f"{list(ROTATION_INPUTS)}"
+            )
+        if self.roi_level not in ROI_LEVELS:
+            raise ValueError(
+                f"TransPose.roi_level={self.roi_level!r}: choose one of {list(ROI_LEVELS)}"
             )
         if self.translation not in TRANSLATIONS:
             raise ValueError(
@@ -248,9 +255,9 @@ class TransPose(nn.Module):
         boxes = jax.nn.sigmoid(box_logits)
         rot_in = hs
         if self.rotation_input == "roi":
-            roi = RoIRotationFeatures(self.d_model, dt, name="rotation_roi")(
-                feats["C3"].astype(dt), boxes, _unpadded_size(image, mask)
-            )
+            roi = RoIRotationFeatures(
+                self.d_model, ROI_LEVELS[self.roi_level], dt, name="rotation_roi"
+            )(feats[self.roi_level].astype(dt), boxes, _unpadded_size(image, mask))
             rot_in = jnp.concatenate([hs, roi.astype(hs.dtype)], axis=-1)
         rot = MLP(
             self.d_model, ROTATION_SIZES[self.rotation], 3, _IDENTITY[self.rotation], dt,
@@ -354,20 +361,22 @@ def _unpadded_size(image: jax.Array, mask: jax.Array | None) -> jax.Array:
 
 
 class RoIRotationFeatures(nn.Module):
-    """``rotation_input="roi"``: the decoder's boxes (gradient stopped) sampled from C3 (stride 8)
-    on an ``ROI_SIZE²`` grid (:func:`~transpose_jax.models.roi.roi_align`), two 3×3 convolutions
-    (the second strided) with ReLU and a dense layer → ``[..., d_model]`` per query."""
+    """``rotation_input="roi"``: the decoder's boxes (gradient stopped) sampled from a backbone map
+    of stride ``stride`` (C3: 8, C2: 4) on an ``ROI_SIZE²`` grid
+    (:func:`~transpose_jax.models.roi.roi_align`), two 3×3 convolutions (the second strided) with
+    ReLU and a dense layer → ``[..., d_model]`` per query."""
 
     d_model: int
+    stride: int = 8
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, c3: jax.Array, boxes: jax.Array, size: jax.Array) -> jax.Array:
-        """``c3 [B, h, w, C]``, ``boxes [L, B, Q, 4]``, ``size [B, 2]`` → ``[L, B, Q, d_model]``."""
-        x = roi_align(c3, jax.lax.stop_gradient(boxes), size, ROI_STRIDE, ROI_SIZE)
+    def __call__(self, fmap: jax.Array, boxes: jax.Array, size: jax.Array) -> jax.Array:
+        """``fmap [B, h, w, C]``, ``boxes [L, B, Q, 4]``, ``size [B, 2]`` → ``[L, B, Q, d]``."""
+        x = roi_align(fmap, jax.lax.stop_gradient(boxes), size, self.stride, ROI_SIZE)
         lead = x.shape[:-3]
         x = x.reshape(-1, *x.shape[-3:])
-        width = c3.shape[-1]
+        width = fmap.shape[-1]
         x = nn.relu(nn.Conv(width, (3, 3), dtype=self.dtype, name="conv_0")(x))
         x = nn.relu(nn.Conv(width, (3, 3), strides=2, dtype=self.dtype, name="conv_1")(x))
         x = nn.Dense(self.d_model, dtype=self.dtype, name="proj")(x.reshape(x.shape[0], -1))
