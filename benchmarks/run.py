@@ -14,8 +14,9 @@ Prints the versions, thread settings and XLA flags, then one table of figures:
   ``train_step_<shape>_vs_torch_ratio`` = torch time / JAX time (> 1: JAX is faster); the JAX
   step's compile time, XLA FLOP count, GFLOP/s and fraction of the matmul peak; the ResNet-101
   backbone forward's GFLOP/s and fraction of the peak on the same images; the share of the step
-  spent in the Hungarian matching; each worker's peak RSS. ``train_step_vs_torch_ratio`` (no shape)
-  is the demo shape's.
+  spent in the Hungarian matching; each worker's peak RSS, minor page faults per step
+  (``_faults_per_step``) and share of the step spent in the kernel (``_sys_share``).
+  ``train_step_vs_torch_ratio`` (no shape) is the demo shape's.
 
 The JAX and PyTorch steps run in two long-lived worker processes that take turns (JAX, torch,
 torch, JAX, …; ``--rounds`` rounds of ``--steps`` steps each, after a warm-up), so both see the same
@@ -43,6 +44,7 @@ import json
 import os
 import pathlib
 import queue
+import resource
 import statistics
 import subprocess
 import sys
@@ -117,18 +119,33 @@ def _reply(payload: Mapping[str, Any]) -> None:
     print(REPLY + json.dumps(payload), flush=True)
 
 
-def _serve(setup: dict[str, Any], run_steps: Any, final: Any) -> None:
-    """Answer ``run N`` (time N steps) and ``quit`` (final figures) on stdin, after ``ready``."""
+def _serve(setup: dict[str, Any], one: Any, final: Any) -> None:
+    """Answer ``run N`` (a :func:`_turn` of N calls of ``one``) and ``quit`` (final figures) on
+    stdin, after ``ready``."""
     _reply({"ready": True, **setup})
     for line in sys.stdin:
         cmd = line.split()
         if cmd and cmd[0] == "run":
-            _reply({"times": run_steps(int(cmd[1]))})
+            _reply(_turn(one, int(cmd[1])))
         elif cmd and cmd[0] == "quit":
             _reply({**final(), "peak_rss_mb": common.peak_rss_mb()})
             return
         else:
             raise ValueError(f"worker: unknown command {line!r}")
+
+
+def _turn(one: Any, n: int) -> dict[str, Any]:
+    """``TURN_WARMUP`` untimed calls of ``one()``, then ``n`` timed ones: their seconds, and the
+    minor page faults and system CPU seconds per timed call (``getrusage``)."""
+    for _ in range(TURN_WARMUP):
+        one()
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    times = list(common.time_call(one, repeats=n, warmup=0).samples)
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    return dict(
+        times=times, faults=(after.ru_minflt - before.ru_minflt) / n,
+        sys_s=(after.ru_stime - before.ru_stime) / n,
+    )  # fmt: skip
 
 
 def _model_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -177,9 +194,6 @@ def jax_train_worker(args: argparse.Namespace) -> None:
     for _ in range(args.warmup):
         one()
 
-    def run_steps(n: int) -> list[float]:
-        return list(common.time_call(one, repeats=n, warmup=TURN_WARMUP).samples)
-
     def final() -> dict[str, float]:
         backbone = ResNet(
             model["backbone_depth"], model.get("backbone_width", 64), dtype=args.dtype
@@ -201,7 +215,7 @@ def jax_train_worker(args: argparse.Namespace) -> None:
         )  # fmt: skip
 
     device = jax.devices()[0]
-    _serve({"device": str(device), "device_kind": device.device_kind}, run_steps, final)
+    _serve({"device": str(device), "device_kind": device.device_kind}, one, final)
 
 
 def torch_train_worker(args: argparse.Namespace) -> None:
@@ -232,10 +246,7 @@ def torch_train_worker(args: argparse.Namespace) -> None:
     for _ in range(args.warmup):
         one()
 
-    def run_steps(n: int) -> list[float]:
-        return list(common.time_call(one, repeats=n, warmup=TURN_WARMUP).samples)
-
-    _serve({"threads": torch.get_num_threads(), "device": device}, run_steps, dict)
+    _serve({"threads": torch.get_num_threads(), "device": device}, one, dict)
 
 
 def peak_worker(args: argparse.Namespace) -> None:
@@ -413,6 +424,7 @@ def compare_train_step(
     jax_ready = jax_w.read(timeout * (args.warmup + 1) + 600)
     jax_rounds: list[list[float]] = []
     torch_rounds: list[list[float]] = []
+    turns: dict[str, list[dict[str, Any]]] = {"jax": [], "torch": []}
     torch_w = None
     if not args.skip_torch and not sequential:
         torch_w = Worker("torch-train", args, extra)
@@ -422,11 +434,11 @@ def compare_train_step(
             order = ("jax", "torch") if r % 2 == 0 else ("torch", "jax")
             for who in order:
                 if who == "jax":
-                    jax_rounds.append(jax_w.ask(f"run {args.steps}", timeout * args.steps)["times"])
+                    turns["jax"].append(jax_w.ask(f"run {args.steps}", timeout * args.steps))
+                    jax_rounds.append(turns["jax"][-1]["times"])
                 elif torch_w is not None:
-                    torch_rounds.append(
-                        torch_w.ask(f"run {args.steps}", timeout * args.steps)["times"]
-                    )
+                    turns["torch"].append(torch_w.ask(f"run {args.steps}", timeout * args.steps))
+                    torch_rounds.append(turns["torch"][-1]["times"])
                 time.sleep(args.pause)  # let the other framework's spinning threads go idle
             line = f"  round {r + 1}: jax {statistics.median(jax_rounds[-1]):.3f} s"
             if torch_rounds:
@@ -439,7 +451,8 @@ def compare_train_step(
             torch_w = Worker("torch-train", args, extra)
             torch_w.read(timeout * (args.warmup + 1) + 120)
             for r in range(args.rounds):
-                torch_rounds.append(torch_w.ask(f"run {args.steps}", timeout * args.steps)["times"])
+                turns["torch"].append(torch_w.ask(f"run {args.steps}", timeout * args.steps))
+                torch_rounds.append(turns["torch"][-1]["times"])
                 print(f"  torch round {r + 1}: {statistics.median(torch_rounds[-1]):.3f} s")
             torch_final = torch_w.close(60)
     finally:
@@ -453,6 +466,15 @@ def compare_train_step(
     figures[f"{key}_gflop"] = jax_final["flops"] / 1e9
     figures[f"{key}_gflops"] = jax_final["flops"] / 1e9 / jax_s
     figures[f"{key}_jax_peak_rss_mb"] = jax_final["peak_rss_mb"]
+    for who, rounds in (("jax", jax_rounds), ("torch", torch_rounds)):
+        if turns[who]:  # page faults and the kernel's share of a step (host_memory.py)
+            step_s = statistics.median(t for r in rounds for t in r)
+            figures[f"{key}_{who}_faults_per_step"] = statistics.median(
+                t["faults"] for t in turns[who]
+            )
+            figures[f"{key}_{who}_sys_share"] = (
+                statistics.median(t["sys_s"] for t in turns[who]) / step_s
+            )
     backbone_gflops = jax_final["backbone_flops"] / 1e9 / jax_final["backbone_s"]
     figures[f"backbone_forward_{name}_s"] = jax_final["backbone_s"]
     figures[f"backbone_forward_{name}_gflops"] = backbone_gflops
@@ -502,7 +524,7 @@ def _unit(key: str) -> str:
     for suffix, unit in (
         ("_ratio", "x"), ("_fraction", "of peak"), ("_mfu", "of bf16 peak"), ("_share", "of step"),
         ("_gflops", "GFLOP/s"), ("_gflop", "GFLOP"), ("_mb", "MiB"), ("_ms", "ms"), ("_us", "us"),
-        ("_per_s", "1/s"), ("_s", "s"),
+        ("_per_s", "1/s"), ("_per_step", "1/step"), ("_s", "s"),
     ):  # fmt: skip
         if key.endswith(suffix) or (suffix == "_share" and "_share_" in key):
             return unit

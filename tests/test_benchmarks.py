@@ -264,3 +264,24 @@ def test_rotation_probe_crops_every_object_and_reports_each_class(tmp_path):
     assert "| 8 |" in rotation_probe.table(result)
     with pytest.raises(ValueError, match="loss"):
         rotation_probe.probe(root, loss="cosine")
+
+
+def test_turn_times_the_calls_and_counts_their_page_faults():
+    """run._turn: TURN_WARMUP untimed calls, then n timed ones, with the faults per timed call;
+    each call here maps 4 MiB afresh and writes every 4 KiB page of it."""
+    import mmap
+
+    calls = []
+
+    def one() -> None:
+        buf = mmap.mmap(-1, 4 * 2**20)
+        for offset in range(0, len(buf), 4096):
+            buf[offset] = 1
+        buf.close()
+        calls.append(1)
+
+    out = run._turn(one, 3)
+    assert len(calls) == run.TURN_WARMUP + 3
+    assert len(out["times"]) == 3 and min(out["times"]) > 0
+    assert out["faults"] >= 1024  # one per page
+    assert out["sys_s"] >= 0
