@@ -1,4 +1,4 @@
-"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (81 min on 2 CPU cores)
+"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (56 min on 2 CPU cores)
 
 The demo's synthetic fruit and model (``fruit_synthetic.py``: 120x160, ResNet-18 at half width
 with a dilated last stage, a 2 + 2 layer pre-norm transformer, queries selected from the encoder's
@@ -6,10 +6,10 @@ proposals, pose weight 1) with 6,000 training images (rendered into ``data/fruit
 a longer schedule: 9,000 steps of batch 8 (12 epochs), warmup and cosine decay. Two changes make
 the rotation of the round fruit learnable here: the fruit wear their natural marks (stem, calyx
 or navel, tips, a tinted side: ``data.cues="natural"``), and the rotation head also reads
-RoIAligned stride-8 features of its box (``model.rotation_input="roi"``; the paper's head reads
-the query alone, ``"query"``, the package default). Aimed at the paper's fruit numbers (Table III:
-ADD 85.30, ADD-S 90.79); measured (BENCHMARKS.md, 81 min): ADD-S AUC 91.1, ADD 51.2 (47.5 and
-90.6 with neither change). Converted DETR weights (``--config.train.init_detector=DIR``, README
+RoIAligned stride-4 (C2) features of its box (``model.rotation_input="roi"``,
+``model.roi_level="C2"``; the paper's head reads the query alone, ``"query"``, the package
+default). Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79); measured
+(BENCHMARKS.md, 56 min): ADD-S AUC 91.4, ADD 56.5 (51.2 reading C3, 47.5 with neither change). Converted DETR weights (``--config.train.init_detector=DIR``, README
 "Convert PyTorch weights") need DETR's own query and norm settings:
 ``--config.model.query_selection=learned --config.model.pre_norm=False``.
 """
@@ -22,9 +22,10 @@ from transpose_jax.config import load_config
 def get_config():
     c = load_config(pathlib.Path(__file__).with_name("fruit_synthetic.py"))
     c.data.update(root="data/fruit_long_cues", num_images=(6000, 200, 400), cues="natural")
-    # The rotation FFN also reads its box's RoIAligned C3 features: with the marks, the round
-    # fruit's rotation then learns (test apple 97°, orange 111° against 129° and 124° without).
-    c.model.update(rotation_input="roi")
+    # The rotation FFN also reads its box's RoIAligned C2 features: with the marks, the round
+    # fruit's rotation then learns (test apple 64°, orange 95° against 129° and 124° without;
+    # 97° and 111° reading C3, stride 8, where a median box of 44 px spans 5.5 cells, not 11).
+    c.model.update(rotation_input="roi", roi_level="C2")
     # The depth network at half width. (The demo moved to a quarter-width depth network to fit
     # more detector steps in its 20 minutes; over a whole schedule the wider one is more accurate:
     # demo test abs_rel 0.06 at half width after 2,000 steps, 0.07 at quarter width after 3,000.)
