@@ -1,8 +1,8 @@
 """Backward pass of single ResNet-101 convolutions: autodiff of ``lax.conv`` vs the backbone's own.
 
-``transpose_jax.models.resnet`` computes conv weight gradients by hand (``conv1x1``: the matmul
-``(gᵀx)ᵀ``, from ``MATMUL_GRAD_MIN_POSITIONS`` output positions up; ``conv_kxk``: nine tap
-matmuls, from ``TAP_GRAD_MIN_MACS`` multiply-adds per tap up).
+``transpose_jax.models.resnet`` computes conv weight gradients by hand (``conv1x1``, every 1×1:
+``matmul.weight_gradient``; ``conv_kxk``: nine tap matmuls, from ``TAP_GRAD_MIN_MACS``
+multiply-adds per tap up).
 This measures, per layer shape of ResNet-101 at the demo (320×240) and paper (640×480) sizes,
 batch 2, the time of the input + weight gradient (``jax.vjp`` of the conv) for
 
@@ -65,8 +65,7 @@ def _einsum(stride: int):
 def _resnet(k: int, stride: int, positions: int, channels: int):
     """What ``resnet.Conv`` runs for this kernel size, output-position count and C_in·C_out."""
     if k == 1:
-        large = positions >= resnet.MATMUL_GRAD_MIN_POSITIONS
-        return (lambda x, w: resnet.conv1x1(x, w[0, 0], stride)) if large else _einsum(stride)
+        return lambda x, w: resnet.conv1x1(x, w[0, 0], stride)
     if positions * channels >= resnet.TAP_GRAD_MIN_MACS:
         return lambda x, w: resnet.conv_kxk(x, w, stride, 1)
     return _lax(stride, k // 2)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from transpose_jax import convert
-from transpose_jax.models import resnet
+from transpose_jax.models import matmul, resnet
 from transpose_jax.models.resnet import ResNet
 
 
@@ -255,11 +255,17 @@ def test_bad_depth_and_mask_raise():
 @pytest.mark.parametrize(
     "k, stride, dilation", [(1, 1, 1), (1, 2, 1), (3, 1, 1), (3, 2, 1), (3, 1, 2)]
 )
-def test_hand_written_weight_gradients_match_autodiff(k, stride, dilation):
-    """conv1x1 / conv_kxk (the custom-VJP convs) against autodiff of lax.conv, odd sizes."""
+@pytest.mark.parametrize("c_in, c_out", [(6, 5), (5, 6)])
+@pytest.mark.parametrize("copy_depth", [0, 10**9], ids=["transposed-operand", "copy"])
+def test_hand_written_weight_gradients_match_autodiff(
+    k, stride, dilation, c_in, c_out, copy_depth, monkeypatch
+):
+    """conv1x1 / conv_kxk (the custom-VJP convs) against autodiff of lax.conv, odd sizes, with
+    either operand the narrower and each of the two weight-gradient matmuls."""
+    monkeypatch.setattr(matmul, "COPY_GEMM_MAX_DEPTH", copy_depth)
     rng = np.random.default_rng(7)
-    x = jnp.asarray(rng.normal(size=(2, 9, 11, 6)), jnp.float32)
-    kernel = jnp.asarray(rng.normal(size=(k, k, 6, 5)), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(2, 9, 11, c_in)), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(k, k, c_in, c_out)), jnp.float32)
     pad = dilation * (k - 1) // 2
 
     def reference(x, kernel):
@@ -283,9 +289,29 @@ def test_hand_written_weight_gradients_match_autodiff(k, stride, dilation):
         assert rel_err(g, w) < 1e-5
 
 
-def test_conv_picks_the_matmul_weight_gradient_above_the_threshold(monkeypatch):
-    """1×1 convs with >= MATMUL_GRAD_MIN_POSITIONS output positions and 3×3 convs with >=
-    TAP_GRAD_MIN_MACS multiply-adds per tap trace through the custom VJPs."""
+def test_short_weight_gradients_are_computed_in_the_kernels_layout():
+    """Layer 3 of ResNet-101 at 640×480, batch 2 (2,400 positions): ``conv3`` (256 → 1024) takes
+    the plain matmul on a transposed copy of its input (no dot contracts its lhs's first
+    dimension, the form XLA CPU runs at half the speed), and ``conv1`` (1024 → 256) the
+    transposed-operand matmul that yields its ``[1024, 256]`` gradient directly, not transposed
+    (which would make every optimiser update read it across its rows)."""
+
+    def compiled(c_in, c_out):
+        x = jax.ShapeDtypeStruct((2, 30, 40, c_in), jnp.float32)
+        kernel = jax.ShapeDtypeStruct((c_in, c_out), jnp.float32)
+        loss = jax.grad(lambda k, x: jnp.sum(resnet.conv1x1(x, k) ** 2))
+        return jax.jit(loss).lower(kernel, x).compile().as_text()
+
+    lhs_dims = re.findall(r" dot\(.*?lhs_contracting_dims=\{(\d+)\}", compiled(256, 1024))
+    assert lhs_dims and "0" not in lhs_dims, lhs_dims
+    hlo = compiled(1024, 256)
+    assert re.search(r"= f32\[1024,256\]\{1,0\} dot\(", hlo), "conv1's gradient is not one dot"
+    assert not re.search(r"= f32\[256,1024\]\{1,0\} dot\(", hlo)
+
+
+def test_conv_picks_the_tap_weight_gradient_above_the_threshold(monkeypatch):
+    """Every 1×1 traces through :func:`resnet.conv1x1`; 3×3 convs with >= TAP_GRAD_MIN_MACS
+    multiply-adds per tap through :func:`resnet.conv_kxk` too."""
     small = ResNet(50, 8)
     variables = jax.eval_shape(small.init, jax.random.key(0), jnp.zeros((1, 64, 64, 3)))
 
@@ -293,21 +319,15 @@ def test_conv_picks_the_matmul_weight_gradient_above_the_threshold(monkeypatch):
         jaxpr = jax.make_jaxpr(small.apply)(variables, jnp.zeros(shape))
         return str(jaxpr).count("custom_vjp_call")
 
-    assert n_custom((1, 64, 64, 3)) == 0  # at most 16·16 positions and 16·16·8·8 MACs a tap
-    assert resnet.MATMUL_GRAD_MIN_POSITIONS > 32 * 32  # so layer2 (side/8) stays below
-    side = int(np.ceil(np.sqrt(resnet.MATMUL_GRAD_MIN_POSITIONS))) * 4
-    monkeypatch.setattr(resnet, "TAP_GRAD_MIN_MACS", 2**62)
-    # layer1 at side/4 reaches the 1×1 threshold: its 3 blocks' two 1×1s, its downsample and
-    # layer2_0's first 1×1 (still at layer1's resolution); the rest is smaller
-    assert n_custom((1, side, side, 3)) == 3 * 2 + 1 + 1
+    ones = 16 * 2 + 4  # two 1×1s in each of the 16 bottlenecks, and 4 downsamples
+    assert n_custom((1, 64, 64, 3)) == ones  # 16·16 positions and 16·16·8·8 MACs a tap at most
     # Every 3×3 of a stage pair has the same count per tap (side/2, channels ×2): all 16 of
     # ResNet-50 switch together, exactly at the threshold
-    monkeypatch.setattr(resnet, "MATMUL_GRAD_MIN_POSITIONS", 2**62)
     macs = (64 // 4) ** 2 * 8 * 8
     monkeypatch.setattr(resnet, "TAP_GRAD_MIN_MACS", macs)
-    assert n_custom((1, 64, 64, 3)) == 3 + 4 + 6 + 3
+    assert n_custom((1, 64, 64, 3)) == ones + 16
     monkeypatch.setattr(resnet, "TAP_GRAD_MIN_MACS", macs + 1)
-    assert n_custom((1, 64, 64, 3)) == 0
+    assert n_custom((1, 64, 64, 3)) == ones
 
 
 def _largest_fusion(depth: int) -> int:

@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from transpose_jax import geometry
+from transpose_jax.models import matmul
 from transpose_jax.models.position import box_sine_encoding, sine_position_encoding
 from transpose_jax.models.resnet import ResNet, check_image, feature_mask, output_stride
 from transpose_jax.models.roi import roi_align
@@ -226,7 +227,8 @@ class TransPose(nn.Module):
             fmask = feature_mask(mask, output_stride(self.dilation))
             valid = fmask.reshape(b, h * w)
         pos = sine_position_encoding(fmask, self.d_model // 2).astype(dt)
-        src = nn.Dense(self.d_model, dtype=dt, name="input_proj")(src)
+        proj = nn.Dense(self.d_model, dtype=dt, dot_general=matmul.dot_general, name="input_proj")
+        src = proj(src)
         transformer = Transformer(
             self.d_model, self.num_heads, self.num_encoder_layers, self.num_decoder_layers,
             self.ffn_dim, self.dropout, self.pre_norm, dt, name="transformer",

@@ -16,28 +16,26 @@ fixed; its multiplier is folded into the conv kernel (``[C_out]`` multiplies, no
 of a lone 1×1 conv is 3–11× faster that way than as ``lax.conv`` (``benchmarks/bench_models.py``;
 ``PERF-NOTES.md``), and never slower forward.
 
-Large convolutions get hand-written weight gradients (``jax.custom_vjp``; the forward and the
-input gradient are the usual ones): XLA CPU lowers a conv's weight gradient to a convolution whose
+Convolutions get hand-written weight gradients (``jax.custom_vjp``; the forward and the input
+gradient are the usual ones): XLA CPU lowers a conv's weight gradient to a convolution whose
 window is the whole feature map and whose "features" are the batch, and an einsum's to a matmul
-with a transposed operand, both slower than the same sums as plain matmuls once the maps are
-large:
+with a transposed operand, both slower than plain matmuls where the maps are large or the sums
+short:
 
-- :func:`conv1x1`, from :data:`MATMUL_GRAD_MIN_POSITIONS` output positions ``B·H_out·W_out`` (at
-  640×480, batch 2: every 1×1 of layers 2–3): the weight gradient is ``(gᵀ x)ᵀ``, the
-  ``[C_out, N] @ [N, C_in]`` matmul XLA CPU runs fastest, then a small transpose (an optimisation
-  barrier keeps XLA from folding the transpose back into a transposed-operand matmul);
+- :func:`conv1x1`, every 1×1: the weight gradient ``xᵀ g`` by
+  :func:`transpose_jax.models.matmul.weight_gradient` (a plain matmul on a transposed copy of
+  ``x`` over few positions, the transposed-operand matmul otherwise; its module doc);
 - :func:`conv_kxk` (3×3), from :data:`TAP_GRAD_MIN_MACS` multiply-adds per tap
   ``B·H_out·W_out·C_in·C_out``: k² matmuls ``gᵀ x_tap`` over the shifted (strided, dilated) views
-  of the padded input. A ResNet stage halves the side and doubles the channels, so every 3×3 of
-  a backbone has the same count and they switch together: all of ResNet-101's at 640×480, batch 2
-  (157 M), none at 320×240 (39 M).
+  of the padded input, on one transposed copy of ``g`` under the same rule. A ResNet stage halves
+  the side and doubles the channels, so every 3×3 of a backbone has the same count and they
+  switch together: all of ResNet-101's at 640×480, batch 2 (157 M), none at 320×240 (39 M).
 
 Measured on one core, the whole TransPose-R101 train step in separate processes, interleaved A/B
-(``benchmarks/run.py``'s workers; BENCHMARKS.md "Attempts"): on the 2-core AMD EPYC (AVX2), taps
-for every 3×3 at 640×480 are 1.12× faster than the earlier rule (4,096 positions: layer 2 only),
-where XLA's whole-map convolution took 80–120 ms for each 3×3 weight gradient of layer 3 (2.8
-GFLOP); at 320×240 they are 0.97× (layers 2–4) and the 1×1 matmul gradient on every layer 0.90×,
-so small maps keep autodiff.
+(BENCHMARKS.md "Attempts"): on the 2-core AMD EPYC (AVX2), taps for every 3×3 at 640×480 are
+1.12× faster than the earlier rule (4,096 positions: layer 2 only), where XLA's whole-map
+convolution took 80–120 ms for each 3×3 weight gradient of layer 3 (2.8 GFLOP); at 320×240 they
+were 0.97× (layers 2–4), so small maps keep XLA's.
 
 Padding: given ``mask`` (True = real pixel, padding at the bottom/right), every spatial operation
 (the 7×7 stem, the max pool, every 3×3 conv) sees zeros at padded positions, exactly as if the
@@ -56,10 +54,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from transpose_jax.models import matmul
+
 BN_EPS = 1e-5
-#: Output positions (B·H_out·W_out) from which a 1×1 conv takes :func:`conv1x1`'s matmul weight
-#: gradient; below, the einsum's autodiff is faster.
-MATMUL_GRAD_MIN_POSITIONS = 2048
 #: Multiply-adds of one tap of a 3×3 weight gradient (B·H_out·W_out·C_in·C_out) from which the
 #: conv takes :func:`conv_kxk`'s k² tap matmuls; below, XLA's own weight gradient is faster.
 TAP_GRAD_MIN_MACS = 2**26
@@ -121,11 +118,6 @@ def _masked(x: jax.Array, mask: jax.Array | None) -> jax.Array:
     return x * mask[..., None].astype(x.dtype)
 
 
-def _matmul_tn(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a [N, I]``, ``b [N, O]`` → ``aᵀ b [I, O]``, computed as ``(bᵀ a)ᵀ`` (see module doc)."""
-    return lax.optimization_barrier(b.T @ a).T
-
-
 def _strided(x: jax.Array, stride: int) -> jax.Array:
     return x[:, ::stride, ::stride] if stride > 1 else x
 
@@ -147,7 +139,12 @@ def _conv1x1_bwd(stride: int, res: tuple[jax.Array, jax.Array], g: jax.Array):
     dxs = jnp.einsum("bhwd,cd->bhwc", g, kernel)
     dx = jax.vjp(lambda v: _strided(v, stride), x)[1](dxs)[0] if stride > 1 else dxs
     xs = _strided(x, stride)
-    dk = _matmul_tn(xs.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1]))
+    # A strided input would be copied by a gather whose producer XLA may re-compute inside it
+    # (a frozen stage's residual chain: 71 ms for layer2_0's downsample at 640×480), so the
+    # cotangent is copied instead.
+    dk = matmul.weight_gradient(
+        xs.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1]), stride == 1
+    )
     return dx, dk.astype(kernel.dtype)
 
 
@@ -186,6 +183,8 @@ def _conv_kxk_bwd(stride: int, dilation: int, res: tuple[jax.Array, jax.Array], 
     xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
     h_out, w_out = g.shape[1], g.shape[2]
     g_t = g.reshape(-1, c_out).T  # [C_out, N], shared by the k² taps
+    if matmul.copy_gemm(g_t.shape[1], min(c_in, c_out)):
+        g_t = lax.optimization_barrier(g_t)  # one transposed copy, k² plain matmuls
     taps = []
     for i in range(k):
         for j in range(k):
@@ -244,12 +243,10 @@ class FrozenBatchNorm(nn.Module):
 class Conv(nn.Module):
     """Bias-free square convolution, NHWC/HWIO, torch-style symmetric padding ``dilation·(k−1)/2``.
 
-    A 1×1 with at least :data:`MATMUL_GRAD_MIN_POSITIONS` output positions runs as
-    :func:`conv1x1` and a 3×3 with at least :data:`TAP_GRAD_MIN_MACS` multiply-adds per tap as
-    :func:`conv_kxk`; otherwise a 1×1 is the einsum over channels and any other kernel
-    ``lax.conv``. The numbers are the same each way: only the weight gradient
-    is computed differently. ``multiplier [features]``, if given, scales the output channels by
-    folding it into the kernel.
+    A 1×1 runs as :func:`conv1x1` and a 3×3 with at least :data:`TAP_GRAD_MIN_MACS`
+    multiply-adds per tap as :func:`conv_kxk`; any other kernel as ``lax.conv``. The numbers are
+    the same each way: only the weight gradient is computed differently. ``multiplier
+    [features]``, if given, scales the output channels by folding it into the kernel.
     """
 
     features: int
@@ -270,10 +267,8 @@ class Conv(nn.Module):
         kernel = kernel.astype(self.dtype)
         x = x.astype(self.dtype)
         positions = x.shape[0] * -(-x.shape[1] // self.stride) * -(-x.shape[2] // self.stride)
-        if k == 1 and positions >= MATMUL_GRAD_MIN_POSITIONS:
-            return conv1x1(x, kernel[0, 0], self.stride)
         if k == 1:
-            return jnp.einsum("bhwc,cd->bhwd", _strided(x, self.stride), kernel[0, 0])
+            return conv1x1(x, kernel[0, 0], self.stride)
         if k == 3 and positions * x.shape[-1] * self.features >= TAP_GRAD_MIN_MACS:
             return conv_kxk(x, kernel, self.stride, self.dilation)
         return _conv(x, kernel, self.stride, self.dilation)

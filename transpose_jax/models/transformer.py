@@ -22,13 +22,17 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from transpose_jax.models import matmul
+
 LN_EPS = 1e-5  # torch.nn.LayerNorm's default (flax's is 1e-6)
 
 _xavier = nn.initializers.xavier_uniform()
 
 
 def _dense(features: int, name: str, dtype: Any) -> nn.Dense:
-    return nn.Dense(features, dtype=dtype, kernel_init=_xavier, name=name)
+    return nn.Dense(
+        features, dtype=dtype, kernel_init=_xavier, dot_general=matmul.dot_general, name=name
+    )
 
 
 def _layer_norm(name: str, dtype: Any) -> nn.LayerNorm:
