@@ -200,6 +200,8 @@ def test_train_mode_needs_a_dropout_rng():
         (dict(num_heads=5), (1, 64, 64, 3), {}, "num_heads=5"),
         (dict(rotation_input="crop"), (1, 64, 64, 3), {}, "rotation_input='crop'"),
         (dict(rotation_input="roi", roi_level="C4"), (1, 64, 64, 3), {}, "roi_level='C4'"),
+        (dict(rotation_input="roi", roi_blocks=0), (1, 64, 64, 3), {}, "roi_blocks=0"),
+        (dict(rotation_input="roi", roi_size=12, roi_blocks=3), (1, 64, 64, 3), {}, "roi_size=12"),
         (dict(query_selection="anchors"), (1, 64, 64, 3), {}, "query_selection='anchors'"),
         (
             dict(query_selection="encoder", d_model=36, num_heads=4),
@@ -215,18 +217,34 @@ def test_bad_input_raises(options, image_shape, kwargs, match):
         jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros(image_shape), **kwargs))
 
 
-@pytest.mark.parametrize("level,channels", [("C3", 8 * 2), ("C2", 8)])
-def test_roi_rotation_input_reads_the_box_features(level, channels):
+@pytest.mark.parametrize(
+    "level,head,shapes",
+    [
+        # backbone_width 8, basic blocks: C2 = width, C3 = 2 · width; one block: 8 -> 4 cells
+        ("C3", {}, {"conv_0": (3, 3, 16, 16), "conv_1": (3, 3, 16, 16), "proj": (16 * 16, 32)}),
+        ("C2", {}, {"conv_0": (3, 3, 8, 8), "conv_1": (3, 3, 8, 8), "proj": (8 * 16, 32)}),
+        (  # two blocks of width 12 then 24 on a 16 x 16 grid: 16 -> 8 -> 4 cells
+            "C2",
+            dict(roi_size=16, roi_width=12, roi_blocks=2),
+            {
+                "conv_0": (3, 3, 8, 12),
+                "conv_1": (3, 3, 12, 12),
+                "conv_2": (3, 3, 12, 24),
+                "conv_3": (3, 3, 24, 24),
+                "proj": (24 * 16, 32),
+            },
+        ),
+    ],
+)
+def test_roi_rotation_input_reads_the_box_features(level, head, shapes):
     """rotation_input="roi": the rotation FFN reads the query and its box's C3 (or C2) features
-    (8 x 8 samples, two convolutions, a projection to d_model); the rotation depends on those
-    parameters and gets a gradient through them, the other outputs do not depend on them."""
-    model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": level})
+    (an S x S grid, blocks of two convolutions, a projection to d_model); the rotation depends on
+    those parameters and gets a gradient through them, the other outputs do not depend on them."""
+    model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": level, **head})
     image = jnp.asarray(np.random.default_rng(2).normal(size=(2, 64, 64, 3)), jnp.float32)
     variables = jax.jit(model.init)(jax.random.key(0), image)
     roi = variables["params"]["rotation_roi"]
-    # backbone_width 8, basic blocks: C2 = width, C3 = 2 · width
-    assert roi["conv_0"]["kernel"].shape == (3, 3, channels, channels)
-    assert roi["proj"]["kernel"].shape == (channels * (detector.ROI_SIZE // 2) ** 2, 32)
+    assert {k: v["kernel"].shape for k, v in roi.items()} == shapes
     assert variables["params"]["rotation_embed"]["layers_0"]["kernel"].shape == (64, 32)
     apply = jax.jit(model.apply)
     out = apply(variables, image)

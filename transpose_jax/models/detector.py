@@ -63,8 +63,7 @@ ROTATION_SIZES = {"6d": 6, "quaternion": 4}
 TRANSLATIONS = ("xyz", "centre_depth")
 QUERY_SELECTIONS = ("learned", "encoder")
 ROTATION_INPUTS = ("query", "roi")
-#: Grid side of ``rotation_input="roi"``, and the backbone maps it may read (name -> stride).
-ROI_SIZE = 8
+#: The backbone maps ``rotation_input="roi"`` may read (name -> stride).
 ROI_LEVELS = {"C2": 4, "C3": 8}
 #: Side of a token's anchor box in feature cells (``query_selection="encoder"``).
 ANCHOR_CELLS = 2.0
@@ -119,6 +118,10 @@ class TransPose(nn.Module):
         object at the backbone's resolution rather than through a query vector).
       roi_level: the backbone map ``"roi"`` samples: ``"C3"`` (stride 8, default) or ``"C2"``
         (stride 4: twice the detail on small objects, fewer channels).
+      roi_size, roi_width, roi_blocks: the ``"roi"`` head's grid side S, its first convolutions'
+        width (0: the sampled map's channels) and its number of blocks (each a 3×3 convolution
+        and a strided one, the width doubling from block to block); see
+        :class:`RoIRotationFeatures`.
       translation: ``"xyz"`` (K-free) or ``"centre_depth"`` (needs ``K``, see the module doc).
       dtype: compute dtype (``"float32"``/``"bfloat16"``); parameters and outputs stay float32.
     """
@@ -139,6 +142,9 @@ class TransPose(nn.Module):
     rotation: str = "6d"
     rotation_input: str = "query"
     roi_level: str = "C3"
+    roi_size: int = 8
+    roi_width: int = 0
+    roi_blocks: int = 1
     translation: str = "xyz"
     dtype: str = "float32"
 
@@ -155,6 +161,16 @@ class TransPose(nn.Module):
         if self.roi_level not in ROI_LEVELS:
             raise ValueError(
                 f"TransPose.roi_level={self.roi_level!r}: choose one of {list(ROI_LEVELS)}"
+            )
+        if self.roi_blocks < 1 or self.roi_width < 0:
+            raise ValueError(
+                f"TransPose.roi_blocks={self.roi_blocks}, roi_width={self.roi_width}: the RoI "
+                "head needs at least one block and a width >= 0 (0: the map's channels)"
+            )
+        if self.roi_size < 2**self.roi_blocks or self.roi_size % 2**self.roi_blocks:
+            raise ValueError(
+                f"TransPose.roi_size={self.roi_size}: each of roi_blocks={self.roi_blocks} "
+                f"halves the grid, so it must be a multiple of {2**self.roi_blocks}"
             )
         if self.translation not in TRANSLATIONS:
             raise ValueError(
@@ -258,7 +274,13 @@ class TransPose(nn.Module):
         rot_in = hs
         if self.rotation_input == "roi":
             roi = RoIRotationFeatures(
-                self.d_model, ROI_LEVELS[self.roi_level], dt, name="rotation_roi"
+                self.d_model,
+                ROI_LEVELS[self.roi_level],
+                self.roi_size,
+                self.roi_width,
+                self.roi_blocks,
+                dt,
+                name="rotation_roi",
             )(feats[self.roi_level].astype(dt), boxes, _unpadded_size(image, mask))
             rot_in = jnp.concatenate([hs, roi.astype(hs.dtype)], axis=-1)
         rot = MLP(
@@ -364,23 +386,33 @@ def _unpadded_size(image: jax.Array, mask: jax.Array | None) -> jax.Array:
 
 class RoIRotationFeatures(nn.Module):
     """``rotation_input="roi"``: the decoder's boxes (gradient stopped) sampled from a backbone map
-    of stride ``stride`` (C3: 8, C2: 4) on an ``ROI_SIZE²`` grid
-    (:func:`~transpose_jax.models.roi.roi_align`), two 3×3 convolutions (the second strided) with
-    ReLU and a dense layer → ``[..., d_model]`` per query."""
+    of stride ``stride`` (C3: 8, C2: 4) on a ``size × size`` grid
+    (:func:`~transpose_jax.models.roi.roi_align`), then ``blocks`` blocks of a 3×3 convolution
+    and a strided one with ReLU — ``width`` channels (0: the map's) doubling from block to block
+    — and a dense layer → ``[..., d_model]`` per query. The defaults (8, the map's width, one
+    block) are the small head; more blocks give it the depth of a crop CNN."""
 
     d_model: int
     stride: int = 8
+    size: int = 8
+    width: int = 0
+    blocks: int = 1
     dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, fmap: jax.Array, boxes: jax.Array, size: jax.Array) -> jax.Array:
         """``fmap [B, h, w, C]``, ``boxes [L, B, Q, 4]``, ``size [B, 2]`` → ``[L, B, Q, d]``."""
-        x = roi_align(fmap, jax.lax.stop_gradient(boxes), size, self.stride, ROI_SIZE)
+        x = roi_align(fmap, jax.lax.stop_gradient(boxes), size, self.stride, self.size)
         lead = x.shape[:-3]
         x = x.reshape(-1, *x.shape[-3:])
-        width = fmap.shape[-1]
-        x = nn.relu(nn.Conv(width, (3, 3), dtype=self.dtype, name="conv_0")(x))
-        x = nn.relu(nn.Conv(width, (3, 3), strides=2, dtype=self.dtype, name="conv_1")(x))
+        width = self.width or fmap.shape[-1]
+        for block in range(self.blocks):
+            channels = width * 2**block
+            for j, stride in enumerate((1, 2)):
+                conv = nn.Conv(
+                    channels, (3, 3), strides=stride, dtype=self.dtype, name=f"conv_{2 * block + j}"
+                )
+                x = nn.relu(conv(x))
         x = nn.Dense(self.d_model, dtype=self.dtype, name="proj")(x.reshape(x.shape[0], -1))
         return nn.relu(x).reshape(*lead, self.d_model)
 
