@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -289,6 +290,30 @@ def test_hand_written_weight_gradients_match_autodiff(
         assert rel_err(g, w) < 1e-5
 
 
+@pytest.mark.parametrize("shape", [(2, 9, 12, 3), (1, 10, 7, 2), (2, 8, 8, 4)])
+def test_max_pool_matches_flax_and_routes_ties_as_xla(shape):
+    """resnet.max_pool = nn.max_pool(3×3, stride 2, padding 1), value and gradient; on a constant
+    input (every window tied, as post-ReLU zeros are) each output's gradient goes to the same
+    single input as XLA's select_and_scatter sends it (the first of its window)."""
+
+    def reference(x):
+        return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    w = jnp.asarray(rng.normal(size=reference(x).shape), jnp.float32)
+    np.testing.assert_array_equal(resnet.max_pool(x), reference(x))
+
+    def grad(pool, x):
+        return jax.jit(jax.grad(lambda x: jnp.sum(pool(x) * w)))(x)
+
+    np.testing.assert_allclose(grad(resnet.max_pool, x), grad(reference, x), atol=1e-6)
+    tied = jnp.zeros(shape)
+    np.testing.assert_array_equal(grad(resnet.max_pool, tied), grad(reference, tied))
+    # each output's weight lands on exactly one input: the sum is kept
+    np.testing.assert_allclose(grad(resnet.max_pool, tied).sum(), w.sum(), rtol=1e-5)
+
+
 def test_short_weight_gradients_are_computed_in_the_kernels_layout():
     """Layer 3 of ResNet-101 at 640×480, batch 2 (2,400 positions): ``conv3`` (256 → 1024) takes
     the plain matmul on a transposed copy of its input (no dot contracts its lhs's first
@@ -311,7 +336,8 @@ def test_short_weight_gradients_are_computed_in_the_kernels_layout():
 
 def test_conv_picks_the_tap_weight_gradient_above_the_threshold(monkeypatch):
     """Every 1×1 traces through :func:`resnet.conv1x1`; 3×3 convs with >= TAP_GRAD_MIN_MACS
-    multiply-adds per tap through :func:`resnet.conv_kxk` too."""
+    multiply-adds per tap through :func:`resnet.conv_kxk` too; the stem's max pool
+    through :func:`resnet.max_pool`."""
     small = ResNet(50, 8)
     variables = jax.eval_shape(small.init, jax.random.key(0), jnp.zeros((1, 64, 64, 3)))
 
@@ -319,7 +345,7 @@ def test_conv_picks_the_tap_weight_gradient_above_the_threshold(monkeypatch):
         jaxpr = jax.make_jaxpr(small.apply)(variables, jnp.zeros(shape))
         return str(jaxpr).count("custom_vjp_call")
 
-    ones = 16 * 2 + 4  # two 1×1s in each of the 16 bottlenecks, and 4 downsamples
+    ones = 16 * 2 + 4 + 1  # two 1×1s in each of 16 bottlenecks, 4 downsamples, the max pool
     assert n_custom((1, 64, 64, 3)) == ones  # 16·16 positions and 16·16·8·8 MACs a tap at most
     # Every 3×3 of a stage pair has the same count per tap (side/2, channels ×2): all 16 of
     # ResNet-50 switch together, exactly at the threshold
