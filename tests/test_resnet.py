@@ -356,8 +356,9 @@ def test_conv_picks_the_tap_weight_gradient_above_the_threshold(monkeypatch):
     assert n_custom((1, 64, 64, 3)) == ones
 
 
-def _largest_fusion(depth: int) -> int:
-    """Ops in the largest fusion of the compiled weight gradient of ResNet-``depth``/4, 32×32."""
+def _largest_fusion(depth: int, grad: bool) -> int:
+    """Ops in the largest fusion of ResNet-``depth``/4 at 32×32, compiled: its weight gradient
+    (``grad``) or its forward alone (an evaluation's graph, where no gradient flows)."""
     model = ResNet(depth, 4)
     x = jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32)
     variables = jax.eval_shape(model.init, jax.random.key(0), x)  # shapes suffice to compile
@@ -366,17 +367,21 @@ def _largest_fusion(depth: int) -> int:
         features = model.apply({"params": params, "batch_stats": batch_stats}, x)
         return sum(jnp.sum(f) for f in features.values())
 
-    lowered = jax.jit(jax.grad(total)).lower(variables["params"], variables["batch_stats"], x)
+    fn = jax.grad(total) if grad else total
+    lowered = jax.jit(fn).lower(variables["params"], variables["batch_stats"], x)
     hlo = lowered.compile().as_text()
     blocks = hlo.split("\n\n")
     return max(b.count("\n  ") for b in blocks if b.lstrip("%").startswith("fused"))
 
 
-def test_block_outputs_are_computed_once_whatever_the_depth():
+@pytest.mark.parametrize("grad", [True, False], ids=["gradient", "forward"])
+def test_block_outputs_are_computed_once_whatever_the_depth(grad):
     """The largest fusion does not grow with the number of residual blocks: XLA CPU would otherwise
-    re-compute every earlier block's residual additions in each block's output fusion (ResNet-34
-    100 ops against ResNet-18's 52 without :func:`resnet.materialised`)."""
-    assert _largest_fusion(34) <= _largest_fusion(18) + 4
+    re-compute every earlier block's residual additions in each block's output fusion (gradient:
+    ResNet-34 98 ops against ResNet-18's 90 without :func:`resnet.materialised`, 90 and 90 with it;
+    forward, dividing by a scalar 1 that the simplifier turns into a shared reciprocal: 259
+    against 155, 28 and 28 with the array of ones)."""
+    assert _largest_fusion(34, grad) <= _largest_fusion(18, grad) + 4
 
 
 def test_materialised_is_the_identity_and_so_is_its_gradient():

@@ -274,8 +274,16 @@ def materialised(x: jax.Array) -> jax.Array:
     as in every XLA CPU op), and the gradient is ``g / 1`` likewise, which breaks the backward
     chain of the same shape. ResNet-101's largest fusion: 35 ops; its backbone train step at
     320×240, batch 2, one core of the AMD EPYC: 2.73–2.85 s against 3.01–3.04 s.
+
+    The 1 is an array of ``x``'s shape, not a scalar: the simplifier rewrites a division by a
+    broadcast scalar into a multiply by its reciprocal (which fusion does duplicate), and CSE then
+    shares one reciprocal among all blocks — in the forward-only graph of an evaluation, and in
+    training wherever no gradient flows. Behind the barrier the array is not a broadcast, so the
+    division stays; CSE keeps one such array per block-output shape. ResNet-101's forward at
+    320×240, batch 2, one core: 0.71–0.74 s against 0.90–1.04 s with a scalar 1 (largest fusion 12
+    operands against 123).
     """
-    one = lax.optimization_barrier(jnp.ones((), x.dtype))
+    one = lax.optimization_barrier(jnp.ones(x.shape, x.dtype))
     return x / one
 
 
