@@ -13,7 +13,9 @@ Prints the versions, thread settings and XLA flags, then one table of figures:
   scipy matching, AdamW) and of the same step in ``benchmarks/torch_reference.py``, and their ratio
   ``train_step_<shape>_vs_torch_ratio`` = torch time / JAX time (> 1: JAX is faster); the JAX
   step's compile time, XLA FLOP count, GFLOP/s and fraction of the matmul peak; the ResNet-101
-  backbone forward's GFLOP/s and fraction of the peak on the same images; the share of the step
+  backbone forward's GFLOP/s on the same images and its fraction of a matmul peak measured
+  beside it (five alternating rounds of forward and matmul in the JAX worker, the median of the
+  per-round fractions: ``matmul_peak_beside_backbone_<shape>_gflops``); the share of the step
   spent in the Hungarian matching; each worker's peak RSS, minor page faults per step
   (``_faults_per_step``) and share of the step spent in the kernel (``_sys_share``).
   ``train_step_vs_torch_ratio`` (no shape) is the demo shape's.
@@ -201,7 +203,20 @@ def jax_train_worker(args: argparse.Namespace) -> None:
         image = dbatch["image"]
         variables = jax.jit(backbone.init)(jax.random.key(0), image[:1])
         fwd = jax.jit(backbone.apply).lower(variables, image).compile()
-        fwd_s = common.time_call(lambda: fwd(variables, image), repeats=3).median
+        # The forward alternates with the matmul peak in this process, so that its fraction of
+        # the peak is taken under the same drift of the machine (up to 1.5x within a suite run).
+        n = 512 if args.smoke else (1024 if args.quick else 2048)
+        rng = np.random.default_rng(0)
+        a, b_ = (jax.numpy.asarray(rng.standard_normal((n, n)), jax.numpy.float32) for _ in "ab")
+        dot = jax.jit(jax.numpy.dot)
+        timings = common.interleave(
+            {"forward": lambda: fwd(variables, image), "matmul": lambda: dot(a, b_)}, rounds=5
+        )
+        backbone_flops = common.compiled_flops(fwd)
+        fractions = [
+            (backbone_flops / f) / (2 * n**3 / m)
+            for f, m in zip(timings["forward"].samples, timings["matmul"].samples, strict=True)
+        ]
         layers = model.get("num_decoder_layers", 6)
         rng = np.random.default_rng(1)
         cost = jax.numpy.asarray(
@@ -210,8 +225,10 @@ def jax_train_worker(args: argparse.Namespace) -> None:
         match = jax.jit(lambda c, v: matching.hungarian_match(c, v))
         match_s = common.time_call(lambda: match(cost, dbatch["valid"]), repeats=20).median
         return dict(
-            compile_s=compile_s, flops=flops, backbone_flops=common.compiled_flops(fwd),
-            backbone_s=fwd_s, match_s=match_s,
+            compile_s=compile_s, flops=flops, backbone_flops=backbone_flops,
+            backbone_s=timings["forward"].median,
+            backbone_peak_gflops=2 * n**3 / timings["matmul"].median / 1e9,
+            backbone_peak_fraction=statistics.median(fractions), match_s=match_s,
         )  # fmt: skip
 
     device = jax.devices()[0]
@@ -478,6 +495,8 @@ def compare_train_step(
     backbone_gflops = jax_final["backbone_flops"] / 1e9 / jax_final["backbone_s"]
     figures[f"backbone_forward_{name}_s"] = jax_final["backbone_s"]
     figures[f"backbone_forward_{name}_gflops"] = backbone_gflops
+    figures[f"matmul_peak_beside_backbone_{name}_gflops"] = jax_final["backbone_peak_gflops"]
+    figures[f"backbone_forward_{name}_peak_fraction"] = jax_final["backbone_peak_fraction"]
     figures[f"matching_{name}_s"] = jax_final["match_s"]
     figures[f"matching_share_{name}"] = jax_final["match_s"] / jax_s
     nominal = [v for k, v in NOMINAL_BF16_TFLOPS.items() if k in jax_ready.get("device_kind", "")]
@@ -509,12 +528,14 @@ def measure_pipeline(
 def add_peak_fractions(figures: dict[str, float]) -> None:
     """``<x>_peak_fraction`` = ``<x>_gflops`` / the better of the two matmul peaks measured in
     this run (at its start and end: the conservative denominator on a machine whose load
-    drifts); the headline ``train_step_vs_torch_ratio`` is the first shape's ratio."""
+    drifts), unless the worker measured it already against a peak taken beside it (the backbone
+    forward, round by round: ``matmul_peak_beside_backbone_<shape>_gflops``); the headline
+    ``train_step_vs_torch_ratio`` is the first shape's ratio."""
     peak = max(figures.get("matmul_peak_gflops", 0.0), figures.get("matmul_peak_end_gflops", 0.0))
     if peak:
         for key in [k for k in figures if k.endswith("_gflops") and k != "matmul_peak_gflops"]:
             if key.startswith(("train_step_", "backbone_forward_")):
-                figures[key[: -len("gflops")] + "peak_fraction"] = figures[key] / peak
+                figures.setdefault(key[: -len("gflops")] + "peak_fraction", figures[key] / peak)
     ratios = [k for k in figures if k.startswith("train_step_") and k.endswith("_vs_torch_ratio")]
     if ratios:
         figures["train_step_vs_torch_ratio"] = figures[ratios[0]]

@@ -150,6 +150,12 @@ def test_build_table_orders_units_and_checks_targets():
     assert rows["train_step_demo_b2_320x240_peak_fraction"].rstrip().endswith(">= 0.4 MISSED")
     assert rows["matching_share_demo_b2_320x240"].rstrip().endswith("<= 0.03 MISSED")
     assert rows["backbone_forward_demo_b2_320x240_peak_fraction"].rstrip().endswith("ok")
+    # a fraction the worker measured against a peak beside it is kept, and checked
+    paired = {**figures, "backbone_forward_demo_b2_320x240_peak_fraction": 0.55}
+    run.add_peak_fractions(paired)
+    assert paired["backbone_forward_demo_b2_320x240_peak_fraction"] == 0.55
+    rows = {line.split()[0]: line for line in run.build_table(paired).splitlines()[2:]}
+    assert rows["backbone_forward_demo_b2_320x240_peak_fraction"].rstrip().endswith("MISSED")
 
 
 def test_synthetic_batch_layout():
