@@ -139,9 +139,10 @@ def _conv1x1_bwd(stride: int, res: tuple[jax.Array, jax.Array], g: jax.Array):
     dxs = jnp.einsum("bhwd,cd->bhwc", g, kernel)
     dx = jax.vjp(lambda v: _strided(v, stride), x)[1](dxs)[0] if stride > 1 else dxs
     xs = _strided(x, stride)
-    # A strided input would be copied by a gather whose producer XLA may re-compute inside it
-    # (a frozen stage's residual chain: 71 ms for layer2_0's downsample at 640×480), so the
-    # cotangent is copied instead.
+    # A strided input is not copied: its copy once re-computed a frozen stage's residual chain
+    # (71 ms for layer2_0's downsample at 640×480), and since block outputs are computed once
+    # (materialised) copying it measures the same (BENCHMARKS.md "Attempts"), so the
+    # transposed-operand matmul stays.
     dk = matmul.weight_gradient(
         xs.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1]), stride == 1
     )
