@@ -21,8 +21,12 @@ def rel_err(a, b) -> float:
 @pytest.mark.parametrize("copy_depth", [0, 10**9], ids=["transposed-operand", "copy"])
 @pytest.mark.parametrize("c_in, c_out", [(7, 4), (4, 7)])
 @pytest.mark.parametrize("copy_a", [True, False])
-def test_weight_gradient_is_a_transposed_product(copy_depth, c_in, c_out, copy_a, monkeypatch):
+@pytest.mark.parametrize("result_rows", [1, 10**9], ids=["copied-result", "no-copied-result"])
+def test_weight_gradient_is_a_transposed_product(
+    copy_depth, c_in, c_out, copy_a, result_rows, monkeypatch
+):
     monkeypatch.setattr(matmul, "COPY_GEMM_MAX_DEPTH", copy_depth)
+    monkeypatch.setattr(matmul, "COPY_RESULT_MIN_ROWS", result_rows)
     rng = np.random.default_rng(0)
     a = rng.normal(size=(13, c_in)).astype(np.float32)
     b = rng.normal(size=(13, c_out)).astype(np.float32)
@@ -84,6 +88,19 @@ def test_a_dense_layer_over_few_tokens_trains_on_plain_matmuls():
     x = jax.ShapeDtypeStruct((2, 300, 256), jnp.float32)
     kernel = jax.ShapeDtypeStruct((256, 2048), jnp.float32)
     assert matmul.copy_gemm(600, 256)
+    loss = jax.grad(lambda k, x: jnp.sum(matmul.linear(x, k) ** 2))
+    hlo = jax.jit(loss).lower(kernel, x).compile().as_text()
+    dims = re.findall(r" dot\(.*?lhs_contracting_dims=\{(\d+)\}", hlo)
+    assert dims and "0" not in dims, dims
+
+
+def test_a_bottleneck_first_conv_over_many_rows_trains_on_plain_matmuls():
+    """Layer 3's first 1×1 at 640×480, batch 2 (2,400 rows, 1024 → 256: ``g`` the narrower
+    operand): its weight gradient is a plain matmul on a copy, never XLA's transposed-lhs
+    matmul (below ``COPY_RESULT_MIN_ROWS`` it is that one)."""
+    x = jax.ShapeDtypeStruct((2400, 1024), jnp.float32)
+    kernel = jax.ShapeDtypeStruct((1024, 256), jnp.float32)
+    assert matmul.copy_gemm(2400, 256) and 2400 >= matmul.COPY_RESULT_MIN_ROWS
     loss = jax.grad(lambda k, x: jnp.sum(matmul.linear(x, k) ** 2))
     hlo = jax.jit(loss).lower(kernel, x).compile().as_text()
     dims = re.findall(r" dot\(.*?lhs_contracting_dims=\{(\d+)\}", hlo)

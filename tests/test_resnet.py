@@ -317,19 +317,27 @@ def test_max_pool_matches_flax_and_routes_ties_as_xla(shape):
 def test_short_weight_gradients_are_computed_in_the_kernels_layout():
     """Layer 3 of ResNet-101 at 640×480, batch 2 (2,400 positions): ``conv3`` (256 → 1024) takes
     the plain matmul on a transposed copy of its input (no dot contracts its lhs's first
-    dimension, the form XLA CPU runs at half the speed), and ``conv1`` (1024 → 256) the
-    transposed-operand matmul that yields its ``[1024, 256]`` gradient directly, not transposed
-    (which would make every optimiser update read it across its rows)."""
+    dimension, the form XLA CPU runs at half the speed), and so does ``conv1`` (1024 → 256), on a
+    copy of its output gradient, its ``[256, 1024]`` result written out once in the kernel's
+    ``[1024, 256]`` order by the division by ones (so no optimiser update reads it across its
+    rows). At 320×240 (600 positions, below ``COPY_RESULT_MIN_ROWS``) ``conv1`` takes the
+    transposed-operand matmul that yields its ``[1024, 256]`` gradient directly."""
 
-    def compiled(c_in, c_out):
-        x = jax.ShapeDtypeStruct((2, 30, 40, c_in), jnp.float32)
+    def compiled(c_in, c_out, h, w):
+        x = jax.ShapeDtypeStruct((2, h, w, c_in), jnp.float32)
         kernel = jax.ShapeDtypeStruct((c_in, c_out), jnp.float32)
         loss = jax.grad(lambda k, x: jnp.sum(resnet.conv1x1(x, k) ** 2))
         return jax.jit(loss).lower(kernel, x).compile().as_text()
 
-    lhs_dims = re.findall(r" dot\(.*?lhs_contracting_dims=\{(\d+)\}", compiled(256, 1024))
-    assert lhs_dims and "0" not in lhs_dims, lhs_dims
-    hlo = compiled(1024, 256)
+    def lhs_dims(hlo):
+        return re.findall(r" dot\(.*?lhs_contracting_dims=\{(\d+)\}", hlo)
+
+    assert "0" not in lhs_dims(compiled(256, 1024, 30, 40))
+    hlo = compiled(1024, 256, 30, 40)
+    assert "0" not in lhs_dims(hlo)
+    assert re.search(r"= f32\[256,1024\]\{1,0\} (dot|fusion)\(", hlo), "no plain matmul"
+    assert re.search(r"divide\w*(\.\d+)? = f32\[1024,256\]\{1,0\} fusion\(", hlo)
+    hlo = compiled(1024, 256, 15, 20)
     assert re.search(r"= f32\[1024,256\]\{1,0\} dot\(", hlo), "conv1's gradient is not one dot"
     assert not re.search(r"= f32\[256,1024\]\{1,0\} dot\(", hlo)
 

@@ -21,7 +21,14 @@ into each of the optimiser's elementwise updates, which then read the gradient a
 (AdamW's fusions of layer 3's ``[1024, 256]`` kernels at 320×240: 62 ms a step against 7.6 ms
 read in order). So :func:`weight_gradient` takes the copy only of ``x`` (when it is the narrower
 operand and ``N ≤ COPY_GEMM_MAX_DEPTH · I``), the transposed result only over long sums, where
-it is small against the matmul, and otherwise the transposed-operand matmul with ``x`` first.
+it is small against the matmul, and otherwise the transposed-operand matmul with ``x`` first —
+except where ``g`` is the narrower operand over at least ``COPY_RESULT_MIN_ROWS`` rows (the
+bottlenecks' first 1×1s at 640×480: 762 ms of a 7.9 s step on Eigen): there the plain matmul on
+a copy of ``g`` runs, and its transposed result is written out once in the kernel's order by
+dividing it by an array of ones behind an optimisation barrier, which XLA neither folds nor
+fuses into several consumers (a scalar 1 it rewrites into a shared reciprocal multiply and
+fuses into every AdamW update). TransPose-R101 train step at 640×480, batch 2: 1.015–1.032×;
+at 320×240 1.000–1.023× (BENCHMARKS.md, "Attempts").
 Whole TransPose-R101 train step, one core: op time 10.1 → 8.1 s at 640×480 and 2.41 → 2.23 s at
 320×240, batch 2. :func:`linear` is ``x @ W`` with that weight gradient; :func:`dot_general` is
 the same as a drop-in for ``flax.linen.Dense(dot_general=...)``. Both are reverse-mode only, as
@@ -33,11 +40,16 @@ from __future__ import annotations
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 from jax import lax
 
 #: A weight gradient over N rows takes the plain matmul on a transposed copy of the narrower
 #: operand (m columns) only while N ≤ this · m (module doc).
 COPY_GEMM_MAX_DEPTH = 100
+
+
+#: ... and when ``b`` is the narrower one, only over at least this many rows (module doc).
+COPY_RESULT_MIN_ROWS = 2048
 
 
 def copy_gemm(rows: int, narrow: int) -> bool:
@@ -51,7 +63,9 @@ def weight_gradient(a: jax.Array, b: jax.Array, copy_a: bool = True) -> jax.Arra
 
     ``copy(aᵀ) @ b``, a plain matmul on a transposed copy of ``a``, when ``a`` is the narrower
     operand (I ≤ O), :func:`copy_gemm` holds and ``copy_a``; ``(bᵀ a)ᵀ`` when ``b`` is the narrower
-    one over a long sum; otherwise the transposed-operand matmul ``aᵀ b`` as autodiff writes it.
+    one over a long sum; ``(copy(bᵀ) @ a)ᵀ`` materialised in ``[I, O]`` order when ``b`` is the
+    narrower one over at least :data:`COPY_RESULT_MIN_ROWS` rows (and :func:`copy_gemm`);
+    otherwise the transposed-operand matmul ``aᵀ b`` as autodiff writes it.
     Optimisation barriers keep XLA from folding the copy, or the final transpose, back into the
     matmul's dimension numbers.
     """
@@ -60,6 +74,12 @@ def weight_gradient(a: jax.Array, b: jax.Array, copy_a: bool = True) -> jax.Arra
         return lax.optimization_barrier(a.T) @ b
     if o < i and not copy_gemm(n, o):
         return lax.optimization_barrier(lax.dot_general(b, a, (((0,), (0,)), ((), ())))).T
+    if o < i and n >= COPY_RESULT_MIN_ROWS:
+        # Plain matmul on a copy of bᵀ; the barrier keeps layout assignment from writing its
+        # result transposed (which only Eigen's dot can); the transpose is then materialised
+        # once, in the kernel's layout, by a division by an array of ones (resnet.materialised).
+        t = lax.optimization_barrier(lax.optimization_barrier(b.T) @ a).T
+        return t / lax.optimization_barrier(jnp.ones(t.shape, t.dtype))
     return lax.dot_general(a, b, (((0,), (0,)), ((), ())))
 
 
