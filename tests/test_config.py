@@ -160,6 +160,20 @@ def test_run_config_round_trips_with_types(tmp_path):
     assert from_cli.train.steps == 9
 
 
+def test_a_new_loss_weight_joins_a_derived_config_and_its_saved_run(tmp_path):
+    # fruit_long.py builds on fruit_synthetic.py, whose load_config has locked the config.
+    c = cfg.load_config(
+        CONFIGS[0].parent / "fruit_long.py", ["loss.weights.rot_matrix=0.01", "train.steps=9"]
+    )
+    assert c.loss.weights.rot_matrix == 0.01 and c.loss.weights.pose == 1.0
+    (tmp_path / "config.json").write_text(c.to_json_best_effort(indent=2))
+    r = cfg.load_run_config(tmp_path)  # bin/evaluate reads the run's own term weights back
+    assert r.loss.weights.to_dict() == c.loss.weights.to_dict()
+    with pytest.raises(cfg.ConfigError, match=r"config\.train\.nope is not a key of this version"):
+        (tmp_path / "config.json").write_text(json.dumps({"train": {"nope": 1}}))
+        cfg.load_run_config(tmp_path)
+
+
 def test_run_config_older_than_textures_poses_and_cues_keeps_its_data(tmp_path):
     """A run saved before data.textures / data.poses / data.cues rendered per-instance looks /
     uniformly random rotations / fruit without marks; re-loading it must not silently switch its

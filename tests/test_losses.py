@@ -153,6 +153,29 @@ def test_options_change_the_terms_as_documented(data):
     np.testing.assert_allclose(logs["pose"], 20.0 * expected["rot"] + expected["trans"], rtol=2e-5)
 
 
+def test_rotation_matrix_term_skips_symmetric_classes(data):
+    outputs, targets, models = data
+    final = {k: v for k, v in outputs.items() if k != "aux"}
+    # Target (0, 1) is of the symmetric class 1, target (1, 1) is real but unmatched.
+    idx = np.array([[2, 0, 3], [1, -1, -1]], np.int32)
+    _, logs = jax.jit(
+        lambda o, t, m, i: losses.hungarian_loss(o, t, i, weights={"rot_matrix": 0.5}, models=m)
+    )(final, targets, models, idx)
+    by_hand = []
+    for b, m in ((0, 0), (0, 2), (1, 0)):  # matched targets of the non-symmetric classes 0 and 2
+        diff = final["R"][b, idx[b, m]] - targets["R"][b, m]
+        by_hand.append((diff**2).sum())
+    n = targets["valid"].sum()  # every real target normalises, as the other terms do
+    np.testing.assert_allclose(logs["rot_matrix"], sum(by_hand) / n, rtol=2e-5)
+    np.testing.assert_allclose(logs["rot_matrix_weighted"], 0.5 * sum(by_hand) / n, rtol=2e-5)
+    # 4·(1 − cos θ): a quarter turn costs 4, a half turn 8.
+    quarter = losses.rotation_matrix_loss(np.eye(3, dtype=np.float32), rot_z(np.pi / 2))
+    half = losses.rotation_matrix_loss(np.eye(3, dtype=np.float32), rot_z(np.pi))
+    np.testing.assert_allclose([quarter, half], [4.0, 8.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="rot_matrix term needs models"):
+        losses.hungarian_loss(final, targets, idx, weights={"rot_matrix": 1.0})
+
+
 def test_no_real_targets_normalises_by_one(data):
     outputs, targets, _ = data
     final = {k: v for k, v in outputs.items() if k != "aux"}

@@ -237,6 +237,10 @@ def _check_keys(
 
 def _lay_over(node: ml_collections.ConfigDict, saved: dict, path: pathlib.Path, where: str) -> None:
     for key, value in saved.items():
+        if key not in node and where.rstrip(".") in FREE_SECTIONS:  # the run's own names
+            with node.unlocked():
+                node[key] = value
+            continue
         if key not in node:
             raise ConfigError(f"{path}: config.{where}{key} is not a key of this version")
         current = node[key]
@@ -322,7 +326,11 @@ def apply_override(config: ml_collections.ConfigDict, item: str) -> None:
         raise ConfigError(f"config.{key} is a section; override one of its keys")
     value = _parse_value(key, raw, current)
     try:
-        node[parts[-1]] = value
+        if parts[-1] in node:
+            node[parts[-1]] = value
+        else:  # a new name in a free section; load_config has locked the config by now
+            with node.unlocked():
+                node[parts[-1]] = value
     except TypeError as e:
         raise ConfigError(f"config.{key}: {e}") from None
 

@@ -7,7 +7,9 @@ queries the matching (:mod:`transpose_jax.matching`) assigned to the real target
 - ``patch`` (eq. 4–5): ``σ1·(1 − GIoU) + σ2·L1`` with parts ``giou`` and ``l1``;
 - ``pose`` (eq. 6–7): ``L_R + ‖t − t̂‖₂`` with parts ``rot`` (ShapeMatch, :func:`shape_match`) and
   ``trans``; its weight λ_pose = 0.05 sits in the weight dict like every other term's, and
-  ``rot_weight`` (1 in the paper) scales L_R inside it.
+  ``rot_weight`` (1 in the paper) scales L_R inside it;
+- ``rot_matrix`` (not in the paper, off by default): ``‖R̂ − R‖_F²`` for objects without a declared
+  symmetry, an L2 rotation loss that adds to ShapeMatch where a weight is given.
 
 A term is a function ``term(outputs, targets, indices, models) -> TermValues`` (or a dict of
 ``TermValues``: the entry named like the term is its loss, the others are parts logged beside it).
@@ -48,6 +50,8 @@ __all__ = [
     "patch_loss",
     "patch_term",
     "pose_term",
+    "rotation_matrix_loss",
+    "rotation_matrix_term",
     "shape_match",
     "target_classes",
     "translation_loss",
@@ -237,6 +241,18 @@ def shape_match(
     return _safe_norm(pred - nearest).mean(-1)
 
 
+def rotation_matrix_loss(R_gt: ArrayLike, R_pred: ArrayLike) -> jax.Array:
+    """``‖R̂ − R‖_F² = 4·(1 − cos θ)`` of ``[..., 3, 3]`` rotations -> ``[...]`` (0 to 8, θ the angle
+    between them).
+
+    Its gradient grows with the error (ShapeMatch's, an L1 of point distances, stays the same
+    size), which learns a rotation from scratch faster on marked fruit crops (BENCHMARKS.md, "What
+    limits ADD": the rotation probe, banana 58.6° against 83.8° after 1,500 steps).
+    """
+    diff = jnp.asarray(R_pred) - jnp.asarray(R_gt)
+    return jnp.sum(diff * diff, axis=(-2, -1))
+
+
 def translation_loss(t_gt: ArrayLike, t_pred: ArrayLike) -> jax.Array:
     """``‖t − t̂‖₂`` (eq. 6) for ``[..., 3]`` translations (m) -> ``[...]``; gradient 0 at t = t̂."""
     return _safe_norm(jnp.asarray(t_pred) - jnp.asarray(t_gt))
@@ -319,8 +335,28 @@ def pose_term(
     }
 
 
-#: Names of the built-in terms (:func:`class_term`, :func:`patch_term`, :func:`pose_term`).
-BUILTIN_TERMS = ("class", "patch", "pose")
+def rotation_matrix_term(
+    outputs: Arrays, targets: Arrays, indices: jax.Array, models: Arrays | None
+) -> TermValues:
+    """``rot_matrix``: :func:`rotation_matrix_loss` per matched target whose class has no declared
+    symmetry; symmetric classes weigh 0 (their rotation is defined only up to the symmetry, which
+    ShapeMatch's nearest-point form already allows for). Needs ``models["symmetric"] bool [C]``.
+    """
+    if models is None or "symmetric" not in models:
+        raise ValueError(
+            "losses.rotation_matrix_term: the rot_matrix term needs models=dict(symmetric[C]); "
+            "got " + ("None" if models is None else f"keys {sorted(models)}")
+        )
+    symmetric = jnp.asarray(models["symmetric"], bool)
+    labels = jnp.clip(jnp.asarray(targets["labels"]), 0, symmetric.shape[0] - 1)
+    mask = matched_mask(targets, indices) * (~symmetric[labels]).astype(jnp.float32)
+    loss = rotation_matrix_loss(targets["R"], gather_matched(outputs["R"], indices))
+    return TermValues(loss, mask)
+
+
+#: Names of the built-in terms (:func:`class_term`, :func:`patch_term`, :func:`pose_term`,
+#: :func:`rotation_matrix_term`).
+BUILTIN_TERMS = ("class", "patch", "pose", "rot_matrix")
 
 
 def _builtin_terms(
@@ -330,6 +366,7 @@ def _builtin_terms(
         "class": functools.partial(class_term, eos_coef=eos_coef),
         "patch": functools.partial(patch_term, sigma_giou=sigma_giou, sigma_l1=sigma_l1),
         "pose": functools.partial(pose_term, rot_weight=rot_weight),
+        "rot_matrix": rotation_matrix_term,
     }
 
 
@@ -376,8 +413,8 @@ def hungarian_loss(
         ``valid bool [B, M]``.
       indices: int ``[B, M]`` query of each target, −1 if none (:func:`matching.hungarian_match`).
       weights: term name -> weight; only these terms are computed. Names are the built-ins
-        ``class``, ``patch``, ``pose`` and the keys of ``terms``; any other raises ``ValueError``
-        listing the valid ones.
+        ``class``, ``patch``, ``pose``, ``rot_matrix`` and the keys of ``terms``; any other raises
+        ``ValueError`` listing the valid ones.
       models: ``points [C, P, 3]`` (m), ``symmetric bool [C]`` for the pose term.
       terms: extra term functions ``fn(outputs, targets, indices, models) -> TermValues`` (or a
         dict of them, see the module doc); a name equal to a built-in replaces it.
