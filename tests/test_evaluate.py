@@ -96,3 +96,42 @@ def test_misses_count_as_failures(ycbv_objects):
     images = np.arange(len(labels)) // 3
     by_image = evaluate.summarise(errs, labels, models, images=images)["class_mean_interval"]
     assert by_image["add_auc"] != [low, high]
+
+
+def rot_x(degrees):
+    a = np.radians(degrees)
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+def test_rotation_spread_tells_a_half_turn_from_chance():
+    """Class 0: half its objects 10° off, half turned over (170°): mean 90° as at chance, median
+    and shares tell them apart. Class 1: 40°, 100° and a miss (left out of the spread)."""
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(2, 50, 3)) * 0.03
+    angles = np.array([10, 10, 170, 170, 40, 100, 0.0])
+    labels = np.array([0, 0, 0, 0, 1, 1, 1])
+    hit = np.array([True] * 6 + [False])
+    R = np.stack([np.eye(3)] * len(labels))
+    R_pred = np.stack([rot_x(a) for a in angles])
+    t = np.tile([0.0, 0.0, 0.5], (len(labels), 1))
+    errs = evaluate.pose_errors(R, t, R_pred, t, labels, hit, points)
+    models = dict(names=["a", "b"], symmetric=[False, False], diameter=[0.1, 0.1])
+    summary = evaluate.summarise(errs, labels, models)
+    a, b = summary["classes"]["a"], summary["classes"]["b"]
+    assert a["mean_rot_deg"] == pytest.approx(90.0, abs=1e-3)
+    assert a["median_rot_deg"] == pytest.approx(90.0, abs=1e-3)  # the two modes' midpoint
+    assert (a["rot_below_15deg"], a["rot_below_30deg"], a["rot_above_150deg"]) == (50, 50, 50)
+    assert b["median_rot_deg"] == pytest.approx(70.0, abs=1e-3) and b["misses"] == 1
+    assert (b["rot_below_30deg"], b["rot_above_150deg"]) == (0, 0)
+    assert summary["pooled"]["rot_above_150deg"] == pytest.approx(200 / 6)
+    results = {"refined": summary, "unrefined": summary}
+    headers, body = evaluate.error_table(results)
+    assert [row[0] for row in body] == ["a", "b", "all objects (pooled)"]
+    assert body[0][headers.index("> 150° (%)")] == 50
+    # A class with every object missed has no rotation figures: a dash in the table, not nan.
+    missed = evaluate.summarise(
+        evaluate.pose_errors(R, t, R_pred, t, labels, labels == 0, points), labels, models
+    )
+    assert np.isnan(missed["classes"]["b"]["median_rot_deg"])
+    text = evaluate._table(*evaluate.error_table({"refined": missed, "unrefined": missed}))
+    assert "nan" not in text and "| b | – | – |" in text

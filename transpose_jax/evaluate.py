@@ -147,6 +147,7 @@ def summarise(
             misses=int(np.isinf(errors["add"][sel]).sum()),
             mean_rot_deg=_finite_mean(errors["rot_deg"][sel]),
             mean_trans_m=_finite_mean(errors["trans"][sel]),
+            **_rotation_spread(errors["rot_deg"][sel]),
         )
 
     classes = {names[c]: figures(labels == c) for c in range(len(names)) if (labels == c).any()}
@@ -158,6 +159,28 @@ def summarise(
         for k in INTERVAL_METRICS
     }
     return dict(classes=classes, class_mean=class_mean, pooled=pooled, class_mean_interval=interval)
+
+
+#: Rotation-error shares :func:`summarise` reports (percent of the detected objects): near
+#: (below 15° and 30°) and turned over (above 150°, a half turn the image did not resolve).
+ROTATION_SHARES = {
+    "rot_below_15deg": (0, 15),
+    "rot_below_30deg": (0, 30),
+    "rot_above_150deg": (150, 180),
+}
+
+
+def _rotation_spread(rot_deg: np.ndarray) -> dict[str, float]:
+    """The median rotation error (degrees) and the :data:`ROTATION_SHARES` of the detected objects
+    (misses, whose error is ``inf``, left out; NaN when none is detected): a mean error of 90° is
+    a chance-level rotation or, with half of them near 0° and half near 180°, a half-turn
+    ambiguity, which the mean alone does not tell apart."""
+    x = rot_deg[np.isfinite(rot_deg)]
+    out = {"median_rot_deg": float(np.median(x)) if x.size else float("nan")}
+    for name, (low, high) in ROTATION_SHARES.items():
+        share = ((x >= low) & (x <= high)).mean() * 100 if x.size else float("nan")
+        out[name] = float(share)
+    return out
 
 
 def _finite_mean(x: np.ndarray) -> float:
@@ -396,8 +419,10 @@ def _results(rows, models, depth_rows, n_images, fps) -> dict[str, Any]:
 
 
 def _table(headers: Sequence[str], body: Sequence[Sequence[Any]]) -> str:
-    def fmt(v):
-        return f"{v:.2f}" if isinstance(v, float) else str(v)
+    def fmt(v):  # a figure of no object (a class whose every instance was missed): a dash
+        if isinstance(v, float):
+            return f"{v:.2f}" if np.isfinite(v) else "–"
+        return str(v)
 
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join(" --- " for _ in headers) + "|"]
     lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in body]
@@ -433,8 +458,30 @@ def pose_table(results: Mapping[str, Any], metric: str) -> tuple[list[str], list
     return headers, body
 
 
+def error_table(results: Mapping[str, Any]) -> tuple[list[str], list[list[Any]]]:
+    """Per-object rotation error (mean, median, :data:`ROTATION_SHARES`; the rotation is the
+    regressed one with or without refinement) and mean translation error of t2 and of the refined
+    t, in cm — not a table of the paper: where the ADD is low, it tells a rotation at chance level
+    from a half-turn ambiguity or a translation error."""
+    headers = ["object", "mean rotation error (°)", "median (°)", "< 15° (%)", "< 30° (%)",
+               "> 150° (%)", "translation error t2 (cm)", "refined t (cm)"]  # fmt: skip
+    rows = [*results["refined"]["classes"], "all objects (pooled)"]
+    body = []
+    for name in rows:
+        key = ("pooled",) if name == "all objects (pooled)" else ("classes", name)
+        refined, unrefined = results["refined"], results["unrefined"]
+        for k in key:
+            refined, unrefined = refined[k], unrefined[k]
+        body.append([
+            name, refined["mean_rot_deg"], refined["median_rot_deg"],
+            *(refined[k] for k in ROTATION_SHARES),
+            unrefined["mean_trans_m"] * 100, refined["mean_trans_m"] * 100,
+        ])  # fmt: skip
+    return headers, body
+
+
 def format_tables(results: Mapping[str, Any]) -> str:
-    """Table I (depth) and Tables II/III (ADD, ADD-S) as Markdown."""
+    """Table I (depth), Tables II/III (ADD, ADD-S) and the pose error table as Markdown."""
     parts = []
     if results["depth"]:
         parts.append("Table I: depth errors (Eigen et al.; relative errors divide by the GT)")
@@ -449,6 +496,8 @@ def format_tables(results: Mapping[str, Any]) -> str:
     ):
         parts.append(title)
         parts.append(_table(*pose_table(results, metric)))
+    parts.append("Pose errors of the detected objects (not a table of the paper)")
+    parts.append(_table(*error_table(results)))
     if not c.get("refinement", True):
         parts.append("No depth network in this run: the refined t is the regressed t2.")
     spans = []
