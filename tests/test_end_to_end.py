@@ -131,6 +131,7 @@ def test_a_run_of_one_network_evaluates(run, tmp_path, stage):
         assert results["refined"]["class_mean"] == results["unrefined"]["class_mean"]
         assert "Table III" in tables and "Table I:" not in tables
         assert "the refined t is the regressed t2" in tables
+        assert "depth fallbacks" not in tables and "Pose errors" in tables
         assert (out / "bop_results.csv").is_file() and (out / "overlays.png").is_file()
         assert not (out / "depth.png").exists()
     else:

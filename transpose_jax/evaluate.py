@@ -465,7 +465,9 @@ def error_table(results: Mapping[str, Any]) -> tuple[list[str], list[list[Any]]]
     from a half-turn ambiguity or a translation error."""
     headers = ["object", "mean rotation error (°)", "median (°)", "< 15° (%)", "< 30° (%)",
                "> 150° (%)", "translation error t2 (cm)", "refined t (cm)"]  # fmt: skip
-    rows = [*results["refined"]["classes"], "all objects (pooled)"]
+    rows = list(results["refined"]["classes"])
+    if results["refined"]["pooled"]:  # empty when the split has no object
+        rows.append("all objects (pooled)")
     body = []
     for name in rows:
         key = ("pooled",) if name == "all objects (pooled)" else ("classes", name)
@@ -512,9 +514,10 @@ def format_tables(results: Mapping[str, Any]) -> str:
         parts.append(
             "Class mean, 95 % bootstrap interval (test images resampled): " + "; ".join(spans)
         )
+    fallbacks = f"{c['t1_fallbacks']} depth fallbacks to t2, " if c.get("refinement", True) else ""
     parts.append(
         f"{c['images']} images, {c['objects']} objects, {c['misses']} missed, "
-        f"{c['t1_fallbacks']} depth fallbacks to t2, {c['frames_per_second']:.1f} frames/s"
+        f"{fallbacks}{c['frames_per_second']:.1f} frames/s"
     )
     return "\n\n".join(parts)
 
