@@ -194,6 +194,41 @@ def test_rotation_chance_levels_of_a_sphere():
     np.testing.assert_allclose(add_auc, 60.0, atol=2.0)
 
 
+def test_half_turns_undo_the_axis_the_estimator_confuses(tmp_path):
+    """Half the predictions exact, half turned by 180° about the model's x axis: undoing the x
+    half turn gives 100, the y and z ones do not; the CSV is read in mm and paired by class and
+    nearest translation."""
+    import half_turns
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    n = 40
+    points = rng.normal(size=(200, 3)) * [0.04, 0.05, 0.03]
+    R = Rotation.random(n, random_state=1).as_matrix()
+    t = np.tile([0.0, 0.0, 0.6], (n, 1)) + rng.normal(size=(n, 3)) * 0.1
+    R_pred = np.where((np.arange(n) % 2 == 0)[:, None, None], R, R @ half_turns.HALF_TURNS["x"])
+    r = half_turns.undone_half_turns(R, t, R_pred, t, points)
+    assert r["turned_over"] == 50.0 and r["measured"] < 70.0
+    assert r["undone_x"] == pytest.approx(100.0)
+    assert r["undone_y"] < 70.0 and r["undone_z"] < 70.0
+    # Two apples in one image: each prediction pairs with the apple nearer its translation.
+    scene = tmp_path / "test" / "000000"
+    scene.mkdir(parents=True)
+    gts = [dict(obj_id=1, cam_R_m2c=np.eye(3).ravel().tolist(), cam_t_m2c=[0.0, 0.0, z])
+           for z in (500.0, 900.0)]  # fmt: skip
+    (scene / "scene_gt.json").write_text(json.dumps({"0": gts}))
+    csv_path = tmp_path / "bop_results.csv"
+    csv_path.write_text(
+        "scene_id,im_id,obj_id,score,R,t,time\n"
+        f"0,0,1,0.9,{' '.join(['1', '0', '0', '0', '1', '0', '0', '0', '1'])},0 0 880,1\n"
+        f"0,0,1,0.8,{' '.join(['1', '0', '0', '0', '-1', '0', '0', '0', '-1'])},0 0 510,1\n"
+    )
+    paired = half_turns.pair_with_ground_truth(half_turns.read_bop_results(csv_path), scene.parent)
+    np.testing.assert_allclose(paired[1]["t_gt"][:, 2], [0.9, 0.5])
+    np.testing.assert_allclose(paired[1]["t_pred"][:, 2], [0.88, 0.51])
+    assert half_turns.undone_half_turns(**paired[1], points=points)["undone_x"] > 80.0
+
+
 def test_rotation_chance_with_a_pose_prior(tmp_path):
     """Drawn from the dataset's rotations: a split where a class always has the same rotation
     gives a perfect chance level; two rotations 180° apart about z put half the pairs at the
