@@ -89,6 +89,28 @@ def test_wrong_type_names_key_and_type():
         cfg.load_config(CONFIGS[0].parent / "tiny.py", ["data.augment=maybe"])
 
 
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("refine.window=4", r"config.refine.window=4: must be an odd number"),
+        ("data.scenes=48", r"config.data.scenes=48: must be None or a list of scene ids"),
+        ("data.image_size=(64,)", r"config.data.image_size=\(64,\): must be \(H, W\)"),
+        ("train.steps=True", r"config.train.steps=True: must be an int"),
+        ("data.rgb_noise=-1", r"config.data.rgb_noise=-1: must be None or a number ≥ 0"),
+        ("data.class_names=(1, 2)", r"config.data.class_names=\(1, 2\): must be None, a list"),
+    ],
+)
+def test_values_the_defaults_cannot_type_are_checked_at_load(override, message, tmp_path):
+    with pytest.raises(cfg.ConfigError, match=message):
+        cfg.load_config(CONFIGS[0].parent / "tiny.py", [override])
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(cfg.load_config(CONFIGS[0].parent / "tiny.py").to_json())
+    with pytest.raises(cfg.ConfigError, match=message):
+        cfg.load_run_config(run, [override])
+    assert cfg.load_config(CONFIGS[0].parent / "tiny.py", ["data.scenes=[1, 2]"]).data.scenes
+
+
 def test_missing_file_and_missing_get_config(tmp_path):
     with pytest.raises(cfg.ConfigError, match="config file not found"):
         cfg.load_config(tmp_path / "nope.py")

@@ -16,6 +16,15 @@ def test_pick_detections_takes_the_best_query_of_the_class():
     np.testing.assert_array_equal(
         evaluate.pick_detections(labels_gt, valid, labels_pred, scores), [[2, -1, -1]]
     )
+    # eval.score_threshold: below it a query is no candidate, and the object is missed.
+    np.testing.assert_array_equal(
+        evaluate.pick_detections(labels_gt, valid, labels_pred, scores, min_score=0.5),
+        [[-1, -1, -1]],
+    )
+    np.testing.assert_array_equal(
+        evaluate.pick_detections(labels_gt, valid, labels_pred, scores, min_score=0.3),
+        [[2, -1, -1]],
+    )
 
 
 def test_pick_detections_shares_out_instances_of_one_class():

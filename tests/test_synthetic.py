@@ -503,6 +503,43 @@ def test_ensure_reuses_refuses_and_replaces(tmp_path, monkeypatch):
     assert not (tmp_path / "ds.partial").exists()
 
 
+def test_a_second_process_waits_for_the_one_writing_the_dataset(tmp_path):
+    """While another process holds the dataset's lock (as a run rendering it does), ensure waits
+    and writes nothing; once the lock is released it renders (or reuses) the dataset."""
+    import fcntl
+    import threading
+
+    root = tmp_path / "ds"
+    params = dict(num_images=3, seed=1, image_size=(24, 32), objects_per_image=(1, 2))
+    done = []
+    with open(tmp_path / ".ds.lock", "a") as other:  # another open file: an independent lock
+        fcntl.flock(other, fcntl.LOCK_EX)
+        thread = threading.Thread(
+            target=lambda: done.append(synthetic.ensure(root, **params, progress=False))
+        )
+        thread.start()
+        thread.join(timeout=2.0)
+        assert thread.is_alive() and not done
+        assert not root.exists() and not (tmp_path / "ds.partial").exists()
+        fcntl.flock(other, fcntl.LOCK_UN)
+    thread.join(timeout=120)
+    assert done == [root] and (root / synthetic.MANIFEST).is_file()
+
+
+def test_make_dataset_errors_name_the_flag(tmp_path):
+    run = [sys.executable, str(REPO / "bin" / "make-dataset"), "--no-progress"]
+    out = subprocess.run([*run, "--out", str(tmp_path / "a"), "--num-images", "3", "--objects",
+                          "3", "1"], capture_output=True, text=True)  # fmt: skip
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "--objects: need 0 ≤ min ≤ max, got (3, 1)" in out.stderr
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "a.txt").write_text("mine")
+    out = subprocess.run([*run, "--out", str(tmp_path / "notes"), "--num-images", "3"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert out.returncode == 2 and "is not a synthetic dataset" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_pipeline_names_the_config_key_of_a_mismatching_dataset(tmp_path):
     from transpose_jax.config import ConfigError, default_config
     from transpose_jax.data import pipeline

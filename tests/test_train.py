@@ -7,6 +7,7 @@ rate, so the train step compiles once. Records come from an in-memory dataset of
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pathlib
 import re
@@ -259,10 +260,11 @@ def test_nan_in_a_batch_stops_and_keeps_last_checkpoint(tiny, tmp_path):
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.params))
 
 
-def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path):
+def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, caplog):
     """An unreadable training image mid-run: the last finished step is saved before the error
-    propagates, and the rerun resumes there. An error in the calibration after the last step: the
-    final state is already saved, and the rerun only calibrates."""
+    propagates, and the rerun resumes there (or, with ``train.steps`` at that step, calibrates the
+    refinement there). An error in the calibration after the last step: the final state is
+    already saved, and the rerun only calibrates."""
     config, task = tiny
     extra = ("train.calibrate_bn=false", "train.checkpoint_every=100")
     config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra))
@@ -274,6 +276,21 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path):
     saved = ck.all_steps()
     ck.close()
     assert len(saved) == 1 and 8 <= saved[0] <= 11, saved  # no periodic save before step 100
+
+    # Evaluating the stopped run says how to calibrate it at its step, and that command does it.
+    from transpose_jax import predict
+
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.predict"):
+        predict.load_run(config, workdir)
+    assert f"--config.train.steps={saved[0]}" in caplog.text, caplog.text
+    at_stop = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra,
+                          f"train.steps={saved[0]}"))  # fmt: skip
+    rows_before = (workdir / "metrics.jsonl").read_text()
+    result = train_lib.train(at_stop, workdir, task=task, datasets=_data())
+    assert result["status"] == "done" and result["step"] == saved[0]
+    assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
+    assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained
+    (workdir / "calibration.json").unlink()
 
     # Validation reads each val image at steps 10 and 20; the third read is the calibration's.
     val = BrokenDataset(index=0, on_read=3, n=4, seed=1)
@@ -316,6 +333,36 @@ def test_own_loss_term_joins_training_by_name(tiny):
     assert {"centre", "centre_weighted", "centre_aux_0"} <= set(metrics), sorted(metrics)
 
 
+def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):
+    """Inference computes no loss: a run whose saved config weighs a term of the user's own loads
+    without it. A config of other networks is refused naming the checkpoint and the fix; a
+    wrong workdir is refused before anything is written."""
+    from transpose_jax import predict
+    from transpose_jax.checkpoint import CheckpointMismatch
+    from transpose_jax.config import load_run_config
+
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "loss.weights.centre=2.0"))
+    workdir = tmp_path / "run"
+    workdir.mkdir()
+    (workdir / "config.json").write_text(config.to_json_best_effort())
+    _, task = tiny
+    ckpt = Checkpointer(workdir / "checkpoints", keep=1, async_save=False)
+    ckpt.save(0, train_lib.init_state(task, train_lib.make_mesh()), {})
+    ckpt.close()
+    saved = load_run_config(workdir)
+    assert saved.loss.weights.centre == 2.0
+    variables = predict.load_run(saved, workdir)
+    assert {"detector", "depth", "w1", "depth_offset"} <= set(variables)
+
+    other = load_config(REPO / "configs" / "tiny.py", ("model.d_model=16",))
+    with pytest.raises(CheckpointMismatch, match=r"step 0: the saved state does not fit") as info:
+        predict.load_run(other, workdir)
+    assert "leave out --config" in str(info.value) and str(workdir) in str(info.value)
+    with pytest.raises(FileNotFoundError, match="is --workdir a training run"):
+        predict.load_run(saved, tmp_path / "typo")
+    assert not (tmp_path / "typo").exists()
+
+
 def test_sigterm_requests_a_save_like_ctrl_c():
     previous = signal.getsignal(signal.SIGTERM)
     with train_lib._Interrupt() as interrupt:
@@ -330,7 +377,21 @@ def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
     config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, f"train.{key}={value}"))
     with pytest.raises(train_lib.config_lib.ConfigError, match=f"config.train.{key}={value}"):
         train_lib.train(config, tmp_path / "run", task=tiny[1], datasets=_data())
-    assert not (tmp_path / "run" / "config.json").exists()
+    assert not (tmp_path / "run").exists()
+
+
+def test_bin_train_refuses_a_bad_config_in_one_line(tmp_path):
+    """A config error found after the flags parse (here the stage; the same path carries dataset
+    and checkpoint errors) ends bin/train with status 2 and one line, not a traceback."""
+    out = subprocess.run(
+        [sys.executable, str(REPO / "bin" / "train"), "--config", str(REPO / "configs" / "tiny.py"),
+         "--workdir", str(tmp_path / "run"), "--config.train.stage=detectr"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr
+    assert "bin/train: error: config.train.stage='detectr': expected one of" in out.stderr
+    assert not (tmp_path / "run").exists()
 
 
 def test_class_count_and_object_count_against_the_model(tiny, tmp_path):

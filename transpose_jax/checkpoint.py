@@ -17,7 +17,13 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from transpose_jax.config import ConfigError
+
 log = logging.getLogger(__name__)
+
+
+class CheckpointMismatch(ConfigError):
+    """A saved state whose tree or shapes differ from the networks it is restored into."""
 
 
 class Checkpointer:
@@ -73,6 +79,8 @@ class Checkpointer:
           (state, meta).
         Raises:
           FileNotFoundError: no checkpoint (or not that step) in the directory.
+          CheckpointMismatch: the saved state is not of ``abstract_state``'s networks (another
+            model config), naming the first differing entries.
         """
         if step is None:
             step = self.latest_step()
@@ -82,13 +90,43 @@ class Checkpointer:
                 f"(steps present: {self.all_steps()})"
             )
         abstract = jax.tree.map(_abstract, abstract_state)
-        out = self._manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-            ),
-        )
+        self._check_shapes(step, abstract)
+        try:
+            out = self._manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                ),
+            )
+        except (ValueError, TypeError) as e:
+            lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+            raise CheckpointMismatch(
+                f"{self.directory}, step {step}: the saved state does not fit the networks of this "
+                f"config ({'; '.join(lines[:4])})"
+            ) from e
         return out.state, dict(out.meta)
+
+    def _check_shapes(self, step: int, abstract: Any) -> None:
+        """Compare the saved arrays' paths and shapes with ``abstract``'s before reading any."""
+        try:
+            saved = ocp.StandardCheckpointHandler().metadata(self.directory / str(step) / "state")
+        except (OSError, ValueError):  # no metadata to compare with: orbax's restore checks
+            return
+        have, want = _shapes(saved), _shapes(abstract)
+        problems = [f"{k}: not in the checkpoint" for k in sorted(set(want) - set(have))]
+        problems += [f"{k}: saved, not in these networks" for k in sorted(set(have) - set(want))]
+        problems += [
+            f"{k}: shape {have[k]} saved, {want[k]} here"
+            for k in sorted(set(have) & set(want))
+            if have[k] != want[k]
+        ]
+        if problems:
+            problems.sort(key=lambda line: not line.startswith(("params/", "batch_stats/")))
+            more = f" and {len(problems) - 4} more" if len(problems) > 4 else ""
+            raise CheckpointMismatch(
+                f"{self.directory}, step {step}: the saved state does not fit the networks of "
+                f"this config ({'; '.join(problems[:4])}{more})"
+            )
 
     def wait(self) -> None:
         """Block until the save in flight (if any) is on disk."""
@@ -98,6 +136,22 @@ class Checkpointer:
         """Finish the save in flight and release the manager."""
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+    """``"params/detector/…/kernel" -> shape`` for every array of a pytree (dict keys, attribute
+    names and sequence indices alike, so a saved tree and a live one compare)."""
+
+    def name(key: Any) -> str:
+        for attr in ("key", "name", "idx"):
+            if hasattr(key, attr):
+                return str(getattr(key, attr))
+        return str(key)
+
+    return {
+        "/".join(name(k) for k in path): tuple(getattr(leaf, "shape", ()))
+        for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
+    }
 
 
 def _abstract(x: Any) -> Any:

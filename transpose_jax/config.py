@@ -32,11 +32,19 @@ from typing import Any
 
 import ml_collections
 
+from transpose_jax.data.io import DatasetError
+
 PREFIX = "--config."
 
 
 class ConfigError(ValueError):
     """A config file, key or value that cannot be used; the message names it."""
+
+
+#: The errors a user's input causes (a config key or value, a checkpoint of other networks, a
+#: dataset file or field, a missing or occupied path), each message naming what to fix: the
+#: entry points print them as one line and exit with status 2, not with a traceback.
+USER_ERRORS = (ConfigError, DatasetError, FileNotFoundError, FileExistsError)
 
 
 def module_defaults(cls: type) -> dict[str, Any]:
@@ -147,7 +155,7 @@ def default_config() -> ml_collections.ConfigDict:
         per_class=False,  # calibrate one weight per class
     )
     c.eval = dict(
-        score_threshold=0.0,
+        score_threshold=0.0,  # detections scoring below it count as misses (0: any query counts)
         batch_size=8,
         num_plot_frames=20,
     )
@@ -180,6 +188,7 @@ def load_config(
     _check_keys(config, default_config(), path)
     for item in overrides:
         apply_override(config, item)
+    check_values(config)
     config.lock()
     return config
 
@@ -212,8 +221,67 @@ def load_run_config(
         config.data.poses = "uniform"
     for item in overrides:
         apply_override(config, item)
+    check_values(config)
     config.lock()
     return config
+
+
+def _ints(value: Any, n: int | None = None) -> bool:
+    return (
+        isinstance(value, list | tuple)
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        and (n is None or len(value) == n)
+    )
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+#: Values whose type or range the defaults cannot show (``None`` defaults, tuples of a fixed
+#: length, odd sizes): what each must be, and the test. Checked when a config is loaded, so a bad
+#: value fails at once, not in the loader or after minutes of training.
+VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "data.image_size": ("(H, W): two positive ints", lambda v: _ints(v, 2) and min(v) > 0),
+    "data.render_size": ("(H, W): two positive ints", lambda v: _ints(v, 2) and min(v) > 0),
+    "data.num_images": (
+        "(train, val, test): three ints ≥ 0",
+        lambda v: _ints(v, 3) and min(v) >= 0,
+    ),
+    "data.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "data.scenes": ("None or a list of scene ids (ints)", lambda v: v is None or _ints(v)),
+    "data.obj_ids": ("None or a list of object ids (ints)", lambda v: v is None or _ints(v)),
+    "data.class_names": (
+        "None, a list of names or (ycbv) a classes.txt path",
+        lambda v: (
+            v is None
+            or isinstance(v, str)
+            or (isinstance(v, list | tuple) and all(isinstance(x, str) for x in v))
+        ),
+    ),
+    "data.objects_per_image": ("None or (min, max): two ints", lambda v: v is None or _ints(v, 2)),
+    "data.images_per_scene": ("None or an int ≥ 1", lambda v: v is None or (_ints([v]) and v >= 1)),
+    "data.rgb_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
+    "data.depth_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
+    "train.steps": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "refine.window": (
+        "an odd number of pixels ≥ 1 (the window is centred)",
+        lambda v: _ints([v]) and v >= 1 and v % 2 == 1,
+    ),
+}
+
+
+def check_values(config: ml_collections.ConfigDict) -> None:
+    """Check the :data:`VALUE_CHECKS` of ``config``.
+
+    Raises:
+      ConfigError: naming the first key whose value fails, its value and what it must be.
+    """
+    for key, (what, ok) in VALUE_CHECKS.items():
+        section, name = key.split(".")
+        value = config[section][name]
+        if not ok(value):
+            raise ConfigError(f"config.{key}={value!r}: must be {what}")
 
 
 #: Sections whose keys are the user's own names (loss terms, split names) or checked where they

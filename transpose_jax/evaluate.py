@@ -56,6 +56,7 @@ def pick_detections(
     scores: np.ndarray,
     t_gt: np.ndarray | None = None,
     t_pred: np.ndarray | None = None,
+    min_score: float = 0.0,
 ) -> np.ndarray:
     """For every ground-truth object, the highest-scoring query of its class in its image.
 
@@ -67,9 +68,10 @@ def pick_detections(
     Args:
       labels_gt: int ``[B, M]``; valid: bool ``[B, M]``; labels_pred: int ``[B, Q]``;
       scores: ``[B, Q]``; t_gt: ``[B, M, 3]`` m; t_pred: ``[B, Q, 3]`` m.
+      min_score: queries scoring below it are no candidates (``config.eval.score_threshold``).
     Returns:
-      int ``[B, M]``: the query index, ``-1`` where no query predicts the class (a miss) or the
-      target is padding.
+      int ``[B, M]``: the query index, ``-1`` where no query (scoring at least ``min_score``)
+      predicts the class (a miss) or the target is padding.
     """
     from scipy.optimize import linear_sum_assignment
 
@@ -77,7 +79,7 @@ def pick_detections(
     for b in range(labels_gt.shape[0]):
         for c in np.unique(labels_gt[b][valid[b]]):
             targets = np.nonzero(valid[b] & (labels_gt[b] == c))[0]
-            queries = np.nonzero(labels_pred[b] == c)[0]
+            queries = np.nonzero((labels_pred[b] == c) & (scores[b] >= min_score))[0]
             queries = queries[np.argsort(-scores[b, queries], kind="stable")][: len(targets)]
             if queries.size == 0:
                 continue
@@ -228,7 +230,7 @@ def evaluate(
     data_cfg = config.data.to_dict()
     split = split or data_cfg["splits"][2]
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split}"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    variables = predict.load_run(config, workdir)  # first: a wrong --workdir fails at once
     dataset = pipeline.build_dataset(data_cfg, split)
     stage = str(config.train.stage)
     has_detector, has_depth = stage in ("detector", "both"), stage in ("depth", "both")
@@ -240,7 +242,7 @@ def evaluate(
         dataset.models, int(data_cfg["num_points"]), int(data_cfg["seed"])
     )
     models["names"] = list(dataset.models["names"])
-    variables = predict.load_run(config, workdir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     fn = predict.make_predict_fn(
         TransPose(**config.model.to_dict()) if has_detector else None,
         DepthNetwork(**config.depth.to_dict()) if has_depth else None,
@@ -284,7 +286,7 @@ def evaluate(
             if has_detector:
                 pick = pick_detections(
                     batch["labels"], batch["valid"], out["labels"], out["scores"],
-                    batch["t"], out["t"],
+                    batch["t"], out["t"], min_score=float(config.eval.score_threshold),
                 )  # fmt: skip
             for b in range(n):
                 if has_detector:
@@ -596,6 +598,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         evaluate(
             config, args.workdir, split=args.split, max_images=args.max_images, out_dir=args.out
         )
-    except FileNotFoundError as e:
+    except config_lib.USER_ERRORS as e:
         parser.error(str(e))
     return 0

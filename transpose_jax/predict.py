@@ -215,17 +215,31 @@ def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) 
     Restores the newest (or ``step``) checkpoint of ``workdir`` and the refinement calibration
     (``w1`` and ``depth_offset`` per class) from ``workdir/calibration.json``, written at the end
     of training. Without it, ``config.refine.w1`` is used when it is ≥ 0, else an even 0.5, and
-    no depth offset, with a warning.
+    no depth offset, with a warning that gives the command calibrating the run at its step. The
+    loss weights of ``config`` play no part: a run trained with your own loss terms loads.
+
+    Raises:
+      FileNotFoundError: ``workdir`` holds no checkpoint (or not at ``step``).
+      CheckpointMismatch: the checkpoint is of other networks than ``config`` builds.
     """
     from transpose_jax import train as train_lib
-    from transpose_jax.checkpoint import Checkpointer
+    from transpose_jax.checkpoint import Checkpointer, CheckpointMismatch
 
     workdir = pathlib.Path(workdir)
-    task = train_lib.build_task(config)
+    if not (workdir / "checkpoints").is_dir():
+        raise FileNotFoundError(
+            f"{workdir / 'checkpoints'} not found: is --workdir a training run?"
+        )
+    task = train_lib.build_task(config, for_training=False)
     mesh = train_lib.make_mesh(jax.local_devices()[:1])
     ckpt = Checkpointer(workdir / "checkpoints", keep=1000, async_save=False)
     try:
         state, _ = ckpt.restore(train_lib.abstract_state(task, mesh), step)
+    except CheckpointMismatch as e:
+        raise CheckpointMismatch(
+            f"{e}. A run evaluates with its own config: leave out --config (then "
+            f"{workdir / 'config.json'} is used) or give the config and flags it trained with"
+        ) from None
     finally:
         ckpt.close()
     out: dict[str, Any] = {
@@ -233,13 +247,13 @@ def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) 
         for name in task.modules
     }
     if "detector" in out and "depth" in out:
-        w1, offset = _calibration(config, workdir, int(config.model.num_classes))
+        w1, offset = _calibration(config, workdir, int(config.model.num_classes), int(state.step))
         out.update(w1=jnp.asarray(w1, jnp.float32), depth_offset=jnp.asarray(offset, jnp.float32))
     return out
 
 
 def _calibration(
-    config: Any, workdir: pathlib.Path, num_classes: int
+    config: Any, workdir: pathlib.Path, num_classes: int, step: int
 ) -> tuple[np.ndarray, np.ndarray]:
     path = workdir / "calibration.json"
     if path.is_file():
@@ -260,7 +274,13 @@ def _calibration(
         return w1, offset
     w = float(config.refine.w1)
     if w < 0:
-        log.warning("%s missing and config.refine.w1 < 0: fusing t1 and t2 with w1 = 0.5", path)
+        log.warning(
+            "%s missing (the run stopped before its calibration) and config.refine.w1 < 0: "
+            "fusing t1 and t2 with w1 = 0.5, no depth offset. To calibrate the run at its step %d "
+            "on the validation split: bin/train with its config and --workdir %s "
+            "--config.train.steps=%d",
+            path, step, workdir, step,
+        )  # fmt: skip
         w = 0.5
     return np.full(num_classes, w, np.float32), np.zeros(num_classes, np.float32)
 

@@ -179,6 +179,7 @@ def build_task(
     modules: Mapping[str, nn.Module] | None = None,
     *,
     terms: Mapping[str, Callable] | None = None,
+    for_training: bool = True,
 ) -> Task:
     """Modules, optimiser and loss settings of ``config``.
 
@@ -188,15 +189,19 @@ def build_task(
         custom models.
       terms: your own loss terms, ``fn(outputs, targets, indices, models) -> TermValues`` by name
         (:mod:`transpose_jax.losses`); each needs a weight in ``config.loss.weights``.
+      for_training: False for a task that only restores and runs a run's networks
+        (``predict.load_run``): the loss weights' names are then not checked, so a run trained
+        with your own terms evaluates without them.
     Raises:
-      ConfigError: a ``config.loss.weights`` name that is neither built in nor in ``terms``.
+      ConfigError: (``for_training``) a ``config.loss.weights`` name that is neither built in nor
+        in ``terms``.
     """
     from transpose_jax import losses
 
     terms = dict(terms or {})
     known = {*losses.BUILTIN_TERMS, *terms}
     unknown = sorted(set(config.loss.weights) - known)
-    if unknown:
+    if unknown and for_training:
         raise config_lib.ConfigError(
             f"config.loss.weights: no loss term named {', '.join(unknown)} (built in: "
             f"{', '.join(losses.BUILTIN_TERMS)}; your own join through build_task(terms=...))"
@@ -837,8 +842,6 @@ def train(
 
     workdir = pathlib.Path(workdir)
     primary = jax.process_index() == 0
-    if primary:
-        workdir.mkdir(parents=True, exist_ok=True)
     steps = int(config.train.steps)
     every = {k: int(config.train[k]) for k in ("log_every", "eval_every", "checkpoint_every",
                                                "plot_every")}  # fmt: skip
@@ -878,7 +881,6 @@ def train(
             f"{len(datasets['val'])} images, fewer than one batch of config.data.batch_size="
             f"{global_batch}: validation and the refinement's calibration need at least one"
         )
-    models_np = {}
     if "detector" in networks:
         for name, ds in datasets.items():
             pipeline.check_classes(ds.models, int(config.model.num_classes), name)
@@ -889,6 +891,10 @@ def train(
                 "queries would get no loss; lower data.max_objects (images with more objects "
                 "then follow data.overflow, which warns) or raise model.num_queries"
             )
+    if primary:  # after the checks: a refused config leaves no run folder behind
+        workdir.mkdir(parents=True, exist_ok=True)
+    models_np = {}
+    if "detector" in networks:
         models_np = pipeline.model_arrays(
             train_ds.models, int(data_cfg["num_points"]), int(data_cfg["seed"])
         )
@@ -1115,7 +1121,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``bin/train``: returns the exit status (0 done, 1 non-finite loss, 130 interrupted)."""
+    """``bin/train``: returns the exit status (0 done, 1 non-finite loss, 130 interrupted; a
+    config, dataset or checkpoint that cannot be used exits with 2 and a one-line message)."""
     parser = build_parser()
     args, config = config_lib.parse_args(parser, argv)
     explicit = (args.coordinator_address, args.num_processes, args.process_id)
@@ -1131,4 +1138,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except NonFiniteLossError as e:
         log.error("%s", e)
         return 1
+    except config_lib.USER_ERRORS as e:
+        parser.error(str(e))
     return EXIT_INTERRUPTED if result["status"] == "interrupted" else 0

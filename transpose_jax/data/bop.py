@@ -126,6 +126,8 @@ class BOPDataset:
         for o in self.obj_ids:
             if o not in self._info:
                 raise DatasetError(f"{self._info_path}: obj_id {o} requested but absent")
+        if isinstance(class_names, str):
+            raise ValueError(f"class_names={class_names!r}: a list of names, one per obj_id")
         if class_names is None:
             names_path = self.root / "classes.json"
             names = io.read_json(names_path) if names_path.is_file() else {}

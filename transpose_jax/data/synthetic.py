@@ -40,7 +40,9 @@ from __future__ import annotations
 import argparse
 import colorsys
 import concurrent.futures
+import contextlib
 import dataclasses
+import fcntl
 import functools
 import inspect
 import json
@@ -531,6 +533,50 @@ def _read_manifest(root: pathlib.Path) -> dict | None:
         raise ValueError(f"{path}: corrupt synthetic-dataset manifest ({e})") from e
 
 
+#: Lock files this process holds, with their nesting depth (``ensure`` calls ``generate``).
+_HELD: dict[pathlib.Path, int] = {}
+
+
+@contextlib.contextmanager
+def _exclusive(root: pathlib.Path) -> Any:
+    """Hold ``<parent>/.<name>.lock`` (``flock``) while ``root`` is checked or written, so two
+    processes — two ``bin/train`` runs, the hosts of a multi-host run on one shared disk — never
+    render into one folder at once: the second waits, then reuses what the first wrote."""
+    lock = (root.parent / f".{root.name}.lock").absolute()
+    if _HELD.get(lock):
+        _HELD[lock] += 1
+        try:
+            yield
+        finally:
+            _HELD[lock] -= 1
+        return
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("waiting for another process writing the synthetic dataset %s", root)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        _HELD[lock] = 1
+        try:
+            yield
+        finally:
+            del _HELD[lock]
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _locked(fn: Any) -> Any:
+    """Run ``fn(out_dir, ...)`` holding :func:`_exclusive` on ``out_dir``."""
+
+    @functools.wraps(fn)
+    def wrapper(out_dir: str | pathlib.Path, *args: Any, **kwargs: Any) -> Any:
+        with _exclusive(pathlib.Path(out_dir)):
+            return fn(out_dir, *args, **kwargs)
+
+    return wrapper
+
+
+@_locked
 def generate(
     out_dir: str | pathlib.Path,
     *,
@@ -719,9 +765,11 @@ class DatasetMismatch(FileExistsError):
         )
 
 
+@_locked
 def ensure(out_dir: str | pathlib.Path, *, replace: bool = False, **params) -> pathlib.Path:
     """Return ``out_dir`` if it holds a synthetic dataset made with these parameters (same format
-    version); :func:`generate` it if the folder is absent or empty.
+    version); :func:`generate` it if the folder is absent or empty. A process that finds another
+    one writing it (a lock file beside it) waits for that one, then reuses its dataset.
 
     Args:
       out_dir: the dataset folder.
@@ -837,6 +885,19 @@ def preview(
 
 
 # ----------------------------------------------------------------------------- CLI
+#: generate()'s parameter names that bin/make-dataset spells differently.
+_FLAGS = {"objects_per_image": "--objects", "image_size": "--image-size",
+          "split_fractions": "--split-fractions", "images_per_scene": "--images-per-scene",
+          "num_images": "--num-images", "rgb_noise": "--rgb-noise",
+          "depth_noise": "--depth-noise"}  # fmt: skip
+
+
+def _flag_names(message: str) -> str:
+    for name, flag in _FLAGS.items():
+        message = message.replace(name, flag)
+    return message
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``bin/make-dataset``: generate (or reuse) a synthetic BOP dataset, optionally a preview.
 
@@ -967,6 +1028,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         root = generate(args.out, **params) if args.force else ensure(args.out, **params)
     except DatasetMismatch as e:
         parser.error(f"{e}; --force replaces it, or choose another --out")
+    except (ValueError, FileExistsError) as e:  # a parameter out of range, --out not a dataset
+        parser.error(_flag_names(str(e)))
     if args.preview:
         path = preview(root, args.preview, split=args.preview_split, count=args.preview_count)
         log.info("wrote preview %s", path)
