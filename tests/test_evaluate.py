@@ -18,11 +18,11 @@ def test_pick_detections_takes_the_best_query_of_the_class():
     )
     # eval.score_threshold: below it a query is no candidate, and the object is missed.
     np.testing.assert_array_equal(
-        evaluate.pick_detections(labels_gt, valid, labels_pred, scores, min_score=0.5),
+        evaluate.pick_detections(labels_gt, valid, labels_pred, scores, min_score=0.85),
         [[-1, -1, -1]],
     )
     np.testing.assert_array_equal(
-        evaluate.pick_detections(labels_gt, valid, labels_pred, scores, min_score=0.3),
+        evaluate.pick_detections(labels_gt, valid, labels_pred, scores, min_score=0.8),
         [[2, -1, -1]],
     )
 
