@@ -18,4 +18,5 @@ def get_config():
     )  # fmt: skip
     c.optimizer.update(lr=1e-4, schedule="cosine", backbone_lr_mult=0.1, warmup_steps=500)
     c.train.update(stage="depth", steps=50000, checkpoint_every=2000, eval_every=2000)
+    c.eval.update(depth_crop="garg")  # Table I over Garg et al.'s crop, as monodepth reports it
     return c

@@ -18,6 +18,9 @@ def get_config():
     c.data.update(
         dataset="bop", root="data/ycbv", splits=("train_real:0-43,60-91", "train_real:44-47", "test"),
         image_size=(480, 640), max_objects=10, num_points=1000, batch_size=16,
+        # The YCB-Video protocol's five symmetric objects (bowl, wood block, the two clamps, foam
+        # brick), as the paper's ADD(-S) tables; models_info.json lists the toolkit's eight.
+        symmetric_obj_ids=(13, 16, 19, 20, 21),
     )  # fmt: skip
     c.optimizer.update(
         lr=1e-3, schedule="step", decay_at=0.66, backbone_lr_mult=0.1, warmup_steps=0

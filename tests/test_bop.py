@@ -235,6 +235,13 @@ def test_selection_options(bop_root, tmp_path):
     assert (full["boxes"][0] != vis["boxes"][0]).any()  # the occluded can's amodal box is larger
     with pytest.raises(ValueError, match="box='amodal'"):
         BOPDataset(bop_root, "test", box="amodal")
+    # The symmetric objects named instead of models_info.json's (the can's continuous symmetry).
+    chosen = BOPDataset(bop_root, "test", symmetric_obj_ids=[2]).models["symmetric"]
+    np.testing.assert_array_equal(chosen, [False, True])
+    with pytest.raises(DatasetError, match=r"symmetric obj_ids \[7\] requested but absent"):
+        BOPDataset(bop_root, "test", symmetric_obj_ids=[2, 7])
+    with pytest.raises(ValueError, match="class_names='can': a list of names"):
+        BOPDataset(bop_root, "test", class_names="can")
 
 
 # ---- bad input -------------------------------------------------------------------------------

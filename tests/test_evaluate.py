@@ -1,11 +1,15 @@
 """The YCB-Video protocol: detection picking, per-object errors and the per-class summary, on the
 real YCB-Video frames (ground truth as predictions gives 100; known offsets give known ADD)."""
 
+import pathlib
+
 import numpy as np
 import pytest
 
 from transpose_jax import evaluate
 from transpose_jax.data.ycbv import YCBVideo
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_pick_detections_takes_the_best_query_of_the_class():
@@ -25,6 +29,25 @@ def test_pick_detections_takes_the_best_query_of_the_class():
         evaluate.pick_detections(labels_gt, valid, labels_pred, scores, min_score=0.8),
         [[2, -1, -1]],
     )
+
+
+def test_table_i_over_a_kitti_crop_of_the_real_image():
+    """eval.depth_crop: Garg's crop (rows from 40.8 % of the real image's height) leaves out an
+    error in its top third; the padding below the real image takes no part in the fractions."""
+    from transpose_jax.config import load_config
+
+    real = np.zeros((120, 200), bool)
+    real[:100] = True  # a 100 x 200 image, padded to 120 rows
+    gt = np.where(real, 1.0, 0.0)  # m; tiny's depth.max_depth is 2 m
+    pred = gt.copy()
+    pred[:30] = 1.5  # wrong above row 30 of 100: outside the crop
+    config = load_config(REPO / "configs" / "tiny.py", ["eval.depth_crop=garg"])
+    cropped = evaluate._depth_errors(gt, pred, real, config)
+    assert float(cropped["abs_rel"]) == 0.0
+    whole = evaluate._depth_errors(gt, pred, real, load_config(REPO / "configs" / "tiny.py"))
+    assert float(whole["abs_rel"]) == pytest.approx(0.15)  # 30 % of the pixels off by 50 %
+    pred[45] = 1.5  # inside it
+    assert float(evaluate._depth_errors(gt, pred, real, config)["abs_rel"]) > 0
 
 
 def test_pick_detections_shares_out_instances_of_one_class():

@@ -147,6 +147,14 @@ def test_list_inputs(tmp_path):
         predict.list_inputs(str(tmp_path / "nope.png"))
 
 
+def test_outputs_of_inputs_sharing_a_stem_keep_apart(tmp_path):
+    paths = [tmp_path / "000048" / "rgb" / "000001.png", tmp_path / "000049" / "rgb" / "000001.png",
+             tmp_path / "000049" / "rgb" / "000002.png"]  # fmt: skip
+    assert predict.output_names(paths) == ["000048_rgb_000001", "000049_rgb_000001",
+                                           "000049_rgb_000002"]  # fmt: skip
+    assert predict.output_names(paths[1:]) == ["000001", "000002"]  # stems already unique
+
+
 def test_overlay_draws_inside_the_box_and_depth_colours():
     image = np.zeros((48, 64, 3), np.uint8)
     info = dict(bbox_min=[[-0.02, -0.02, -0.02]], bbox_max=[[0.02, 0.02, 0.02]])

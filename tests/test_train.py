@@ -380,6 +380,30 @@ def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
     assert not (tmp_path / "run").exists()
 
 
+def test_the_calibration_sees_every_validation_object():
+    """Validation batches are full ones; the refinement's calibration also gets the last, short
+    batch, filled up with padding targets, so every object of the split is counted once."""
+    config = load_config(REPO / "configs" / "tiny.py", OVERRIDES)  # batch 2
+    val = BoxesDataset(n=5, seed=1)
+    objects = sum(len(val[i]["labels"]) for i in range(len(val)))
+    full = list(train_lib._val_batches(config, val, None))
+    every = list(train_lib._val_batches(config, val, None, pad=True))
+    assert len(full) == 2 and len(every) == 3
+    assert {len(b["id"]) for b in every} == {2}
+    assert sum(int(b["valid"].sum()) for b in every) == objects
+    assert sum(int(b["valid"].sum()) for b in full) == objects - len(val[4]["labels"])
+    assert not every[-1]["valid"][1].any() and every[-1]["id"] == [every[-1]["id"][0]] * 2
+
+
+def test_weights_for_a_network_the_stage_does_not_train_are_refused(tmp_path):
+    overrides = (*OVERRIDES, "train.stage=detector", "train.init_depth=weights/resnet18")
+    config = load_config(REPO / "configs" / "tiny.py", overrides)
+    message = "train.init_depth='weights/resnet18': config.train.stage='detector' trains no depth"
+    with pytest.raises(train_lib.config_lib.ConfigError, match=re.escape(message)):
+        train_lib.train(config, tmp_path / "run", datasets=_data())
+    assert not (tmp_path / "run").exists()
+
+
 def test_bin_train_refuses_a_bad_config_in_one_line(tmp_path):
     """A config error found after the flags parse (here the stage; the same path carries dataset
     and checkpoint errors) ends bin/train with status 2 and one line, not a traceback."""

@@ -114,7 +114,8 @@ def default_config() -> ml_collections.ConfigDict:
         obj_ids=None,  # bop: object ids in class order
         class_names=None,  # bop/ycbv: class names (ycbv: a list or a classes.txt path)
         box="visible",  # visible | full: which 2D box the patch head learns
-        symmetric="ycbv",  # ycbv: the protocol's 5 symmetric classes | bop: the toolkit's list
+        symmetric="ycbv",  # ycbv reader: the protocol's 5 symmetric classes | bop: the toolkit's 8
+        symmetric_obj_ids=None,  # bop: obj ids scored and trained as symmetric (None: models_info)
         split_files={},  # ycbv/kitti: split name -> frame list (file or list); set in a config
         depth_root=None,  # kitti: folder of the depth PNGs (default root/data_depth_annotated)
         depth_source=None,  # kitti: png | velodyne (default: whichever exists)
@@ -156,6 +157,7 @@ def default_config() -> ml_collections.ConfigDict:
     )
     c.eval = dict(
         score_threshold=0.0,  # detections scoring below it count as misses (0: any query counts)
+        depth_crop=None,  # Table I over a KITTI crop of the real image: None | garg | eigen
         batch_size=8,
         num_plot_frames=20,
     )
@@ -251,6 +253,10 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "data.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
     "data.scenes": ("None or a list of scene ids (ints)", lambda v: v is None or _ints(v)),
     "data.obj_ids": ("None or a list of object ids (ints)", lambda v: v is None or _ints(v)),
+    "data.symmetric_obj_ids": (
+        "None or a list of object ids (ints)",
+        lambda v: v is None or _ints(v),
+    ),
     "data.class_names": (
         "None, a list of names or (ycbv) a classes.txt path",
         lambda v: (
@@ -264,6 +270,7 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "data.rgb_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
     "data.depth_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
     "train.steps": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "eval.depth_crop": ("None, 'garg' or 'eigen'", lambda v: v in (None, "garg", "eigen")),
     "refine.window": (
         "an odd number of pixels ≥ 1 (the window is centred)",
         lambda v: _ints([v]) and v >= 1 and v % 2 == 1,

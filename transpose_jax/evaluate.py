@@ -193,17 +193,17 @@ def _finite_mean(x: np.ndarray) -> float:
 # ------------------------------------------------------------------------------ the run
 
 
-def _pad_batch(batch: dict[str, Any], size: int) -> tuple[dict[str, Any], int]:
-    n = len(batch["id"])
-    if n == size:
-        return batch, n
-    out = {}
-    for k, v in batch.items():
-        if k == "id":
-            out[k] = list(v) + [v[-1]] * (size - n)
-        else:
-            out[k] = np.concatenate([v, np.repeat(v[-1:], size - n, axis=0)])
-    return out, n
+def _depth_errors(
+    gt: np.ndarray, pred: np.ndarray, real: np.ndarray, config: Any
+) -> dict[str, Any]:
+    """``metrics.depth_errors`` of one image ``[H, W]`` (m) over its real (unpadded) pixels, and
+    with ``config.eval.depth_crop`` over that crop of the real region (Garg's or Eigen's KITTI
+    crop: fractions of the image the camera took, not of the padded input)."""
+    crop = config.eval.depth_crop
+    if crop is not None:
+        h, w = int(real.any(axis=1).sum()), int(real.any(axis=0).sum())  # from the top left
+        gt, pred, real = gt[:h, :w], pred[:h, :w], real[:h, :w]
+    return metrics.depth_errors(gt, pred, real, max_depth=float(config.depth.max_depth), crop=crop)
 
 
 def evaluate(
@@ -279,7 +279,7 @@ def evaluate(
     bar = tqdm(total=len(dataset), desc=f"evaluate {split}", unit="img", dynamic_ncols=True)
     with loader:
         for batch in loader:
-            batch, n = _pad_batch(batch, batch_size)
+            batch, n = pipeline.pad_batch(batch, batch_size)
             t0 = time.perf_counter()
             out = jax.device_get(fn(variables, batch["image"], batch["K"], batch["mask"]))
             per_image_s = (time.perf_counter() - t0) / n
@@ -297,12 +297,7 @@ def evaluate(
                         out["depth"][b], gt_depth.shape[::-1], interpolation=cv2.INTER_LINEAR
                     )
                 if has_depth and (gt_depth > 0).any():
-                    errs = metrics.depth_errors(
-                        gt_depth,
-                        pred_depth,
-                        batch["mask"][b],
-                        max_depth=float(config.depth.max_depth),
-                    )
+                    errs = _depth_errors(gt_depth, pred_depth, batch["mask"][b], config)
                     row = {k: float(errs[k]) for k in DEPTH_METRICS}
                     if all(math.isfinite(v) for v in row.values()):
                         depth_rows.append(row)

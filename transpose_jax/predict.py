@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import pathlib
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -528,6 +529,19 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
     return [path]
 
 
+def output_names(paths: Sequence[pathlib.Path]) -> list[str]:
+    """The name each input's outputs take (``<name>.json``, ``_overlay.png``, ``_depth.png``):
+    its stem, or where stems repeat (``000001.png`` of several BOP scenes) its path below the
+    inputs' common folder, joined with ``_`` (``000048_rgb_000001``), so no output overwrites
+    another."""
+    stems = [p.stem for p in paths]
+    if len(set(stems)) == len(stems):
+        return stems
+    resolved = [p.absolute() for p in paths]
+    common = pathlib.Path(os.path.commonpath([p.parent for p in resolved]))
+    return ["_".join(p.relative_to(common).with_suffix("").parts) for p in resolved]
+
+
 def _image_id(path: pathlib.Path) -> int | None:
     return int(path.stem) if path.stem.isdigit() else None
 
@@ -589,12 +603,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         predictor = Predictor(config, args.workdir, score_threshold=args.score_threshold)
         inputs = list_inputs(args.input) if args.input else []
         if args.input:
-            for path in inputs:
+            for path, name in zip(inputs, output_names(inputs), strict=True):
                 K = load_intrinsics(args.intrinsics, _image_id(path))
                 image = read_rgb(path)
                 note = _resize_note(image.shape[:2], predictor.image_size)
                 dets, depth = predictor(image, K)
-                _write(out_dir, path.stem, image, K, dets, depth, predictor.info, note)
+                _write(out_dir, name, image, K, dets, depth, predictor.info, note)
                 log.info("%s: %d detections%s", path.name, len(dets), f" ({note})" if note else "")
             return 0
         return _run_video(args, predictor, out_dir)

@@ -784,24 +784,23 @@ def load_pretrained(
 
 
 def _val_batches(
-    config: ml_collections.ConfigDict, dataset: Any, limit: int | None
+    config: ml_collections.ConfigDict, dataset: Any, limit: int | None, *, pad: bool = False
 ) -> Iterator[Mapping[str, Any]]:
-    """The first ``limit`` (None: all) full batches of the validation split, in order."""
+    """The first ``limit`` (None: all) batches of the validation split, in order: full ones, or
+    with ``pad`` (the refinement's calibration, which should see every object) the last one too,
+    filled up with padding targets (``pipeline.pad_batch``)."""
     from transpose_jax.data import pipeline
 
+    size = int(config.data.batch_size) // jax.process_count()
     loader = pipeline.build_loader(
-        dataset,
-        config.data.to_dict(),
-        train=False,
-        batch_size=int(config.data.batch_size) // jax.process_count(),
-        drop_remainder=True,
+        dataset, config.data.to_dict(), train=False, batch_size=size, drop_remainder=not pad,
         prefetch=1,
-    )
+    )  # fmt: skip
     with loader:
         for i, batch in enumerate(loader):
             if limit is not None and i >= limit:
                 break
-            yield batch
+            yield pipeline.pad_batch(batch, size)[0] if pad else batch
 
 
 @dataclasses.dataclass
@@ -862,6 +861,12 @@ def train(
         )
     task = task if task is not None else build_task(config)
     networks = tuple(sorted(task.modules))
+    for name in ("detector", "depth"):
+        if name not in networks and config.train[f"init_{name}"]:
+            raise config_lib.ConfigError(
+                f"config.train.init_{name}={config.train[f'init_{name}']!r}: "
+                f"config.train.stage={config.train.stage!r} trains no {name} network"
+            )
     data_cfg = config.data.to_dict()
     datasets = dict(datasets or {})
     if "train" not in datasets:
@@ -1026,8 +1031,9 @@ def train(
                     log.info("already trained to step %d (config.train.steps=%d)", start, steps)
                 calibration_file = workdir / "calibration.json"
                 if refinement and (start < steps or not calibration_file.is_file()):
+                    every_val = _val_batches(config, datasets["val"], None, pad=True)
                     calibration = calibrate_refinement(
-                        eval_step, state, _val_batches(config, datasets["val"], None), models,
+                        eval_step, state, every_val, models,
                         mesh, num_classes=int(config.model.num_classes),
                         per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
                     )  # fmt: skip

@@ -105,6 +105,7 @@ class BOPDataset:
         min_visib_fract: float = 0.0,
         obj_ids: Sequence[int] | None = None,
         class_names: Sequence[str] | None = None,
+        symmetric_obj_ids: Sequence[int] | None = None,
         box: str = "visible",
         num_model_points: int = 2048,
         model_seed: int = 0,
@@ -126,6 +127,14 @@ class BOPDataset:
         for o in self.obj_ids:
             if o not in self._info:
                 raise DatasetError(f"{self._info_path}: obj_id {o} requested but absent")
+        self._symmetric_ids = (
+            None if symmetric_obj_ids is None else {int(o) for o in symmetric_obj_ids}
+        )
+        if self._symmetric_ids is not None and not self._symmetric_ids <= set(self._info):
+            absent = sorted(self._symmetric_ids - set(self._info))
+            raise DatasetError(
+                f"{self._info_path}: symmetric obj_ids {absent} requested but absent"
+            )
         if isinstance(class_names, str):
             raise ValueError(f"class_names={class_names!r}: a list of names, one per obj_id")
         if class_names is None:
@@ -195,7 +204,8 @@ class BOPDataset:
     def models(self) -> dict:
         """dict(names, points [C, P, 3] m, symmetric [C], diameter [C] m, meshes); loaded once.
 
-        ``symmetric`` is True when models_info.json lists discrete or continuous symmetries.
+        ``symmetric`` is True for the ``symmetric_obj_ids`` given, else where models_info.json
+        lists discrete or continuous symmetries.
         """
         if self._models is None:
             meshes, symmetric, diameters = [], [], []
@@ -205,7 +215,9 @@ class BOPDataset:
                 d = io.require(entry, "diameter", file=self._info_path, where=where)
                 diameters.append(float(d) / 1000.0)
                 symmetric.append(
-                    bool(entry.get("symmetries_discrete"))
+                    o in self._symmetric_ids
+                    if self._symmetric_ids is not None
+                    else bool(entry.get("symmetries_discrete"))
                     or bool(entry.get("symmetries_continuous"))
                 )
                 path = self._models_dir / f"obj_{o:06d}.ply"

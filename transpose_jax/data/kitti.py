@@ -13,7 +13,8 @@ Two layouts:
   selected by an Eigen-split list in either common format: BTS/AdaBins lines
   ``<image path> <depth path | None> <focal>`` or monodepth2 lines ``<date>/<drive> <frame> l|r``.
 
-``object`` — the object/odometry benchmarks' frames, which ship no depth PNGs::
+``object`` — the 3D object benchmark's frames (``training/`` or ``testing/``), which ship no
+depth PNGs (the odometry benchmark's ``sequences/`` layout is not read)::
 
     root/image_2/<id>.png, root/velodyne/<id>.bin, root/calib/<id>.txt (P2, R0_rect, Tr_velo_to_cam)
 

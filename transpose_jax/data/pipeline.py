@@ -311,6 +311,24 @@ def collate(examples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return batch
 
 
+def pad_batch(batch: Mapping[str, Any], size: int) -> tuple[dict[str, Any], int]:
+    """A short (last) batch filled up to ``size`` with copies of its last image whose targets are
+    padding (``valid`` False), so a jitted step keeps one shape and the copies add no object;
+    returns (batch, the number of real images)."""
+    n = len(batch["id"])
+    out = dict(batch)
+    if n == size:
+        return out, n
+    for k, v in batch.items():
+        if k == "id":
+            out[k] = list(v) + [v[-1]] * (size - n)
+        else:
+            out[k] = np.concatenate([v, np.repeat(v[-1:], size - n, axis=0)])
+    if "valid" in out:
+        out["valid"][n:] = False
+    return out, n
+
+
 class Loader:
     """Deterministic, shardable, resumable batch iterator with background prefetch.
 
@@ -618,6 +636,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
             min_visib_fract=_cfg_get(data_cfg, "min_visib_fract", 0.0),
             obj_ids=_cfg_get(data_cfg, "obj_ids"),
             class_names=_cfg_get(data_cfg, "class_names"),
+            symmetric_obj_ids=_cfg_get(data_cfg, "symmetric_obj_ids"),
             box=_cfg_get(data_cfg, "box", "visible"),
         )
     if kind == "ycbv":
