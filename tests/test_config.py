@@ -111,6 +111,16 @@ def test_values_the_defaults_cannot_type_are_checked_at_load(override, message, 
     assert cfg.load_config(CONFIGS[0].parent / "tiny.py", ["data.scenes=[1, 2]"]).data.scenes
 
 
+def test_augmentation_strengths_override_one_by_one(tmp_path):
+    tiny = CONFIGS[0].parent / "tiny.py"
+    c = cfg.load_config(tiny, ["data.augment.brightness=0.4", "data.augment.hue=0.05"])
+    assert c.data.augment.to_dict() == {"brightness": 0.4, "hue": 0.05}  # the rest: defaults
+    (tmp_path / "config.json").write_text(c.to_json())
+    assert cfg.load_run_config(tmp_path).data.augment.to_dict() == {"brightness": 0.4, "hue": 0.05}
+    with pytest.raises(cfg.ConfigError, match=r"config\.data\.augment is False"):
+        cfg.load_config(tiny, ["data.augment=false", "data.augment.brightness=0.4"])
+
+
 def test_missing_file_and_missing_get_config(tmp_path):
     with pytest.raises(cfg.ConfigError, match="config file not found"):
         cfg.load_config(tmp_path / "nope.py")

@@ -380,6 +380,15 @@ def apply_override(config: ml_collections.ConfigDict, item: str) -> None:
         last = depth == len(parts) - 1
         if free and last and isinstance(node, ml_collections.ConfigDict) and part not in node:
             break
+        if free and depth == len(parts) - 2 and isinstance(node.get(part), bool):
+            # data.augment=True (the default strengths) takes a strength as its own section.
+            if not node[part]:
+                raise ConfigError(
+                    f"config.{key}: config.{'.'.join(parts[:-1])} is False (off); drop the "
+                    "override or turn it on"
+                )
+            with node.ignore_type():
+                node[part] = ml_collections.ConfigDict()
         if not isinstance(node, ml_collections.ConfigDict) or part not in node:
             where = ".".join(parts[:depth])
             valid = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
