@@ -106,6 +106,19 @@ def test_resize_updates_K_and_boxes(mode, hw):
     np.testing.assert_allclose(box_centres[inside], centres[inside], atol=1e-6)
 
 
+def test_objects_outside_the_crop_window_are_left_out_with_a_warning(caplog, monkeypatch):
+    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "warned": False})
+    rec = _record(0, n=2, hw=(60, 240))  # cropped to its middle third
+    rec["boxes"] = np.array([[2.0, 10, 30, 40], [110, 10, 130, 40]])  # left edge; centre
+    with caplog.at_level(logging.DEBUG, logger="transpose_jax.data.pipeline"):
+        out, _ = resize(rec, (60, 80), "crop")
+        resize(rec, (60, 80), "crop")
+    assert len(out["boxes"]) == len(out["labels"]) == 1
+    levels = [r.levelno for r in caplog.records if "outside the crop window" in r.message]
+    assert levels == [logging.WARNING, logging.DEBUG]  # once loud, then quiet
+    assert "2 so far" in caplog.records[-1].message
+
+
 def test_resize_image_content_and_depth():
     rec = _record(1, n=1)
     rec["image"][:] = 0

@@ -124,6 +124,10 @@ def model_arrays(models: Mapping[str, Any], num_points: int, seed: int) -> dict[
     )
 
 
+#: Objects ``resize`` left out of crop windows in this process (the first time warns).
+_CROPPED = {"objects": 0, "warned": False}
+
+
 def resize(
     record: Mapping[str, Any], image_size: tuple[int, int], mode: str = "fit"
 ) -> tuple[dict, tuple[int, int]]:
@@ -171,7 +175,13 @@ def resize(
     bxs = np.asarray(record["boxes"], dtype=np.float64).reshape(-1, 4) * scale4 + offset4
     keep = (bxs[:, 2] >= 0) & (bxs[:, 3] >= 0) & (bxs[:, 0] <= rw - 1) & (bxs[:, 1] <= rh - 1)
     if not keep.all():
-        log.debug("%s: %d objects outside the crop window removed", record["id"], (~keep).sum())
+        _CROPPED["objects"] += int((~keep).sum())
+        level = logging.WARNING if not _CROPPED["warned"] else logging.DEBUG
+        _CROPPED["warned"] = True
+        log.log(level, "%s: %d objects outside the crop window of data.resize_mode='crop' left "
+                "out (no loss in training, not scored in evaluation; %d so far; later ones are "
+                "logged at debug level); data.resize_mode='fit' keeps every object",
+                record["id"], (~keep).sum(), _CROPPED["objects"])  # fmt: skip
     bxs = np.clip(bxs, 0, [rw - 1, rh - 1, rw - 1, rh - 1])
     out = dict(
         id=record["id"],
