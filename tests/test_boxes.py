@@ -30,3 +30,11 @@ def test_giou_finite_for_degenerate_boxes():
     for x, y in [(z, z), (point, z), (z, np.array([[0.0, 0.0, 1.0, 1.0]]))]:
         g = np.asarray(boxes.generalized_box_iou(x, y))
         assert np.isfinite(g).all() and (g >= -1 - 1e-6).all() and (g <= 1 + 1e-6).all()
+
+
+def test_boxes_scale_to_the_real_region_of_a_padded_input():
+    b = np.array([[[0.5, 0.5, 0.5, 1.0]]])  # centred, half as wide as the image, as tall
+    mask = np.zeros((1, 60, 80), bool)
+    mask[0, :40, :80] = True  # an 80 x 40 image padded to 80 x 60
+    np.testing.assert_allclose(boxes.to_real_pixels(b, mask, (60, 80))[0, 0], [20, 0, 60, 40])
+    np.testing.assert_allclose(boxes.to_real_pixels(b, None, (60, 80))[0, 0], [20, 0, 60, 60])

@@ -28,6 +28,20 @@ def xyxy_to_cxcywh(b: ArrayLike) -> jnp.ndarray:
     return jnp.stack([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1], axis=-1)
 
 
+def to_real_pixels(b: ArrayLike, mask: ArrayLike | None, image_hw: tuple[int, int]) -> jnp.ndarray:
+    """The model's normalised cxcywh boxes ``[B, N, 4]`` (fractions of the real image, the
+    unpadded region of ``mask`` bool ``[B, H, W]``, which starts at the top left; None: the whole
+    ``image_hw``) -> pixel xyxy ``[B, N, 4]`` of the padded input."""
+    b = jnp.asarray(b)
+    if mask is None:
+        real_hw = jnp.broadcast_to(jnp.asarray(image_hw, jnp.float32), (b.shape[0], 2))
+    else:
+        mask = jnp.asarray(mask)
+        real_hw = jnp.stack([mask.any(2).sum(1), mask.any(1).sum(1)], -1).astype(jnp.float32)
+    scale = jnp.concatenate([real_hw[:, ::-1], real_hw[:, ::-1]], -1)[:, None, :]
+    return cxcywh_to_xyxy(b) * scale
+
+
 def box_area(b: ArrayLike) -> jnp.ndarray:
     """Area of xyxy boxes ``[..., 4]`` -> ``[...]``; inverted boxes count as zero area."""
     b = jnp.asarray(b)

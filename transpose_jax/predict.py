@@ -72,7 +72,7 @@ def make_predict_fn(
         raise ValueError("make_predict_fn: give a detector, a depth network or both")
 
     def predict(variables, image, K, mask=None):
-        b, h, w, _ = image.shape
+        h, w = image.shape[1:3]
         if depth_net is not None:
             depth = depth_net.apply(variables["depth"], image, train=False)
             if detector is None:
@@ -80,12 +80,7 @@ def make_predict_fn(
         out = detector.apply(variables["detector"], image, mask, train=False, K=K)
         probs = jax.nn.softmax(out["logits"], axis=-1)[..., :-1]
         scores, labels = probs.max(-1), probs.argmax(-1).astype(jnp.int32)
-        if mask is None:
-            real_hw = jnp.broadcast_to(jnp.asarray([h, w], jnp.float32), (b, 2))
-        else:
-            real_hw = jnp.stack([mask.any(2).sum(1), mask.any(1).sum(1)], -1).astype(jnp.float32)
-        scale = jnp.concatenate([real_hw[:, ::-1], real_hw[:, ::-1]], -1)[:, None, :]
-        xyxy = box_ops.cxcywh_to_xyxy(out["boxes"]) * scale
+        xyxy = box_ops.to_real_pixels(out["boxes"], mask, (h, w))
         t2 = out["t"]
         if depth_net is None:
             t, t1, ok = t2, t2, jnp.zeros(t2.shape[:2], bool)

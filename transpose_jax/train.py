@@ -439,11 +439,8 @@ def _refinement_inputs(
 
     out, depth = outputs["detector"], outputs["depth"]
     h, w = batch["image"].shape[1:3]
-    mask = batch["mask"]
-    real_hw = jnp.stack([mask.any(2).sum(1), mask.any(1).sum(1)], -1).astype(jnp.float32)
-    scale = jnp.concatenate([real_hw[:, ::-1], real_hw[:, ::-1]], -1)[:, None, :]
     boxes = jnp.take_along_axis(out["boxes"], best[..., None], axis=1)  # [B, M, 4] cxcywh
-    xyxy = box_ops.cxcywh_to_xyxy(boxes) * scale
+    xyxy = box_ops.to_real_pixels(boxes, batch["mask"], (h, w))
     t1, ok = jax.vmap(
         lambda bx, d, k: refine.translation_from_depth(
             bx, d, k, (h, w), window=task.refine_window, return_valid=True
