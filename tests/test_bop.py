@@ -254,6 +254,21 @@ def broken(bop_root, tmp_path) -> pathlib.Path:
     return root
 
 
+def test_records_without_masks_read_no_mask_file(broken, ds):
+    """masks=False (the training pipeline's reader): the same record without ``masks``, and the
+    mask_visib PNGs are never opened."""
+    for folder in (broken / "test").glob("*/mask_visib"):
+        shutil.rmtree(folder)
+    light = BOPDataset(broken, "test", class_names=ds.class_names, masks=False)
+    for i in range(len(ds)):
+        full, record = ds[i], light[i]
+        assert "masks" not in record and set(full) - set(record) == {"masks"}
+        for key in ("labels", "R", "t", "boxes", "visib_fract", "depth", "image"):
+            np.testing.assert_array_equal(record[key], full[key])
+    with pytest.raises(DatasetError, match="mask_visib"):
+        BOPDataset(broken, "test")[0]
+
+
 def _scene(root: pathlib.Path, name: str) -> pathlib.Path:
     return root / "test" / "000001" / f"scene_{name}.json"
 

@@ -68,7 +68,7 @@ class BOPDataset:
     [H, W] m (0 = invalid), K float64 [3, 3], labels int64 [n] (class ids), R float64 [n, 3, 3],
     t float64 [n, 3] m (``x_cam = R x_model + t``), boxes float64 [n, 4] pixel xyxy
     (``[x, y, x + w, y + h]`` of BOP's ``bbox_visib`` or ``bbox_obj``), masks bool [n, H, W]
-    (visible masks), visib_fract float64 [n]).
+    (visible masks; absent with ``masks=False``), visib_fract float64 [n]).
 
     An object is a target when its ``obj_id`` is one of ``obj_ids``, its visib_fract is at least
     ``min_visib_fract`` and it has a visible pixel (BOP writes ``bbox_visib = -1`` for fully
@@ -85,10 +85,15 @@ class BOPDataset:
       class_names: names aligned with ``obj_ids``; default from ``root/classes.json``
         (``{"<obj_id>": name}``, written by :mod:`transpose_jax.data.synthetic`) when present,
         else ``obj_XXXXXX``.
+      symmetric_obj_ids: the object ids trained and scored as symmetric (``models["symmetric"]``);
+        default: those with ``symmetries_discrete`` or ``symmetries_continuous`` in
+        models_info.json.
       box: ``visible`` (``bbox_visib``, the default) or ``full`` (``bbox_obj``, amodal).
       num_model_points: points per class in ``models["points"]`` (uniform on the surface).
       model_seed: seed of that sampling.
       models_dir: the models folder inside ``root`` (``models``, ``models_eval``, …).
+      masks: decode the ``mask_visib`` PNGs into ``masks``; False leaves them unread (the
+        training and evaluation pipeline, which uses the boxes and ``visib_fract``).
     Raises:
       DatasetError: a missing folder or file, or a malformed models_info.json; per record, a
         missing/corrupt image, a depth PNG of the wrong dtype or size, a scene JSON missing a
@@ -110,12 +115,14 @@ class BOPDataset:
         num_model_points: int = 2048,
         model_seed: int = 0,
         models_dir: str = "models",
+        masks: bool = True,
     ) -> None:
         self.root = pathlib.Path(root)
         self.split = split
         if box not in BOX_SOURCES:
             raise ValueError(f"box={box!r}: expected one of {BOX_SOURCES}")
         self.box = box
+        self.read_masks = bool(masks)
         self.min_visib_fract = float(min_visib_fract)
         self._models_dir = self.root / models_dir
         self._info_path = self._models_dir / "models_info.json"
@@ -284,16 +291,16 @@ class BOPDataset:
             x, y, bw, bh = io.require_array(info, field, (4,), file=files["gt_info"], where=w)
             R = io.require_array(gt, "cam_R_m2c", (3, 3), file=files["gt"], where=w)
             t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w)
-            mask_path = scene["dir"] / "mask_visib" / f"{im:06d}_{k:06d}.png"
-            mask = io.read_label_png(mask_path, shape=hw, what="mask_visib") > 0
+            if self.read_masks:
+                mask_path = scene["dir"] / "mask_visib" / f"{im:06d}_{k:06d}.png"
+                masks.append(io.read_label_png(mask_path, shape=hw, what="mask_visib") > 0)
             labels.append(self._class_of[obj_id])
             Rs.append(R)
             ts.append(t / 1000.0)
             boxes.append([x, y, x + bw, y + bh])
-            masks.append(mask)
             fracs.append(frac)
         n = len(labels)
-        return dict(
+        record = dict(
             id=f"{self.split}/{s:06d}/{im:06d}",
             image=image,
             depth=depth,
@@ -302,6 +309,8 @@ class BOPDataset:
             R=np.asarray(Rs, dtype=np.float64).reshape(n, 3, 3),
             t=np.asarray(ts, dtype=np.float64).reshape(n, 3),
             boxes=np.asarray(boxes, dtype=np.float64).reshape(n, 4),
-            masks=np.asarray(masks, dtype=bool).reshape(n, *hw),
             visib_fract=np.asarray(fracs, dtype=np.float64).reshape(n),
         )
+        if self.read_masks:
+            record["masks"] = np.asarray(masks, dtype=bool).reshape(n, *hw)
+        return record

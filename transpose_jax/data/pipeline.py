@@ -573,8 +573,9 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
     ``data.dataset`` selects the reader:
 
     - ``bop``: ``BOPDataset(root, split, scenes, image_ids, min_visib_fract, obj_ids,
-      class_names, box)``; ``split`` is the BOP split folder (``test``, ``train_pbr``, …),
-      optionally with its own scenes (``train_real:44-47``, :func:`split_scenes`).
+      class_names, symmetric_obj_ids, box, masks=False)``; ``split`` is the BOP split folder
+      (``test``, ``train_pbr``, …), optionally with its own scenes (``train_real:44-47``,
+      :func:`split_scenes`).
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
       classes, symmetric, box, min_visib_fract)``.
     - ``kitti``: ``KITTIDepth(root, files=split_files[split] or root/<split>.txt, depth_root,
@@ -648,6 +649,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
             class_names=_cfg_get(data_cfg, "class_names"),
             symmetric_obj_ids=_cfg_get(data_cfg, "symmetric_obj_ids"),
             box=_cfg_get(data_cfg, "box", "visible"),
+            masks=False,  # the pipeline uses boxes and visib_fract: no mask PNG decoded
         )
     if kind == "ycbv":
         frames = split_files.get(split, root / "image_sets" / f"{split}.txt")
