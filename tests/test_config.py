@@ -119,6 +119,8 @@ def test_augmentation_strengths_override_one_by_one(tmp_path):
     assert cfg.load_run_config(tmp_path).data.augment.to_dict() == {"brightness": 0.4, "hue": 0.05}
     with pytest.raises(cfg.ConfigError, match=r"config\.data\.augment is False"):
         cfg.load_config(tiny, ["data.augment=false", "data.augment.brightness=0.4"])
+    with pytest.raises(cfg.ConfigError, match=r"config\.data\.augment=.*blur.*strengths ≥ 0"):
+        cfg.load_config(tiny, ["data.augment.blur=0.4"])  # not a strength the loader knows
 
 
 def test_missing_file_and_missing_get_config(tmp_path):

@@ -240,6 +240,16 @@ def _number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
+def _augment(value: Any) -> bool:
+    if isinstance(value, bool):
+        return True
+    from transpose_jax.data.pipeline import DEFAULT_AUGMENT
+
+    return hasattr(value, "items") and all(
+        k in DEFAULT_AUGMENT and _number(v) and v >= 0 for k, v in value.items()
+    )
+
+
 #: Values whose type or range the defaults cannot show (``None`` defaults, tuples of a fixed
 #: length, odd sizes): what each must be, and the test. Checked when a config is loaded, so a bad
 #: value fails at once, not in the loader or after minutes of training.
@@ -251,6 +261,10 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: _ints(v, 3) and min(v) >= 0,
     ),
     "data.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "data.augment": (
+        "True, False, or strengths ≥ 0 named brightness, contrast, saturation, hue, noise",
+        _augment,
+    ),
     "data.scenes": ("None or a list of scene ids (ints)", lambda v: v is None or _ints(v)),
     "data.obj_ids": ("None or a list of object ids (ints)", lambda v: v is None or _ints(v)),
     "data.symmetric_obj_ids": (
@@ -288,7 +302,8 @@ def check_values(config: ml_collections.ConfigDict) -> None:
         section, name = key.split(".")
         value = config[section][name]
         if not ok(value):
-            raise ConfigError(f"config.{key}={value!r}: must be {what}")
+            shown = value.to_dict() if isinstance(value, ml_collections.ConfigDict) else value
+            raise ConfigError(f"config.{key}={shown!r}: must be {what}")
 
 
 #: Sections whose keys are the user's own names (loss terms, split names) or checked where they
