@@ -194,6 +194,23 @@ def test_run_config_round_trips_with_types(tmp_path):
     assert from_cli.train.steps == 9
 
 
+def test_the_coords_term_needs_the_coordinate_head_and_the_object_map():
+    """A ``coords`` weight is refused at load unless the RoI head predicts coordinates and the
+    batches carry the object map; the message gives the missing flags."""
+    long = CONFIGS[0].parent / "fruit_long.py"  # rotation_input="roi" already
+    with pytest.raises(cfg.ConfigError, match=(
+        r"loss.weights.coords=1.0: the dense coordinate loss needs --config.model.roi_coords=True, "
+        r"--config.data.object_map=True"
+    )):  # fmt: skip
+        cfg.load_config(long, ["loss.weights.coords=1.0"])
+    with pytest.raises(cfg.ConfigError, match=r"needs --config.model.rotation_input='roi', --co"):
+        cfg.load_config(CONFIGS[0].parent / "tiny.py", ["loss.weights.coords=1.0"])
+    c = cfg.load_config(
+        long, ["loss.weights.coords=1.0", "model.roi_coords=True", "data.object_map=True"]
+    )
+    assert c.loss.weights.coords == 1.0 and c.model.roi_coords and c.data.object_map
+
+
 def test_a_new_loss_weight_joins_a_derived_config_and_its_saved_run(tmp_path):
     # fruit_long.py builds on fruit_synthetic.py, whose load_config has locked the config.
     c = cfg.load_config(

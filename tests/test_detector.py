@@ -202,6 +202,7 @@ def test_train_mode_needs_a_dropout_rng():
         (dict(rotation_input="roi", roi_level="C4"), (1, 64, 64, 3), {}, "roi_level='C4'"),
         (dict(rotation_input="roi", roi_blocks=0), (1, 64, 64, 3), {}, "roi_blocks=0"),
         (dict(rotation_input="roi", roi_size=12, roi_blocks=3), (1, 64, 64, 3), {}, "roi_size=12"),
+        (dict(roi_coords=True), (1, 64, 64, 3), {}, "set rotation_input='roi' too"),
         (dict(query_selection="anchors"), (1, 64, 64, 3), {}, "query_selection='anchors'"),
         (
             dict(query_selection="encoder", d_model=36, num_heads=4),
@@ -260,3 +261,25 @@ def test_roi_rotation_input_reads_the_box_features(level, head, shapes):
 
     grads = jax.jit(jax.grad(rotation_sum))(variables["params"])
     assert float(jnp.abs(grads["rotation_roi"]["conv_0"]["kernel"]).max()) > 0
+
+
+def test_roi_coords_predicts_a_coordinate_map_the_rotation_reads():
+    """roi_coords: a 1x1 convolution after the RoI head's first one gives 3 coordinates at each
+    of the S x S samples (``coords`` of every decoder layer), and the next convolution reads
+    them beside the features, so the rotation depends on them."""
+    model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": "C2", "roi_coords": True})
+    image = jnp.asarray(np.random.default_rng(3).normal(size=(2, 64, 64, 3)), jnp.float32)
+    variables = jax.jit(model.init)(jax.random.key(0), image)
+    roi = variables["params"]["rotation_roi"]
+    assert roi["coords"]["kernel"].shape == (1, 1, 8, 3)
+    assert roi["conv_1"]["kernel"].shape == (3, 3, 8 + 3, 8)  # features and coordinates
+    apply = jax.jit(model.apply)
+    out = apply(variables, image)
+    assert out["coords"].shape == (2, 5, 8, 8, 3) and out["coords"].dtype == jnp.float32
+    assert out["aux"]["coords"].shape == (TINY["num_decoder_layers"] - 1, 2, 5, 8, 8, 3)
+    changed = jax.tree.map(lambda x: x, variables)
+    changed["params"]["rotation_roi"]["coords"]["bias"] = roi["coords"]["bias"] + 1.0
+    other = apply(changed, image)
+    assert np.abs(np.asarray(other["coords"]) - np.asarray(out["coords"])).max() > 0.5
+    assert np.abs(np.asarray(other["R"]) - np.asarray(out["R"])).max() > 1e-5
+    np.testing.assert_array_equal(other["boxes"], out["boxes"])

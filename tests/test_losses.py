@@ -441,3 +441,94 @@ def test_bad_configuration_names_the_valid_choices(data):
         trace(matcher={"cost_box": 1.0})
     with pytest.raises(ValueError, match="pose term needs models"):
         trace(models=None)
+
+
+def _coordinate_scene():
+    """Two 32 x 40 images with a sloped depth plane: image 0 shows target 0 on its left half and
+    target 1 on its right half; image 1 shows target 0 (of the symmetric class 1) everywhere, so
+    its target 1 is seen nowhere."""
+    rng = np.random.default_rng(7)
+    b, h, w, m, s = 2, 32, 40, 2, 4
+    K = np.array([[50.0, 0, 19.5], [0, 50.0, 15.5], [0, 0, 1]], np.float32)
+    u = np.arange(w, dtype=np.float32)
+    depth = np.broadcast_to(0.5 + 0.01 * u, (b, h, w)).astype(np.float32).copy()
+    depth[0, :, 7] = 0.0  # no depth there (a sampled column): not a target sample
+    obj_map = np.zeros((b, h, w), np.int16)
+    obj_map[0, :, 20:] = 1
+    targets = dict(
+        labels=np.array([[0, 2], [1, 0]], np.int32),
+        boxes=random_boxes(rng, b, m),
+        R=rotations(rng, b, m),
+        t=np.concatenate([rng.normal(0, 0.05, (b, m, 2)), np.full((b, m, 1), 0.5)], -1).astype(
+            np.float32
+        ),
+        valid=np.ones((b, m), bool),
+        obj_map=obj_map,
+        depth=depth,
+        K=np.broadcast_to(K, (b, 3, 3)).copy(),
+        mask=np.ones((b, h, w), bool),
+    )
+    # Query boxes (cx, cy, w, h), normalised: image 0's queries 0 and 1 over each half.
+    boxes = np.array(
+        [[[0.25, 0.5, 0.5, 0.8], [0.75, 0.5, 0.5, 0.8], [0.5, 0.5, 0.2, 0.2]]] * 2, np.float32
+    )
+    radius = np.array([0.05, 0.04, 0.1], np.float32)
+    directions = rng.normal(size=(3, 16, 3))
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    points = (directions * radius[:, None, None]).astype(np.float32)  # every point at the radius
+    models = dict(points=points, symmetric=np.array([False, True, False]))
+    return targets, boxes, models, (h, w, s)
+
+
+def test_coordinate_term_compares_the_seen_surface_in_model_coordinates():
+    targets, boxes, models, (h, w, s) = _coordinate_scene()
+    idx = np.array([[0, 1], [2, 0]], np.int32)
+    gt = np.zeros((2, 3, s, s, 3), np.float32)
+    seen = np.zeros((2, 3, s, s), bool)
+    K_inv = np.linalg.inv(targets["K"][0])
+    for bi in range(2):
+        for mi in range(2):
+            q = idx[bi, mi]
+            cx, cy, bw, bh = boxes[bi, q]
+            steps = (np.arange(s) + 0.5) / s - 0.5
+            rows = np.floor((cy + bh * steps) * h).astype(int)
+            cols = np.floor((cx + bw * steps) * w).astype(int)
+            for i, r in enumerate(rows):
+                for j, c in enumerate(cols):
+                    z = targets["depth"][bi, r, c]
+                    cam = z * K_inv @ np.array([c, r, 1.0])
+                    model = targets["R"][bi, mi].T @ (cam - targets["t"][bi, mi])
+                    gt[bi, q, i, j] = (
+                        model
+                        / np.linalg.norm(models["points"][targets["labels"][bi, mi]], axis=-1).max()
+                    )
+                    seen[bi, q, i, j] = targets["obj_map"][bi, r, c] == mi and z > 0
+    assert seen[0, 0].sum() == 12 and seen[0, 1].all() and not seen[1, 0].any()  # column 7
+    # The truth plus 0.1 on every channel where the target is seen, anything elsewhere: 0.3 per
+    # target that counts — image 0's two; image 1's are symmetric or seen nowhere — over 4 targets.
+    coords = np.where(seen[..., None], gt + 0.1, 7.0).astype(np.float32)
+    outputs = dict(coords=coords, boxes=boxes)
+    run = jax.jit(
+        lambda o, t, m, i: losses.hungarian_loss(o, t, i, weights={"coords": 2.0}, models=m)
+    )
+    _, logs = run(outputs, targets, models, idx)
+    np.testing.assert_allclose(logs["coords"], 2 * 0.3 / 4, rtol=1e-4)
+    np.testing.assert_allclose(logs["coords_weighted"], 2 * 2 * 0.3 / 4, rtol=1e-4)
+    # The gradient reaches the seen samples of the counted targets only.
+    grad = jax.grad(
+        lambda c: losses.hungarian_loss(
+            {**outputs, "coords": c}, targets, idx, weights={"coords": 1.0}, models=models
+        )[0]
+    )(jnp.asarray(coords))
+    counted = np.zeros_like(seen)
+    counted[0, :2] = seen[0, :2]
+    np.testing.assert_array_equal(np.abs(np.asarray(grad)).sum(-1) > 0, counted)
+    with pytest.raises(ValueError, match="targets lack obj_map"):
+        losses.hungarian_loss(
+            outputs, {k: v for k, v in targets.items() if k != "obj_map"}, idx,
+            weights={"coords": 1.0}, models=models,
+        )  # fmt: skip
+    with pytest.raises(ValueError, match=r"model\.roi_coords=True"):
+        losses.hungarian_loss(
+            dict(boxes=boxes), targets, idx, weights={"coords": 1.0}, models=models
+        )

@@ -171,6 +171,37 @@ def test_overflow_keeps_most_visible_with_warning(caplog):
         make_example(rec, image_size=(60, 80), max_objects=3, overflow="error")
 
 
+def test_object_map_follows_the_masks_through_resize_crop_and_overflow(caplog):
+    """obj_map: each pixel's object index among the kept, padded targets (−1: none), resized
+    with the image; objects a crop or the overflow drops are −1 and the rest renumbered."""
+    rec = _record(5, n=3, hw=(60, 240))
+    rec["masks"][0, 10:20, 10:20] = True  # left edge: outside the crop window below
+    rec["masks"][1, 30:40, 100:110] = True
+    rec["masks"][2, 30:50, 130:140] = True
+    rec["boxes"] = np.array([[10.0, 10, 19, 19], [100, 30, 109, 39], [130, 30, 139, 49]])
+    ex = make_example(rec, image_size=(30, 120), max_objects=4, object_map=True)
+    assert ex["obj_map"].dtype == np.int16 and ex["obj_map"].shape == (30, 120)
+    for k in range(3):  # half size, nearest: the same squares at half the coordinates
+        rows, cols = np.nonzero(ex["obj_map"] == k)
+        y0, y1, x0, x1 = (np.array(rec["boxes"][k])[[1, 3, 0, 2]] // 2).astype(int)
+        assert (rows.min(), rows.max(), cols.min(), cols.max()) == (y0, y1, x0, x1)
+    assert (ex["obj_map"] >= 0).sum() == (25 + 25 + 50) and ex["obj_map"].min() == -1
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.pipeline"):
+        crop = make_example(rec, image_size=(60, 80), max_objects=4, object_map=True,
+                            resize_mode="crop")  # fmt: skip
+    assert crop["valid"].sum() == 2 and set(np.unique(crop["obj_map"])) == {-1, 0, 1}
+    assert (crop["obj_map"] == 0).sum() == 100 and (crop["obj_map"] == 1).sum() == 200
+    rec["visib_fract"] = np.array([0.9, 0.1, 0.5])
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.pipeline"):
+        kept = make_example(rec, image_size=(60, 240), max_objects=2, object_map=True)
+    np.testing.assert_allclose(kept["t"], rec["t"][[0, 2]].astype(np.float32))
+    assert (kept["obj_map"] == 0).sum() == 100 and (kept["obj_map"] == 1).sum() == 200
+    assert "obj_map" not in make_example(rec, image_size=(60, 80), max_objects=4)
+    del rec["masks"]
+    with pytest.raises(ValueError, match=r"rec005: data\.object_map=True needs the visible masks"):
+        make_example(rec, image_size=(60, 80), max_objects=4, object_map=True)
+
+
 def test_colour_jitter_training_only_and_deterministic(records):
     def first(**kw):
         with _loader(records, **kw) as loader:

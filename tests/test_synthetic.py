@@ -610,3 +610,33 @@ def test_round_trip_through_the_bop_reader(dataset):
             x, y, w, h = infos[k]["bbox_visib"]
             assert np.allclose(record["boxes"][j], [x, y, x + w, y + h])
             assert record["visib_fract"][j] == pytest.approx(infos[k]["visib_fract"])
+
+
+def test_object_map_and_depth_give_points_on_the_model_surface(dataset):
+    """The ``coords`` loss target: each sample of a ground-truth box that the object map assigns
+    to the object, back-projected with the rendered depth and mapped into the model frame, lies
+    on that object's mesh (within the spacing of the 4,000 points it is compared with)."""
+    import jax.numpy as jnp
+
+    from transpose_jax import losses
+    from transpose_jax.data import pipeline
+    from transpose_jax.models.roi import roi_grid, unpadded_size
+
+    ds = bop.BOPDataset(dataset, "train", masks=True)
+    points = pipeline.model_arrays(ds.models, 4000, 0)["points"]
+    examples = [pipeline.make_example(ds[i], image_size=(96, 128), max_objects=5, object_map=True)
+                for i in range(len(ds))]  # fmt: skip
+    batch = pipeline.collate(examples)
+    mask = jnp.asarray(batch["mask"])
+    ys, xs = roi_grid(jnp.asarray(batch["boxes"]), unpadded_size(mask.shape, mask), 8)
+    model, valid = losses.surface_coordinates(
+        batch["obj_map"], batch["depth"], batch["K"], batch["R"], batch["t"], ys, xs
+    )
+    model, valid = np.asarray(model), np.asarray(valid) & batch["valid"][..., None, None]
+    assert valid.sum() > 300
+    dist = []
+    for b, m in zip(*np.nonzero(valid.any((-2, -1))), strict=True):
+        seen = model[b, m][valid[b, m]]
+        dist.append(cdist(seen, points[batch["labels"][b, m]]).min(1))
+    dist = np.concatenate(dist)
+    assert np.median(dist) < 0.002 and dist.max() < 0.005, (np.median(dist), dist.max())

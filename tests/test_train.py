@@ -63,11 +63,13 @@ class BoxesDataset:
         n = int(rng.integers(1, 4))
         image = np.full((64, 64, 3), 40, np.uint8)
         labels = rng.integers(0, self.num_classes, n)
-        boxes = []
+        boxes, masks = [], np.zeros((n, 64, 64), bool)
         for j in range(n):
             x1, y1 = rng.integers(0, 44, 2)
             w, h = rng.integers(10, 20, 2)
             image[y1 : y1 + h, x1 : x1 + w] = (60 + 40 * labels[j], 200 - 30 * labels[j], 120)
+            masks[:, y1 : y1 + h, x1 : x1 + w] = False  # the later rectangle covers the earlier
+            masks[j, y1 : y1 + h, x1 : x1 + w] = True
             boxes.append([x1, y1, x1 + w - 1, y1 + h - 1])
         q = rng.normal(size=(n, 4))
         q /= np.linalg.norm(q, axis=-1, keepdims=True)
@@ -89,7 +91,7 @@ class BoxesDataset:
             R=R,
             t=t,
             boxes=np.asarray(boxes, np.float64),
-            masks=np.zeros((n, 64, 64), bool),
+            masks=masks,
             visib_fract=np.ones(n),
         )
 
@@ -331,6 +333,30 @@ def test_own_loss_term_joins_training_by_name(tiny):
         state.params, state.batch_stats,
     )  # fmt: skip
     assert {"centre", "centre_weighted", "centre_aux_0"} <= set(metrics), sorted(metrics)
+
+
+def test_the_coords_term_reads_the_object_map_of_the_batch():
+    """loss.weights.coords with the RoI head's coordinates and data.object_map: the loader's
+    obj_map reaches the term through the device batch, for the final and auxiliary layers."""
+    coords = ("loss.weights.coords=1.0", "model.rotation_input=roi", "model.roi_coords=True",
+              "data.object_map=True")  # fmt: skip
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *coords))
+    task = train_lib.build_task(config)
+    mesh = train_lib.make_mesh()
+    ds = BoxesDataset(n=2)
+    with pipeline.build_loader(ds, config.data.to_dict(), train=False) as loader:
+        host = next(iter(loader))
+    assert host["obj_map"].shape == (2, 64, 64) and (host["obj_map"] >= 0).any()
+    batch = train_lib.device_batch(host, mesh)
+    models = train_lib.device_models(pipeline.model_arrays(ds.models, 64, 0), mesh)
+    state = train_lib.abstract_state(task, mesh)  # traced, not compiled
+    _, metrics, _ = jax.eval_shape(
+        lambda p, s: train_lib.forward_losses(
+            task, p, s, batch, models, jax.random.key(0), train=False
+        ),
+        state.params, state.batch_stats,
+    )  # fmt: skip
+    assert {"coords", "coords_weighted", "coords_aux_0"} <= set(metrics), sorted(metrics)
 
 
 def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):

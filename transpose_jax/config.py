@@ -108,6 +108,7 @@ def default_config() -> ml_collections.ConfigDict:
         num_threads=2,  # loader worker threads (decoding and resizing release the GIL)
         resize_mode="fit",  # fit (keep aspect, pad bottom/right) | crop (cover, centre crop)
         overflow="keep_most_visible",  # > max_objects: keep the most visible (warns) | error
+        object_map=False,  # batches carry obj_map from the visible masks (the coords loss term)
         # Reader options (None = the reader's default); see data/pipeline.build_dataset.
         scenes=None,  # bop: scene ids to read
         image_ids=None,  # bop: (scene, image) pairs or a BOP targets JSON
@@ -293,7 +294,8 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
 
 
 def check_values(config: ml_collections.ConfigDict) -> None:
-    """Check the :data:`VALUE_CHECKS` of ``config``.
+    """Check the :data:`VALUE_CHECKS` of ``config``, and that a ``coords`` loss weight comes
+    with the settings that term reads.
 
     Raises:
       ConfigError: naming the first key whose value fails, its value and what it must be.
@@ -304,6 +306,15 @@ def check_values(config: ml_collections.ConfigDict) -> None:
         if not ok(value):
             shown = value.to_dict() if isinstance(value, ml_collections.ConfigDict) else value
             raise ConfigError(f"config.{key}={shown!r}: must be {what}")
+    if config.loss.weights.get("coords", 0):
+        needed = {"model.rotation_input": "roi", "model.roi_coords": True, "data.object_map": True}
+        wrong = [k for k, v in needed.items() if config[k.split(".")[0]][k.split(".")[1]] != v]
+        if wrong:
+            raise ConfigError(
+                f"config.loss.weights.coords={config.loss.weights.coords}: the dense coordinate "
+                f"loss needs {', '.join(f'--config.{k}={needed[k]!r}' for k in wrong)} (the "
+                "RoI head's coordinate output and the per-pixel object map it is compared with)"
+            )
 
 
 #: Sections whose keys are the user's own names (loss terms, split names) or checked where they

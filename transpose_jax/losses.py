@@ -9,7 +9,10 @@ queries the matching (:mod:`transpose_jax.matching`) assigned to the real target
   ``trans``; its weight λ_pose = 0.05 sits in the weight dict like every other term's, and
   ``rot_weight`` (1 in the paper) scales L_R inside it;
 - ``rot_matrix`` (not in the paper, off by default): ``‖R̂ − R‖_F²`` for objects without a declared
-  symmetry, an L2 rotation loss that adds to ShapeMatch where a weight is given.
+  symmetry, an L2 rotation loss that adds to ShapeMatch where a weight is given;
+- ``coords`` (not in the paper, off by default): the L1 error of the RoI head's dense model
+  coordinates (``TransPose(roi_coords=True)``) against those the depth and the pose give at the
+  pixels showing the object (``data.object_map=True``).
 
 A term is a function ``term(outputs, targets, indices, models) -> TermValues`` (or a dict of
 ``TermValues``: the entry named like the term is its loss, the others are parts logged beside it).
@@ -35,6 +38,7 @@ from jax.typing import ArrayLike
 from transpose_jax import boxes as box_ops
 from transpose_jax import matching
 from transpose_jax.matching import DEFAULT_MATCHER
+from transpose_jax.models.roi import roi_grid, unpadded_size
 
 __all__ = [
     "BUILTIN_TERMS",
@@ -42,6 +46,7 @@ __all__ = [
     "TermValues",
     "class_term",
     "classification_loss",
+    "coordinate_term",
     "default_loss_config",
     "detection_loss",
     "gather_matched",
@@ -53,6 +58,7 @@ __all__ = [
     "rotation_matrix_loss",
     "rotation_matrix_term",
     "shape_match",
+    "surface_coordinates",
     "target_classes",
     "translation_loss",
 ]
@@ -253,6 +259,48 @@ def rotation_matrix_loss(R_gt: ArrayLike, R_pred: ArrayLike) -> jax.Array:
     return jnp.sum(diff * diff, axis=(-2, -1))
 
 
+def surface_coordinates(
+    obj_map: ArrayLike,
+    depth: ArrayLike,
+    K: ArrayLike,
+    R: ArrayLike,
+    t: ArrayLike,
+    ys: ArrayLike,
+    xs: ArrayLike,
+) -> tuple[jax.Array, jax.Array]:
+    """Model coordinates of the surface seen at sample points, and where they are the target's.
+
+    A sample at continuous pixel ``(y, x)`` reads pixel ``(⌊y⌋, ⌊x⌋)``: its depth ``z``
+    back-projects to ``X_c = z·K⁻¹(u, v, 1)`` (pixel centres at integers, as K is given) and the
+    target's pose maps it into the model frame, ``X_m = Rᵀ(X_c − t)``.
+
+    Args:
+      obj_map: int ``[B, H, W]``: the index m of the target seen at each pixel, −1 for none.
+      depth: ``[B, H, W]`` (m, 0 = invalid); K ``[B, 3, 3]``.
+      R, t: ``[B, M, 3, 3]``, ``[B, M, 3]`` (m) — the targets' poses.
+      ys, xs: ``[B, M, S]`` sample rows and columns per target (:func:`roi.roi_grid`).
+    Returns:
+      ``(X_m [B, M, S, S, 3] (m), valid bool [B, M, S, S])``: ``valid`` where the pixel is inside
+      the image, shows target m and has a depth.
+    """
+    obj_map, depth = jnp.asarray(obj_map), jnp.asarray(depth, jnp.float32)
+    h, w = depth.shape[-2:]
+    v = jnp.floor(jnp.asarray(ys)).astype(jnp.int32)[..., :, None]  # [B, M, S, 1]
+    u = jnp.floor(jnp.asarray(xs)).astype(jnp.int32)[..., None, :]  # [B, M, 1, S]
+    inside = (v >= 0) & (v < h) & (u >= 0) & (u < w)
+    v, u = jnp.clip(v, 0, h - 1), jnp.clip(u, 0, w - 1)
+    seen = jax.vmap(lambda m, vv, uu: m[vv, uu])(obj_map, v, u)  # [B, M, S, S]
+    z = jax.vmap(lambda d, vv, uu: d[vv, uu])(depth, v, u)
+    own = jnp.arange(seen.shape[1], dtype=seen.dtype)[None, :, None, None]
+    valid = inside & (seen == own) & (z > 0)
+    u, v = jnp.broadcast_arrays(u, v)
+    pix = jnp.stack([u, v, jnp.ones_like(u)], axis=-1).astype(jnp.float32)  # [B, M, S, S, 3]
+    rays = jnp.einsum("bij,bmyxj->bmyxi", jnp.linalg.inv(jnp.asarray(K, jnp.float32)), pix)
+    cam = rays * z[..., None] - jnp.asarray(t, jnp.float32)[:, :, None, None, :]
+    model = jnp.einsum("bmji,bmyxj->bmyxi", jnp.asarray(R, jnp.float32), cam)  # Rᵀ(X_c − t)
+    return model, valid
+
+
 def translation_loss(t_gt: ArrayLike, t_pred: ArrayLike) -> jax.Array:
     """``‖t − t̂‖₂`` (eq. 6) for ``[..., 3]`` translations (m) -> ``[...]``; gradient 0 at t = t̂."""
     return _safe_norm(jnp.asarray(t_pred) - jnp.asarray(t_gt))
@@ -354,9 +402,54 @@ def rotation_matrix_term(
     return TermValues(loss, mask)
 
 
+def coordinate_term(
+    outputs: Arrays, targets: Arrays, indices: jax.Array, models: Arrays | None
+) -> TermValues:
+    """``coords``: the L1 error of ``outputs["coords"] [B, Q, S, S, 3]`` (the RoI head's model
+    coordinates divided by the class radius, ``TransPose(roi_coords=True)``) at the samples of
+    the matched query's box that show its target, averaged over those samples (CDPN's and
+    GDR-Net's dense coordinate loss; not in the paper).
+
+    The target is :func:`surface_coordinates` from ``targets["obj_map"]`` (the pipeline's
+    per-pixel object index, ``data.object_map=True``), ``depth``, ``K`` and the target's pose,
+    over the radius ``max_p ‖x_p‖`` of the class's ``models["points"]``. The samples are the
+    ones the head read (:func:`roi.roi_grid` of the matched box, ``targets["mask"]`` giving the
+    unpadded size). Classes with a declared symmetry weigh 0 (their coordinates are defined only
+    up to it), and so do targets none of whose samples show them.
+    """
+    missing = [k for k in ("obj_map", "depth", "K", "mask") if k not in targets]
+    if "coords" not in outputs or missing:
+        raise ValueError(
+            "losses.coordinate_term: the coords term needs the detector's coords output "
+            "(model.roi_coords=True with model.rotation_input='roi') and the targets' obj_map, "
+            "depth, K and mask (data.object_map=True); "
+            + (f"targets lack {', '.join(missing)}" if missing else "outputs lack coords")
+        )
+    if models is None or "points" not in models or "symmetric" not in models:
+        raise ValueError(
+            "losses.coordinate_term: the coords term needs models=dict(points[C,P,3], symmetric[C])"
+        )
+    points = jnp.asarray(models["points"], jnp.float32)
+    symmetric = jnp.asarray(models["symmetric"], bool)
+    labels = jnp.clip(jnp.asarray(targets["labels"]), 0, points.shape[0] - 1)
+    radius = jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1)[labels]  # [B, M]
+    pred = gather_matched(outputs["coords"], indices)  # [B, M, S, S, 3]
+    boxes = jax.lax.stop_gradient(gather_matched(outputs["boxes"], indices))
+    mask = jnp.asarray(targets["mask"], bool)
+    ys, xs = roi_grid(boxes, unpadded_size(mask.shape, mask), pred.shape[-2])
+    gt, valid = surface_coordinates(
+        targets["obj_map"], targets["depth"], targets["K"], targets["R"], targets["t"], ys, xs
+    )
+    err = jnp.abs(pred - gt / radius[..., None, None, None]).sum(-1)  # [B, M, S, S]
+    count = valid.sum((-2, -1))
+    per_target = jnp.where(valid, err, 0.0).sum((-2, -1)) / jnp.maximum(count, 1)
+    weight = matched_mask(targets, indices) * ((count > 0) & ~symmetric[labels])
+    return TermValues(per_target, weight.astype(jnp.float32))
+
+
 #: Names of the built-in terms (:func:`class_term`, :func:`patch_term`, :func:`pose_term`,
-#: :func:`rotation_matrix_term`).
-BUILTIN_TERMS = ("class", "patch", "pose", "rot_matrix")
+#: :func:`rotation_matrix_term`, :func:`coordinate_term`).
+BUILTIN_TERMS = ("class", "patch", "pose", "rot_matrix", "coords")
 
 
 def _builtin_terms(
@@ -367,6 +460,7 @@ def _builtin_terms(
         "patch": functools.partial(patch_term, sigma_giou=sigma_giou, sigma_l1=sigma_l1),
         "pose": functools.partial(pose_term, rot_weight=rot_weight),
         "rot_matrix": rotation_matrix_term,
+        "coords": coordinate_term,
     }
 
 
@@ -413,7 +507,8 @@ def hungarian_loss(
         ``valid bool [B, M]``.
       indices: int ``[B, M]`` query of each target, −1 if none (:func:`matching.hungarian_match`).
       weights: term name -> weight; only these terms are computed. Names are the built-ins
-        ``class``, ``patch``, ``pose``, ``rot_matrix`` and the keys of ``terms``; any other raises
+        ``class``, ``patch``, ``pose``, ``rot_matrix``, ``coords`` and the keys of ``terms``; any
+        other raises
         ``ValueError`` listing the valid ones.
       models: ``points [C, P, 3]`` (m), ``symmetric bool [C]`` for the pose term.
       terms: extra term functions ``fn(outputs, targets, indices, models) -> TermValues`` (or a

@@ -73,8 +73,9 @@ STAGES: dict[str, tuple[str, ...]] = {
     "both": ("detector", "depth"),
 }
 #: Batch keys the device steps read (``id`` and ``boxes_xyxy`` stay on the host).
-DEVICE_KEYS = ("image", "mask", "K", "depth", "labels", "boxes", "R", "t", "valid")
-TARGET_KEYS = ("labels", "boxes", "R", "t", "valid")
+DEVICE_KEYS = ("image", "mask", "K", "depth", "labels", "boxes", "R", "t", "valid", "obj_map")
+#: Batch keys the detection loss reads (the last four for the ``coords`` term, where present).
+TARGET_KEYS = ("labels", "boxes", "R", "t", "valid", "obj_map", "depth", "K", "mask")
 EXIT_INTERRUPTED = 130
 
 
@@ -307,7 +308,7 @@ def forward_losses(
                     variables, batch["image"], batch["mask"], train=train, K=batch["K"], rngs=rngs
                 )
             )
-            targets = {k: batch[k] for k in TARGET_KEYS}
+            targets = {k: batch[k] for k in TARGET_KEYS if k in batch}
             det, terms = losses.detection_loss(
                 out, targets, models, matcher=task.matcher, loss=task.loss, terms=task.terms
             )

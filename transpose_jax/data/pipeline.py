@@ -16,8 +16,9 @@ Batch keys (numpy): image float32 [B, H, W, 3] (ImageNet-normalised, 0 on paddin
 float32 [B, H, W] (m, 0 = invalid), K float32 [B, 3, 3], labels int32 [B, M], boxes float32
 [B, M, 4] (normalised cxcywh of the unpadded image), boxes_xyxy float32 [B, M, 4] (pixels),
 R float32 [B, M, 3, 3], t float32 [B, M, 3] (m), valid bool [B, M], mask bool [B, H, W]
-(True = real pixel), id list[str]. Padded objects hold finite dummies (label 0, the whole-image
-box, R = I, t = (0, 0, 1)) and ``valid = False``.
+(True = real pixel), id list[str]; with ``object_map`` also obj_map int16 [B, H, W] (index m
+of the object visible at each pixel, −1 for none). Padded objects hold finite dummies (label 0,
+the whole-image box, R = I, t = (0, 0, 1)) and ``valid = False``.
 """
 
 from __future__ import annotations
@@ -129,7 +130,10 @@ _CROPPED = {"objects": 0, "warned": False}
 
 
 def resize(
-    record: Mapping[str, Any], image_size: tuple[int, int], mode: str = "fit"
+    record: Mapping[str, Any],
+    image_size: tuple[int, int],
+    mode: str = "fit",
+    object_map: bool = False,
 ) -> tuple[dict, tuple[int, int]]:
     """Resize a record to ``image_size = (H, W)``, updating K and the pixel boxes.
 
@@ -140,9 +144,11 @@ def resize(
     are clipped to the window. Objects left entirely outside it are removed.
 
     Returns:
-      (a record with image uint8 [H, W, 3], depth [H, W], K, labels, R, t, boxes, visib_fract —
-      masks are not carried — plus ``mask`` bool [H, W] of real pixels), and the ``(h, w)`` of
-      the real (unpadded) region.
+      (a record with image uint8 [H, W, 3], depth [H, W], K, labels, R, t, boxes, visib_fract,
+      ``mask`` bool [H, W] of real pixels and, with ``object_map``, ``obj_map`` int16 [H, W] —
+      the index of the object visible at each pixel among those kept, −1 for none — from the
+      record's ``masks``, which are not carried), and the ``(h, w)`` of the real (unpadded)
+      region.
     """
     if mode not in RESIZE_MODES:
         raise ValueError(f"resize mode {mode!r}: expected one of {RESIZE_MODES}")
@@ -153,10 +159,17 @@ def resize(
     nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
     sy, sx = nh / h, nw / w
     oy, ox = (0, 0) if mode == "fit" else ((nh - H) // 2, (nw - W) // 2)
+    objects = None
+    if object_map:  # the visible masks -> one map of object indices (−1: none)
+        objects = np.full((h, w), -1, np.int16)
+        for k, m in enumerate(np.asarray(record["masks"], bool)):
+            objects[m] = k
     if (nh, nw) != (h, w):
         interp = cv2.INTER_AREA if nh < h else cv2.INTER_LINEAR
         image = cv2.resize(image, (nw, nh), interpolation=interp)
         depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
+        if objects is not None:
+            objects = cv2.resize(objects, (nw, nh), interpolation=cv2.INTER_NEAREST)
     rh, rw = min(nh - oy, H), min(nw - ox, W)
     out_image = np.zeros((H, W, 3), np.uint8)
     out_depth = np.zeros((H, W), np.float32)
@@ -192,7 +205,19 @@ def resize(
         boxes=bxs[keep],
         **{k: np.asarray(record[k])[keep] for k in ("labels", "R", "t", "visib_fract")},
     )
+    if objects is not None:
+        out_objects = np.full((H, W), -1, np.int16)
+        out_objects[:rh, :rw] = _renumber(objects[oy : oy + rh, ox : ox + rw], keep)
+        out["obj_map"] = out_objects
     return out, (rh, rw)
+
+
+def _renumber(obj_map: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Object indices of ``obj_map`` after keeping the objects where ``keep`` (bool [n]) is True:
+    kept ones renumbered in order, dropped ones −1."""
+    new = np.where(keep, np.cumsum(keep) - 1, -1).astype(np.int16)
+    lookup = np.concatenate([new, np.array([-1], np.int16)])  # index −1 reads the last entry
+    return lookup[obj_map]
 
 
 def colour_jitter(image: np.ndarray, rng: np.random.Generator, strength: Mapping) -> np.ndarray:
@@ -238,6 +263,7 @@ def make_example(
     resize_mode: str = "fit",
     overflow: str = "keep_most_visible",
     warned: set[str] | None = None,
+    object_map: bool = False,
 ) -> dict[str, Any]:
     """One record -> one example of the batch layout (module docstring), without the batch axis.
 
@@ -252,10 +278,18 @@ def make_example(
         visib_fract, in their original order, with a logged warning) or ``error``.
       warned: record ids already warned about (updated); their repeats are logged at debug level
         so that every epoch does not repeat the warning.
+      object_map: also give ``obj_map`` int16 [H, W], the index (into the padded targets) of the
+        object visible at each pixel, −1 for none — from the record's visible ``masks``, which
+        it then needs (the ``coords`` loss term reads it).
     """
     if overflow not in OVERFLOW_POLICIES:
         raise ValueError(f"overflow={overflow!r}: expected one of {OVERFLOW_POLICIES}")
-    rec, (rh, rw) = resize(record, image_size, resize_mode)
+    if object_map and "masks" not in record:
+        raise ValueError(
+            f"{record['id']}: data.object_map=True needs the visible masks, and this reader gave "
+            "none (the BOP and YCB-Video readers give them; KITTI has no objects)"
+        )
+    rec, (rh, rw) = resize(record, image_size, resize_mode, object_map)
     n = len(rec["labels"])
     keep = np.arange(n)
     if n > max_objects:
@@ -274,6 +308,11 @@ def make_example(
         if warned is not None:
             warned.add(rec["id"])
         n = max_objects
+    extra = {}
+    if object_map:
+        kept = np.zeros(len(rec["labels"]), bool)
+        kept[keep] = True
+        extra["obj_map"] = _renumber(rec["obj_map"], kept)
 
     image = rec["image"].astype(np.float32)
     image *= np.float32(1 / 255)
@@ -309,6 +348,7 @@ def make_example(
         t=t,
         valid=valid,
         mask=rec["mask"],
+        **extra,
     )
 
 
@@ -366,6 +406,7 @@ class Loader:
       prefetch: batches prepared ahead; num_threads: worker threads.
       process_index, process_count: this process's shard (default: ``jax.process_index()`` and
         ``jax.process_count()``).
+      object_map: batches carry ``obj_map`` (:func:`make_example`; the dataset must give masks).
     """
 
     def __init__(
@@ -387,6 +428,7 @@ class Loader:
         num_threads: int = 2,
         process_index: int | None = None,
         process_count: int | None = None,
+        object_map: bool = False,
     ) -> None:
         if process_index is None or process_count is None:
             import jax
@@ -428,6 +470,7 @@ class Loader:
         self.augment = augment if self.train else None
         self.resize_mode = resize_mode
         self.overflow = overflow
+        self.object_map = bool(object_map)
         self.process_index, self.process_count = int(process_index), int(process_count)
         self._depth = max(int(prefetch), int(num_threads), 1)
         self._pool = concurrent.futures.ThreadPoolExecutor(
@@ -493,6 +536,7 @@ class Loader:
                     resize_mode=self.resize_mode,
                     overflow=self.overflow,
                     warned=self._warned,
+                    object_map=self.object_map,
                 )
             )
         return collate(examples)
@@ -573,7 +617,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
     ``data.dataset`` selects the reader:
 
     - ``bop``: ``BOPDataset(root, split, scenes, image_ids, min_visib_fract, obj_ids,
-      class_names, symmetric_obj_ids, box, masks=False)``; ``split`` is the BOP split folder
+      class_names, symmetric_obj_ids, box, masks=object_map)``; ``split`` is the BOP split folder
       (``test``, ``train_pbr``, …), optionally with its own scenes (``train_real:44-47``,
       :func:`split_scenes`).
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
@@ -649,7 +693,8 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
             class_names=_cfg_get(data_cfg, "class_names"),
             symmetric_obj_ids=_cfg_get(data_cfg, "symmetric_obj_ids"),
             box=_cfg_get(data_cfg, "box", "visible"),
-            masks=False,  # the pipeline uses boxes and visib_fract: no mask PNG decoded
+            # the pipeline needs the masks only for data.object_map: else no mask PNG decoded
+            masks=bool(_cfg_get(data_cfg, "object_map", False)),
         )
     if kind == "ycbv":
         frames = split_files.get(split, root / "image_sets" / f"{split}.txt")
@@ -685,7 +730,7 @@ def build_loader(
     """A :class:`Loader` for ``dataset`` with the settings of config section ``data``.
 
     Reads image_size, max_objects, batch_size, seed, augment, prefetch and (when set)
-    num_threads, resize_mode, overflow; ``overrides`` replace any Loader argument (e.g.
+    num_threads, resize_mode, overflow, object_map; ``overrides`` replace any Loader argument (e.g.
     ``batch_size`` for evaluation, ``num_epochs``).
     """
     kwargs: dict[str, Any] = dict(
@@ -699,6 +744,7 @@ def build_loader(
         num_threads=_cfg_get(data_cfg, "num_threads", 2),
         resize_mode=_cfg_get(data_cfg, "resize_mode", "fit"),
         overflow=_cfg_get(data_cfg, "overflow", "keep_most_visible"),
+        object_map=bool(_cfg_get(data_cfg, "object_map", False)),
     )
     kwargs.update(overrides)
     return Loader(dataset, **kwargs)

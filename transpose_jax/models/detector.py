@@ -56,7 +56,7 @@ from transpose_jax import geometry
 from transpose_jax.models import matmul
 from transpose_jax.models.position import box_sine_encoding, sine_position_encoding
 from transpose_jax.models.resnet import ResNet, check_image, feature_mask, output_stride
-from transpose_jax.models.roi import roi_align
+from transpose_jax.models.roi import roi_align, unpadded_size
 from transpose_jax.models.transformer import Transformer
 
 ROTATION_SIZES = {"6d": 6, "quaternion": 4}
@@ -122,6 +122,9 @@ class TransPose(nn.Module):
         width (0: the sampled map's channels) and its number of blocks (each a 3×3 convolution
         and a strided one, the width doubling from block to block); see
         :class:`RoIRotationFeatures`.
+      roi_coords: the ``"roi"`` head also predicts, at each of its S × S samples, the model
+        coordinates of the surface seen there (output ``coords``, trained by the ``coords`` loss
+        term) and passes them on to the rotation — dense correspondences as in CDPN / GDR-Net.
       translation: ``"xyz"`` (K-free) or ``"centre_depth"`` (needs ``K``, see the module doc).
       dtype: compute dtype (``"float32"``/``"bfloat16"``); parameters and outputs stay float32.
     """
@@ -145,6 +148,7 @@ class TransPose(nn.Module):
     roi_size: int = 8
     roi_width: int = 0
     roi_blocks: int = 1
+    roi_coords: bool = False
     translation: str = "xyz"
     dtype: str = "float32"
 
@@ -171,6 +175,11 @@ class TransPose(nn.Module):
             raise ValueError(
                 f"TransPose.roi_size={self.roi_size}: each of roi_blocks={self.roi_blocks} "
                 f"halves the grid, so it must be a multiple of {2**self.roi_blocks}"
+            )
+        if self.roi_coords and self.rotation_input != "roi":
+            raise ValueError(
+                "TransPose.roi_coords=True: the coordinates come from the RoI head; set "
+                "rotation_input='roi' too"
             )
         if self.translation not in TRANSLATIONS:
             raise ValueError(
@@ -272,6 +281,7 @@ class TransPose(nn.Module):
             logits = jnp.where(extra["query_valid"][None, ..., None], logits, no_object)
         boxes = jax.nn.sigmoid(box_logits)
         rot_in = hs
+        extra_out: dict[str, jax.Array] = {}
         if self.rotation_input == "roi":
             roi = RoIRotationFeatures(
                 self.d_model,
@@ -279,9 +289,12 @@ class TransPose(nn.Module):
                 self.roi_size,
                 self.roi_width,
                 self.roi_blocks,
+                self.roi_coords,
                 dt,
                 name="rotation_roi",
-            )(feats[self.roi_level].astype(dt), boxes, _unpadded_size(image, mask))
+            )(feats[self.roi_level].astype(dt), boxes, unpadded_size(image.shape, mask))
+            if self.roi_coords:
+                roi, extra_out["coords"] = roi
             rot_in = jnp.concatenate([hs, roi.astype(hs.dtype)], axis=-1)
         rot = MLP(
             self.d_model, ROTATION_SIZES[self.rotation], 3, _IDENTITY[self.rotation], dt,
@@ -297,6 +310,7 @@ class TransPose(nn.Module):
         t = raw_t if self.translation == "xyz" else _centre_depth(raw_t, image, mask, K)
 
         out = dict(logits=logits, boxes=boxes, R=R, t=t)
+        out.update({k: v.astype(f32) for k, v in extra_out.items()})
         final = {k: v[-1] for k, v in out.items()}
         final["aux"] = {k: v[:-1] for k, v in out.items()}
         return {**final, **extra}
@@ -375,37 +389,40 @@ def _inverse_sigmoid(x: jax.Array) -> jax.Array:
     return jnp.log(x) - jnp.log1p(-x)
 
 
-def _unpadded_size(image: jax.Array, mask: jax.Array | None) -> jax.Array:
-    """``(W, H)`` of each image's real pixels, ``float32[B, 2]`` (padding at the bottom/right)."""
-    if mask is None:
-        return jnp.broadcast_to(jnp.asarray(image.shape[2:0:-1], jnp.float32), (image.shape[0], 2))
-    width = jnp.sum(jnp.any(mask, axis=1), axis=-1)
-    height = jnp.sum(jnp.any(mask, axis=2), axis=-1)
-    return jnp.stack([width, height], axis=-1).astype(jnp.float32)
-
-
 class RoIRotationFeatures(nn.Module):
     """``rotation_input="roi"``: the decoder's boxes (gradient stopped) sampled from a backbone map
     of stride ``stride`` (C3: 8, C2: 4) on a ``size × size`` grid
     (:func:`~transpose_jax.models.roi.roi_align`), then ``blocks`` blocks of a 3×3 convolution
     and a strided one with ReLU — ``width`` channels (0: the map's) doubling from block to block
     — and a dense layer → ``[..., d_model]`` per query. The defaults (8, the map's width, one
-    block) are the small head; more blocks give it the depth of a crop CNN."""
+    block) are the small head; more blocks give it the depth of a crop CNN.
+
+    With ``coords`` a 1×1 convolution after the first 3×3 one predicts, at every sample, the
+    model coordinates of the surface seen there divided by the class's radius (3 channels, the
+    ``coords`` loss term's target), and the next convolution reads them beside the features: the
+    rotation is then read from a dense 2D–3D correspondence map (CDPN, GDR-Net) rather than
+    from appearance alone.
+    """
 
     d_model: int
     stride: int = 8
     size: int = 8
     width: int = 0
     blocks: int = 1
+    coords: bool = False
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, fmap: jax.Array, boxes: jax.Array, size: jax.Array) -> jax.Array:
-        """``fmap [B, h, w, C]``, ``boxes [L, B, Q, 4]``, ``size [B, 2]`` → ``[L, B, Q, d]``."""
+    def __call__(
+        self, fmap: jax.Array, boxes: jax.Array, size: jax.Array
+    ) -> jax.Array | tuple[jax.Array, jax.Array]:
+        """``fmap [B, h, w, C]``, ``boxes [L, B, Q, 4]``, ``size [B, 2]`` → ``[L, B, Q, d]``, and
+        with ``coords`` also the coordinates ``[L, B, Q, S, S, 3]``."""
         x = roi_align(fmap, jax.lax.stop_gradient(boxes), size, self.stride, self.size)
         lead = x.shape[:-3]
         x = x.reshape(-1, *x.shape[-3:])
         width = self.width or fmap.shape[-1]
+        xyz = None
         for block in range(self.blocks):
             channels = width * 2**block
             for j, stride in enumerate((1, 2)):
@@ -413,8 +430,14 @@ class RoIRotationFeatures(nn.Module):
                     channels, (3, 3), strides=stride, dtype=self.dtype, name=f"conv_{2 * block + j}"
                 )
                 x = nn.relu(conv(x))
+                if self.coords and xyz is None:
+                    xyz = nn.Conv(3, (1, 1), dtype=self.dtype, name="coords")(x)
+                    x = jnp.concatenate([x, xyz], axis=-1)
         x = nn.Dense(self.d_model, dtype=self.dtype, name="proj")(x.reshape(x.shape[0], -1))
-        return nn.relu(x).reshape(*lead, self.d_model)
+        x = nn.relu(x).reshape(*lead, self.d_model)
+        if xyz is None:
+            return x
+        return x, xyz.reshape(*lead, self.size, self.size, 3)
 
 
 def _centre_depth(
@@ -422,7 +445,7 @@ def _centre_depth(
 ) -> jax.Array:
     """``raw [L, B, Q, 3]`` → ``t [L, B, Q, 3]``: ``uv = sigmoid(raw[:2]) · (W, H)`` of the unpadded
     image, ``z = exp(clip(raw[2], ±6))``, ``t = backproject(uv, z, K)`` (paper eq. 11–12)."""
-    size = _unpadded_size(image, mask)
+    size = unpadded_size(image.shape, mask)
     uv = jax.nn.sigmoid(raw[..., :2]) * size[None, :, None, :]
     z = jnp.exp(jnp.clip(raw[..., 2], -_LOG_DEPTH_CLIP, _LOG_DEPTH_CLIP))
     return geometry.backproject(uv, z, jnp.asarray(K, jnp.float32)[None, :, None])

@@ -35,10 +35,39 @@ def bilinear(features: jax.Array, ys: jax.Array, xs: jax.Array) -> jax.Array:
     return (top * (1 - wy) + bottom * wy).astype(features.dtype)
 
 
+def unpadded_size(image_shape: tuple[int, ...], mask: jax.Array | None) -> jax.Array:
+    """``[B, 2]`` float32 ``(W, H)`` of each image's real region: the rows and columns of
+    ``mask bool [B, H, W]`` holding a real pixel, or the whole ``image_shape [B, H, W, ...]``."""
+    if mask is None:
+        return jnp.broadcast_to(jnp.asarray(image_shape[2:0:-1], jnp.float32), (image_shape[0], 2))
+    width = jnp.sum(jnp.any(mask, axis=1), axis=-1)
+    height = jnp.sum(jnp.any(mask, axis=2), axis=-1)
+    return jnp.stack([width, height], axis=-1).astype(jnp.float32)
+
+
+def roi_grid(boxes: jax.Array, image_size: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
+    """Image coordinates of the ``size × size`` sample points of every box (cell centres).
+
+    Args:
+      boxes: ``[..., B, Q, 4]`` normalised ``(cx, cy, w, h)`` of the unpadded image.
+      image_size: ``[B, 2]`` unpadded ``(W, H)`` in pixels.
+      size: grid side S.
+    Returns:
+      ``(ys, xs)``, each ``[..., B, Q, S]`` in continuous pixels (pixel ``i`` spans
+      ``[i, i + 1]``): sample ``(i, j)`` of a box sits at ``(ys[..., i], xs[..., j])``.
+    """
+    scale = jnp.asarray(image_size, boxes.dtype)[:, None, :]  # [B, 1, 2] = (W, H)
+    cx, cy = boxes[..., 0] * scale[..., 0], boxes[..., 1] * scale[..., 1]
+    bw, bh = boxes[..., 2] * scale[..., 0], boxes[..., 3] * scale[..., 1]
+    steps = (jnp.arange(size, dtype=boxes.dtype) + 0.5) / size - 0.5  # [S] in (-½, ½)
+    return cy[..., None] + bh[..., None] * steps, cx[..., None] + bw[..., None] * steps
+
+
 def roi_align(
     features: jax.Array, boxes: jax.Array, image_size: jax.Array, stride: int, size: int
 ) -> jax.Array:
-    """Sample ``size × size`` feature vectors inside every box (one point per grid cell centre).
+    """Sample ``size × size`` feature vectors inside every box (one point per grid cell centre,
+    :func:`roi_grid`).
 
     Args:
       features: ``[B, h, w, C]`` feature map of stride ``stride``: cell ``k`` covers image
@@ -54,13 +83,7 @@ def roi_align(
     """
     lead = boxes.shape[:-3]
     b, q = boxes.shape[-3:-1]
-    flat = boxes.reshape(-1, b, q, 4)
-    scale = jnp.asarray(image_size, boxes.dtype)[:, None, :]  # [B, 1, 2] = (W, H)
-    cx, cy = flat[..., 0] * scale[..., 0], flat[..., 1] * scale[..., 1]
-    bw, bh = flat[..., 2] * scale[..., 0], flat[..., 3] * scale[..., 1]
-    steps = (jnp.arange(size, dtype=boxes.dtype) + 0.5) / size - 0.5  # [S] in (-½, ½)
-    ys = cy[..., None] + bh[..., None] * steps  # [N, B, Q, S] image coordinates
-    xs = cx[..., None] + bw[..., None] * steps
+    ys, xs = roi_grid(boxes.reshape(-1, b, q, 4), image_size, size)  # [N, B, Q, S]
     ys, xs = ys / stride - 0.5, xs / stride - 0.5
     grid_y = jnp.broadcast_to(ys[..., :, None], (*ys.shape, size))  # [N, B, Q, S, S]
     grid_x = jnp.broadcast_to(xs[..., None, :], (*xs.shape[:-1], size, size))
