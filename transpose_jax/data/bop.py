@@ -24,10 +24,8 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from transpose_jax.data import io
-from transpose_jax.data.io import DatasetError, PathLike
+from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
 from transpose_jax.data.models import load_mesh, make_models
-
-BOX_SOURCES = ("visible", "full")
 
 
 def read_targets(path: PathLike) -> list[tuple[int, int]]:

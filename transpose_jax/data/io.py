@@ -16,6 +16,9 @@ import cv2
 import numpy as np
 
 PathLike = str | pathlib.Path
+#: The 2D boxes an object reader can give (its ``box`` argument): the visible mask's extent, or
+#: the whole object's (BOP ``bbox_obj``; YCB-Video: the projected model).
+BOX_SOURCES = ("visible", "full")
 
 # OpenCV's own thread pool would compete with the loader threads and the train step.
 cv2.setNumThreads(1)

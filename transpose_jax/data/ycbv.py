@@ -28,7 +28,7 @@ import numpy as np
 import scipy.io
 
 from transpose_jax.data import io
-from transpose_jax.data.io import DatasetError, PathLike
+from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
 from transpose_jax.data.models import diameter, make_models, read_points
 
 SYMMETRIC_SETS: dict[str, tuple[str, ...]] = {
@@ -38,7 +38,6 @@ SYMMETRIC_SETS: dict[str, tuple[str, ...]] = {
     "bop": ("002_master_chef_can", "024_bowl", "025_mug", "036_wood_block", "040_large_marker",
             "051_large_clamp", "052_extra_large_clamp", "061_foam_brick"),
 }  # fmt: skip
-BOX_SOURCES = ("visible", "full")
 _FRAME = re.compile(r"^\d{4}/\d{6}$")
 _META_FIELDS = ("poses", "cls_indexes", "intrinsic_matrix", "factor_depth")
 

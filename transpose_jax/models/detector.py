@@ -230,10 +230,11 @@ class TransPose(nn.Module):
         Returns:
           ``dict(logits [B, Q, C+1], boxes [B, Q, 4] (cx, cy, w, h) in [0, 1], R [B, Q, 3, 3],
           t [B, Q, 3] metres, aux=dict(same keys, each [L−1, B, ...]))``, float32; with
-          ``query_selection="encoder"`` also ``query_valid bool[B, Q]`` (False for a query on a
-          padded token, whose logits are then fixed to "no object") and
-          ``enc=dict(logits [B, T, C+1], boxes [B, T, 4], query_valid bool[B, T])``, the
-          proposals of the T feature tokens.
+          ``roi_coords`` also ``coords [B, Q, S, S, 3]`` (model coordinates over the class
+          radius at the RoI samples, in ``aux`` too); with ``query_selection="encoder"`` also
+          ``query_valid bool[B, Q]`` (False for a query on a padded token, whose logits are
+          then fixed to "no object") and ``enc=dict(logits [B, T, C+1], boxes [B, T, 4],
+          query_valid bool[B, T])``, the proposals of the T feature tokens.
         Raises:
           ValueError: a bad option, image/mask/K shape, or an image smaller than the stride.
         """
