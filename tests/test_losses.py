@@ -432,7 +432,8 @@ def test_bad_configuration_names_the_valid_choices(data):
     bad_term = losses.default_loss_config()
     bad_term["weights"]["shape"] = 1.0
     with pytest.raises(
-        ValueError, match=r"unknown loss term\(s\) shape.*valid: class, patch, pose"
+        ValueError,
+        match=r"unknown loss term\(s\) shape.*valid: class, coords, patch, pose, rot_matrix",
     ):
         trace(loss=bad_term)
     with pytest.raises(ValueError, match=r"config.loss; valid: aux, eos_coef"):
