@@ -432,7 +432,7 @@ def coordinate_term(
     points = jnp.asarray(models["points"], jnp.float32)
     symmetric = jnp.asarray(models["symmetric"], bool)
     labels = jnp.clip(jnp.asarray(targets["labels"]), 0, points.shape[0] - 1)
-    radius = jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1)[labels]  # [B, M]
+    radius = jnp.maximum(jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1), 1e-6)[labels]
     pred = gather_matched(outputs["coords"], indices)  # [B, M, S, S, 3]
     boxes = jax.lax.stop_gradient(gather_matched(outputs["boxes"], indices))
     mask = jnp.asarray(targets["mask"], bool)
