@@ -1,15 +1,16 @@
-"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (56 min on 2 CPU cores)
+"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (76 min on 2 CPU cores)
 
 The demo's synthetic fruit and model (``fruit_synthetic.py``: 120x160, ResNet-18 at half width
 with a dilated last stage, a 2 + 2 layer pre-norm transformer, queries selected from the encoder's
 proposals, pose weight 1) with 6,000 training images (rendered into ``data/fruit_long_cues``) and
-a longer schedule: 9,000 steps of batch 8 (12 epochs), warmup and cosine decay. Two changes make
+a longer schedule: 16,000 steps of batch 8 (21 epochs), warmup and cosine decay. Two changes make
 the rotation of the round fruit learnable here: the fruit wear their natural marks (stem, calyx
 or navel, tips, a tinted side: ``data.cues="natural"``), and the rotation head also reads
 RoIAligned stride-4 (C2) features of its box (``model.rotation_input="roi"``,
 ``model.roi_level="C2"``; the paper's head reads the query alone, ``"query"``, the package
 default). Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79); measured
-(BENCHMARKS.md, 56 min): ADD-S AUC 91.4, ADD 56.5 (51.2 reading C3, 47.5 with neither change). Converted DETR weights (``--config.train.init_detector=DIR``, README
+(BENCHMARKS.md, 76 min): ADD-S AUC 91.5, ADD 60.0 (56.5 after 9,000 steps; there 51.2 reading
+C3 and 47.5 with neither change). Converted DETR weights (``--config.train.init_detector=DIR``, README
 "Convert PyTorch weights") need DETR's own query and norm settings:
 ``--config.model.query_selection=learned --config.model.pre_norm=False``.
 """
@@ -31,5 +32,7 @@ def get_config():
     # demo test abs_rel 0.06 at half width after 2,000 steps, 0.07 at quarter width after 3,000.)
     c.depth.update(backbone_width=32, fpn_dim=64, compressed_channels=32)
     c.optimizer.update(warmup_steps=300)
-    c.train.update(steps=9000, eval_every=3000, checkpoint_every=500)
+    # One 16,000-step cosine: test ADD 60.0 against 56.5 after 9,000 steps (and 59.3 for 9,000
+    # steps resumed to 16,000 as a warm restart); validation ShapeMatch 0.0304 m at 12,000 and 16,000.
+    c.train.update(steps=16000, eval_every=4000, checkpoint_every=500)
     return c
