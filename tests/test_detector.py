@@ -175,6 +175,27 @@ def test_centre_depth_backprojects_the_predicted_centre():
     np.testing.assert_allclose(t[..., 2], np.exp(raw[..., 2]), rtol=1e-6)
 
 
+def test_allocentric_rotation_is_turned_along_the_ray_through_its_box(tiny):
+    _, variables, _, image, mask, camera = tiny
+    K = jnp.asarray([[[80.0, 0, 30], [0, 90, 25], [0, 0, 1]], [[60.0, 0, 50], [0, 70, 40],
+                     [0, 0, 1]]])  # fmt: skip
+    allo = TransPose(**TINY, rotation_frame="allocentric")  # the same parameters
+    out = jax.jit(allo.apply)(variables, image, mask, K=K)
+    size = np.array([[64, 64], [96, 64]], np.float32)  # image 0 is 64 x 64 of 64 x 96
+    for R_cam, R, boxes in (
+        (camera["R"], out["R"], out["boxes"]),
+        (camera["aux"]["R"], out["aux"]["R"], out["aux"]["boxes"]),
+    ):
+        # The box centre's ray, in K's pixel convention (pixel centres at integers).
+        uv = np.asarray(boxes)[..., :2] * size[:, None] - 0.5
+        ray = np.asarray(geometry.backproject(uv, np.ones(uv.shape[:-1]), K[..., None, :, :]))
+        expected = np.asarray(geometry.ray_rotation(ray)) @ np.asarray(R_cam)
+        np.testing.assert_allclose(R, expected, atol=1e-5)
+    for k in ("logits", "boxes", "t"):  # only the rotation changes
+        np.testing.assert_allclose(out[k], camera[k], rtol=1e-5, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(out["aux"][k], camera["aux"][k], rtol=1e-5, atol=1e-6)
+
+
 def test_train_mode_needs_a_dropout_rng():
     model = TransPose(**TINY)
     image = jnp.zeros((1, 64, 64, 3))
@@ -196,6 +217,8 @@ def test_train_mode_needs_a_dropout_rng():
         ({}, (1, 31, 64, 3), {}, "smaller than the backbone's output stride 32"),
         ({}, (1, 64, 64, 3), dict(mask=jnp.ones((1, 64, 32), bool)), "mask must be"),
         (dict(translation="centre_depth"), (1, 64, 64, 3), {}, "needs K"),
+        (dict(rotation_frame="allocentric"), (1, 64, 64, 3), {}, "allocentric.*needs K"),
+        (dict(rotation_frame="object"), (1, 64, 64, 3), {}, "rotation_frame='object'"),
         (dict(rotation="euler"), (1, 64, 64, 3), {}, "rotation='euler'"),
         (dict(num_heads=5), (1, 64, 64, 3), {}, "num_heads=5"),
         (dict(rotation_input="crop"), (1, 64, 64, 3), {}, "rotation_input='crop'"),

@@ -110,3 +110,40 @@ def backproject(uv: ArrayLike, z: ArrayLike, K: ArrayLike) -> jnp.ndarray:
     y = z * (uv[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
     x = (z * (uv[..., 0] - K[..., 0, 2]) - K[..., 0, 1] * y) / K[..., 0, 0]
     return jnp.stack([x, y, z], axis=-1)
+
+
+def ray_rotation(direction: ArrayLike) -> jnp.ndarray:
+    """The smallest rotation taking the optical axis ``(0, 0, 1)`` onto a viewing ray.
+
+    Args:
+      direction: ``[..., 3]`` ray directions in the camera frame (any length, ``z > 0``).
+    Returns:
+      ``[..., 3, 3]``: Rodrigues' rotation about ``ẑ × d̂`` by the angle between them,
+      ``I + [v]× + [v]×² / (1 + c)`` with ``v = ẑ × d̂``, ``c = ẑ · d̂``; its columns are the
+      axes of a camera turned to look along the ray (the third is ``d̂``).
+    """
+    d = _normalize(jnp.asarray(direction))
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    k = 1.0 / jnp.maximum(1.0 + z, _EPS)
+    rows = [
+        [1 - x * x * k, -x * y * k, x],
+        [-x * y * k, 1 - y * y * k, y],
+        [-x, -y, z],
+    ]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def allocentric_to_egocentric(R_allo: ArrayLike, direction: ArrayLike) -> jnp.ndarray:
+    """Camera-frame rotation from an allocentric one (Kundu et al. 2018, 3D-RCNN; GDR-Net).
+
+    An object's image patch shows its rotation relative to the ray it is seen along (the
+    allocentric rotation): the same patch at the image's edge and at its centre means different
+    camera-frame rotations. With ``Rᵣ = ray_rotation(d)``, ``R = Rᵣ · R_allo``.
+
+    Args:
+      R_allo: ``[..., 3, 3]`` rotation in the frame of a camera looking along the ray.
+      direction: ``[..., 3]`` the ray through the object's centre, in the camera frame.
+    Returns:
+      ``[..., 3, 3]`` the rotation of ``x_cam = R @ x_model + t``.
+    """
+    return ray_rotation(direction) @ jnp.asarray(R_allo)

@@ -12,7 +12,9 @@ layer (the last gives the prediction, the others the auxiliary outputs):
   :func:`geometry.quaternion_to_matrix`; the output is always ``R [..., 3, 3]``. The last bias
   starts at the identity rotation. With ``rotation_input="roi"`` (an option; the paper's head
   reads the query alone) its input is the query's output concatenated with
-  :class:`RoIRotationFeatures` of the query's box;
+  :class:`RoIRotationFeatures` of the query's box. With ``rotation_frame="allocentric"`` (an
+  option) the head's rotation is read relative to the ray through the box centre and turned into
+  the camera frame (:func:`geometry.allocentric_to_egocentric`; needs ``K``);
 - ``translation_embed``: 3-layer MLP → ``t`` in metres (the paper's t2, eq. 13 fuses it with the
   depth-based t1). ``"xyz"`` (default) regresses ``t`` directly, K-free; the last bias starts at
   ``(0, 0, 1)`` so initial predictions sit 1 m in front of the camera. ``"centre_depth"`` predicts
@@ -63,6 +65,8 @@ ROTATION_SIZES = {"6d": 6, "quaternion": 4}
 TRANSLATIONS = ("xyz", "centre_depth")
 QUERY_SELECTIONS = ("learned", "encoder")
 ROTATION_INPUTS = ("query", "roi")
+#: ``rotation_frame``: what the rotation head regresses (module doc).
+ROTATION_FRAMES = ("camera", "allocentric")
 #: The backbone maps ``rotation_input="roi"`` may read (name -> stride).
 ROI_LEVELS = {"C2": 4, "C3": 8}
 #: Side of a token's anchor box in feature cells (``query_selection="encoder"``).
@@ -125,6 +129,10 @@ class TransPose(nn.Module):
       roi_coords: the ``"roi"`` head also predicts, at each of its S × S samples, the model
         coordinates of the surface seen there (output ``coords``, trained by the ``coords`` loss
         term) and passes them on to the rotation — dense correspondences as in CDPN / GDR-Net.
+      rotation_frame: ``"camera"`` (the paper: the head regresses ``R`` itself) or
+        ``"allocentric"`` (it regresses the rotation relative to the viewing ray through its box
+        centre, which is what the patch shows, 3D-RCNN / GDR-Net; ``R = ray_rotation(ray) · R_allo``
+        with the box gradient-stopped; needs ``K``).
       translation: ``"xyz"`` (K-free) or ``"centre_depth"`` (needs ``K``, see the module doc).
       dtype: compute dtype (``"float32"``/``"bfloat16"``); parameters and outputs stay float32.
     """
@@ -149,6 +157,7 @@ class TransPose(nn.Module):
     roi_width: int = 0
     roi_blocks: int = 1
     roi_coords: bool = False
+    rotation_frame: str = "camera"
     translation: str = "xyz"
     dtype: str = "float32"
 
@@ -203,9 +212,19 @@ class TransPose(nn.Module):
         if self.num_decoder_layers < 1:
             raise ValueError(f"TransPose.num_decoder_layers={self.num_decoder_layers}: need >= 1")
         check_image(image, mask, output_stride(self.dilation), "TransPose")
-        if self.translation == "centre_depth":
+        if self.rotation_frame not in ROTATION_FRAMES:
+            raise ValueError(
+                f"TransPose.rotation_frame={self.rotation_frame!r}: choose one of "
+                f"{list(ROTATION_FRAMES)}"
+            )
+        for option, value, needs_k in (
+            ("translation", self.translation, "centre_depth"),
+            ("rotation_frame", self.rotation_frame, "allocentric"),
+        ):
+            if value != needs_k:
+                continue
             if K is None:
-                raise ValueError('TransPose(translation="centre_depth") needs K [B, 3, 3]')
+                raise ValueError(f'TransPose({option}="{needs_k}") needs K [B, 3, 3]')
             if tuple(K.shape) != (image.shape[0], 3, 3):
                 raise ValueError(
                     f"TransPose: K must be [B, 3, 3] = {(image.shape[0], 3, 3)}, got {K.shape}"
@@ -305,6 +324,8 @@ class TransPose(nn.Module):
             R = geometry.rot6d_to_matrix(rot)
         else:
             R = geometry.quaternion_to_matrix(rot)
+        if self.rotation_frame == "allocentric":
+            R = geometry.allocentric_to_egocentric(R, _box_rays(boxes, image, mask, K))
         raw_t = MLP(self.d_model, 3, 3, _T_BIAS[self.translation], dt, name="translation_embed")(
             hs
         ).astype(f32)
@@ -439,6 +460,18 @@ class RoIRotationFeatures(nn.Module):
         if xyz is None:
             return x
         return x, xyz.reshape(*lead, self.size, self.size, 3)
+
+
+def _box_rays(
+    boxes: jax.Array, image: jax.Array, mask: jax.Array | None, K: jax.Array
+) -> jax.Array:
+    """``boxes [L, B, Q, 4]`` → ``[L, B, Q, 3]``: the camera ray ``K⁻¹ (u, v, 1)`` through each
+    box centre (gradient stopped), ``(u, v) = (cx, cy) · (W, H) − ½`` of the unpadded image (the
+    boxes' pixel ``i`` spans ``[i, i + 1]``, K's pixel centres sit at integers)."""
+    size = unpadded_size(image.shape, mask)
+    uv = jax.lax.stop_gradient(boxes[..., :2]) * size[None, :, None, :] - 0.5
+    ones = jnp.ones(uv.shape[:-1], uv.dtype)
+    return geometry.backproject(uv, ones, jnp.asarray(K, jnp.float32)[None, :, None])
 
 
 def _centre_depth(
