@@ -167,3 +167,21 @@ def test_rotation_spread_tells_a_half_turn_from_chance():
     assert np.isnan(missed["classes"]["b"]["median_rot_deg"])
     text = evaluate._table(*evaluate.error_table({"refined": missed, "unrefined": missed}))
     assert "nan" not in text and "| b | – | – |" in text
+
+
+def test_a_subset_of_the_images_writes_the_readers_bop_object_ids(tmp_path):
+    class Reader:  # a BOP reader of obj_ids 5 and 8 (LM-O style, not 1..C)
+        def __init__(self):
+            self.models, self.obj_ids = dict(names=["cat", "duck"]), [5, 8]
+
+        def __len__(self):
+            return 3
+
+    rows = dict(
+        hit=np.array([True]), id=np.array(["000002/000048"]), label=np.array([1]),
+        score=np.array([0.9]), R=np.eye(3)[None], t=np.array([[0.1, 0.0, 0.5]]),
+        time=np.array([0.02]),
+    )  # fmt: skip
+    evaluate._write_bop_csv(tmp_path / "r.csv", rows, evaluate._Subset(Reader(), 2))
+    line = (tmp_path / "r.csv").read_text().splitlines()[1].split(",")
+    assert line[:3] == ["2", "48", "8"] and line[5] == "100.000 0.000 500.000"

@@ -420,3 +420,11 @@ def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path):
     rest = pipeline.build_dataset(data, "train:0-1")
     assert len(everything) == 6 and len(held_out) == 2 and len(rest) == 4
     assert {r["id"] for r in (held_out[0], held_out[1])}.isdisjoint(rest[i]["id"] for i in range(4))
+    # data.image_ids (a BOP targets file) picks test images; the training split is not cut by it.
+    data.image_ids = [build_dataset(data, "test").image_ids[0]]
+    assert len(build_dataset(data, "test")) == 1 and len(build_dataset(data, "train")) == 6
+    data.image_ids, data.scenes = None, [0]  # ids of which folder's scenes?
+    with pytest.raises(
+        ConfigError, match=r"config.data.scenes=\[0\] would select .* test, train, val"
+    ):
+        build_dataset(data, "train")

@@ -459,11 +459,41 @@ def test_class_count_and_object_count_against_the_model(tiny, tmp_path):
         train_lib.train(config, tmp_path / "b", task=task, datasets=_data())
 
 
-def test_a_validation_split_smaller_than_a_batch_is_refused(tiny, tmp_path):
+@pytest.mark.parametrize("split", ["train", "val"])
+def test_a_split_smaller_than_a_batch_is_refused(tiny, tmp_path, split):
     config, task = tiny
     small = BoxesDataset(n=1, seed=1)
-    with pytest.raises(train_lib.config_lib.ConfigError, match=r"config.data.splits\[1\]"):
-        train_lib.train(config, tmp_path / "run", task=task, datasets=_data(val=small))
+    index = ["train", "val"].index(split)
+    message = rf"config.data.splits\[{index}\].* 1 images.*batch_size=2"
+    with pytest.raises(train_lib.config_lib.ConfigError, match=message):
+        train_lib.train(config, tmp_path / "run", task=task, datasets={**_data(), split: small})
+    assert not (tmp_path / "run").exists()
+
+
+def test_resuming_with_more_steps_warns_that_the_schedule_restarts(caplog):
+    config = load_config(REPO / "configs" / "tiny.py", ("train.steps=2000",))  # cosine to 0
+    saved = json.loads(load_config(REPO / "configs" / "tiny.py", ("train.steps=1000",)).to_json())
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
+        train_lib._warn_config_changes(saved, config, 1000)
+    (message,) = [r.getMessage() for r in caplog.records]
+    lr = re.search(r"lr (\S+) from here where the saved schedule had (\S+);", message)
+    assert "config.train.steps=2000 (the checkpoint's run: 1000)" in message
+    assert float(lr[2]) == 0.0 and float(lr[1]) == pytest.approx(config.optimizer.lr / 2, rel=0.01)
+
+
+def test_resuming_with_other_data_settings_names_them(tiny, tmp_path):
+    """A checkpoint whose loader read 4-image batches, resumed with batch_size 2: one message
+    naming the run and the settings, not the loader's internal state."""
+    config, task = tiny
+    state = train_lib.init_state(task, train_lib.make_mesh())
+    with pipeline.build_loader(BoxesDataset(), config.data.to_dict(), train=True,
+                               batch_size=4) as loader:  # fmt: skip
+        saved = loader.state()
+    ckpt = Checkpointer(tmp_path / "run" / "checkpoints", keep=1, async_save=False)
+    ckpt.save(3, state, {"step": 3, "data": saved, "config": {}})
+    message = r"cannot resume .*run/checkpoints: .*batch_size=4.*config.data.batch_size"
+    with pytest.raises(train_lib.config_lib.ConfigError, match=message):
+        train_lib.train(config, tmp_path / "run", task=task, datasets=_data())
 
 
 def test_nan_pixel_reaches_the_step_metrics(tiny):

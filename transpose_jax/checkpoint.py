@@ -37,7 +37,7 @@ class Checkpointer:
 
     def __init__(self, directory: str | pathlib.Path, *, keep: int, async_save: bool = True):
         if keep < 1:
-            raise ValueError(f"config.train.keep_checkpoints must be >= 1, got {keep}")
+            raise ConfigError(f"config.train.keep_checkpoints must be >= 1, got {keep}")
         self.directory = pathlib.Path(directory).absolute()
         self._manager = ocp.CheckpointManager(
             self.directory,

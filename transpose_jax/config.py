@@ -110,8 +110,8 @@ def default_config() -> ml_collections.ConfigDict:
         overflow="keep_most_visible",  # > max_objects: keep the most visible (warns) | error
         object_map=False,  # batches carry obj_map from the visible masks (the coords loss term)
         # Reader options (None = the reader's default); see data/pipeline.build_dataset.
-        scenes=None,  # bop: scene ids to read
-        image_ids=None,  # bop: (scene, image) pairs or a BOP targets JSON
+        scenes=None,  # bop: scene ids every split reads (splits of one folder; else 'folder:0-43')
+        image_ids=None,  # bop: the test split's (scene, image) pairs or a BOP targets JSON
         obj_ids=None,  # bop: object ids in class order
         class_names=None,  # bop/ycbv: class names (ycbv: a list or a classes.txt path)
         box="visible",  # visible | full: which 2D box the patch head learns
@@ -284,11 +284,16 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "data.images_per_scene": ("None or an int ≥ 1", lambda v: v is None or (_ints([v]) and v >= 1)),
     "data.rgb_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
     "data.depth_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
-    "train.steps": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "train.steps": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "train.keep_checkpoints": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
     "eval.depth_crop": ("None, 'garg' or 'eigen'", lambda v: v in (None, "garg", "eigen")),
     "refine.window": (
         "an odd number of pixels ≥ 1 (the window is centred)",
         lambda v: _ints([v]) and v >= 1 and v % 2 == 1,
+    ),
+    "refine.w1": (
+        "a weight in [0, 1], or < 0 to calibrate it on the validation split",
+        lambda v: _number(v) and v <= 1,
     ),
 }
 

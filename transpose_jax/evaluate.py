@@ -330,12 +330,17 @@ def evaluate(
 
 
 class _Subset:
-    """The first ``n`` records of a dataset (same ``models`` and ``class_names``)."""
+    """The first ``n`` records of a dataset; every other attribute (``models``, ``class_names``,
+    a BOP reader's ``obj_ids`` for the results CSV, ...) is the dataset's own."""
 
     def __init__(self, dataset: Sequence, n: int):
         self._dataset, self._n = dataset, n
-        self.models = dataset.models
         self.class_names = getattr(dataset, "class_names", dataset.models["names"])
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or name in ("_dataset", "_n"):
+            raise AttributeError(name)
+        return getattr(self._dataset, name)
 
     def __len__(self) -> int:
         return self._n

@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from transpose_jax.config import ConfigError
+
 LABELS = ("default", "backbone", "frozen")
 SCHEDULES = ("cosine", "step", "constant")
 
@@ -59,7 +61,7 @@ def parameter_labels(
     Returns:
       A pytree of strings with the structure of ``params``.
     Raises:
-      ValueError: a pattern is not a valid regex or matches no parameter (a typo would silently
+      ConfigError: a pattern is not a valid regex or matches no parameter (a typo would silently
         train, or freeze, the wrong thing); the message lists some parameter names.
     """
     paths = [param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
@@ -70,10 +72,10 @@ def parameter_labels(
             try:
                 rx = re.compile(pat)
             except re.error as e:
-                raise ValueError(f"config.optimizer.{field}: invalid regex {pat!r}: {e}") from None
+                raise ConfigError(f"config.optimizer.{field}: invalid regex {pat!r}: {e}") from None
             if not any(rx.search(p) for p in paths):
                 sample = ", ".join(sorted({"/".join(p.split("/")[:3]) for p in paths})[:12])
-                raise ValueError(
+                raise ConfigError(
                     f"config.optimizer.{field}: pattern {pat!r} matches no parameter "
                     f"(parameter names start like: {sample})"
                 )
@@ -105,13 +107,13 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
     lr, warmup = float(cfg["lr"]), int(cfg["warmup_steps"])
     kind = cfg["schedule"]
     if kind not in SCHEDULES:
-        raise ValueError(
+        raise ConfigError(
             f"config.optimizer.schedule: {kind!r} is not one of {', '.join(SCHEDULES)}"
         )
     if total_steps < 1:
-        raise ValueError(f"config.train.steps must be >= 1, got {total_steps}")
+        raise ConfigError(f"config.train.steps must be >= 1, got {total_steps}")
     if not 0 <= warmup < total_steps:
-        raise ValueError(
+        raise ConfigError(
             f"config.optimizer.warmup_steps must be in [0, train.steps={total_steps}), got {warmup}"
         )
     decay_steps = total_steps - warmup

@@ -689,8 +689,24 @@ RESUME_FREE = ("train.steps", "train.log_every", "train.eval_every", "train.eval
                "train.tensorboard", "data.prefetch", "eval.")  # fmt: skip
 
 
-def _warn_config_changes(saved: Mapping[str, Any], config: ml_collections.ConfigDict) -> None:
+def _warn_config_changes(
+    saved: Mapping[str, Any], config: ml_collections.ConfigDict, step: int
+) -> None:
+    """Warn about the keys outside :data:`RESUME_FREE` that differ from the checkpoint's, and
+    about a new ``train.steps``: the schedule is rebuilt for it, so the run goes on at another
+    learning rate than the saved schedule's (a finished cosine restarts warm)."""
     old, new = _flat(saved), _flat(json.loads(config.to_json_best_effort()))
+    saved_steps = old.get("train.steps")
+    if saved_steps is not None and saved_steps != new["train.steps"]:
+        opt = config.optimizer.to_dict()
+        then = float(optim.learning_rate_schedule(opt, int(saved_steps))(min(step, saved_steps)))
+        now = float(optim.learning_rate_schedule(opt, int(new["train.steps"]))(step))
+        log.warning(
+            "resuming at step %d with config.train.steps=%d (the checkpoint's run: %d): the "
+            "learning-rate schedule is rebuilt for %d steps, lr %.3g from here where the saved "
+            "schedule had %.3g; the run follows neither schedule throughout",
+            step, new["train.steps"], saved_steps, new["train.steps"], now, then,
+        )  # fmt: skip
     changed = sorted(
         k
         for k in set(old) | set(new)
@@ -878,6 +894,12 @@ def train(
                     "tables report; hold out training scenes instead (e.g. 'train_real:44-47')",
                     data_cfg["splits"][1])  # fmt: skip
     per_process = global_batch // jax.process_count()
+    if len(train_ds) < global_batch:
+        raise config_lib.ConfigError(
+            f"the training split (config.data.splits[0]={data_cfg['splits'][0]!r}) has "
+            f"{len(train_ds)} images, fewer than one batch of config.data.batch_size="
+            f"{global_batch}"
+        )
     if "val" in datasets and len(datasets["val"]) < per_process * jax.process_count():
         raise config_lib.ConfigError(
             f"the validation split (config.data.splits[1]={data_cfg['splits'][1]!r}) has "
@@ -933,8 +955,15 @@ def train(
                  "+".join(networks), steps, global_batch, mesh.size)  # fmt: skip
     else:
         state, meta = ckpt.restore(abstract_state(task, mesh))
-        loader.restore(meta["data"])
-        _warn_config_changes(meta.get("config", {}), config)
+        try:
+            loader.restore(meta["data"])
+        except ValueError as e:
+            raise config_lib.ConfigError(
+                f"cannot resume {ckpt.directory}: {e}. The run was saved reading other data "
+                "(config.data.batch_size, config.data.seed or the training split's images "
+                "differ); restore them, or train into a new --workdir"
+            ) from None
+        _warn_config_changes(meta.get("config", {}), config, start)
         log.info("resumed from %s at step %d of %d", ckpt.directory, start, steps)
     if primary:  # after a successful restore: a refused resume leaves the run's own config
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")

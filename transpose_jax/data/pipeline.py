@@ -619,7 +619,9 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
     - ``bop``: ``BOPDataset(root, split, scenes, image_ids, min_visib_fract, obj_ids,
       class_names, symmetric_obj_ids, box, masks=object_map)``; ``split`` is the BOP split folder
       (``test``, ``train_pbr``, …), optionally with its own scenes (``train_real:44-47``,
-      :func:`split_scenes`).
+      :func:`split_scenes`). ``scenes`` applies to every split, so it is refused when
+      ``splits`` name different folders (scene ids are a folder's own); ``image_ids`` (a BOP
+      targets JSON, say) restricts the test split ``splits[2]`` only.
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
       classes, symmetric, box, min_visib_fract)``.
     - ``kitti``: ``KITTIDepth(root, files=split_files[split] or root/<split>.txt, depth_root,
@@ -683,11 +685,21 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
                     "replace it (other runs reading it would see the new data)"
                 ) from e
         folder, scenes = split_scenes(split)
+        splits = list(_cfg_get(data_cfg, "splits", (split,)))
+        folders = sorted({split_scenes(s)[0] for s in splits})
+        if _cfg_get(data_cfg, "scenes") is not None and len(folders) > 1:
+            raise ConfigError(
+                f"config.data.scenes={data_cfg['scenes']!r} would select the same scene ids in "
+                f"every split, but config.data.splits={tuple(splits)!r} read the folders "
+                f"{', '.join(folders)}, whose scenes differ; name each split's scenes in its "
+                "entry instead (e.g. 'train_real:0-43')"
+            )
+        test_split = len(splits) < 3 or split == splits[2]
         return BOPDataset(
             root,
             folder,
             scenes=scenes if scenes is not None else _cfg_get(data_cfg, "scenes"),
-            image_ids=_cfg_get(data_cfg, "image_ids"),
+            image_ids=_cfg_get(data_cfg, "image_ids") if test_split else None,
             min_visib_fract=_cfg_get(data_cfg, "min_visib_fract", 0.0),
             obj_ids=_cfg_get(data_cfg, "obj_ids"),
             class_names=_cfg_get(data_cfg, "class_names"),
