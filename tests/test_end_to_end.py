@@ -2,6 +2,7 @@
 the fusion weight, evaluate (tables, plots, results.json, BOP CSV) and predict from the CLI."""
 
 import json
+import logging
 import pathlib
 import re
 
@@ -100,12 +101,16 @@ def test_evaluation_writes_tables_plots_and_results(run):
 @pytest.mark.slow
 def test_images_without_depth_in_range_are_left_out_of_table_i(run, tmp_path, caplog):
     """Ground truth beyond depth.max_depth everywhere (the synthetic fruit lie 0.3–1.2 m away):
-    no depth row is NaN; those images are counted and named in the log."""
+    no depth row is NaN; those images are counted and named in the log. (A crop resize is
+    replaced by fit, which leaves no object out.)"""
     config, workdir = run
     config = config.copy_and_resolve_references()
     with config.unlocked():
         config.depth.max_depth = 0.05
-    results = evaluate.evaluate(config, workdir, split="test", max_images=2, out_dir=tmp_path)
+        config.data.resize_mode = "crop"
+    with caplog.at_level(logging.INFO, logger="transpose_jax.evaluate"):
+        results = evaluate.evaluate(config, workdir, split="test", max_images=2, out_dir=tmp_path)
+    assert "evaluation resizes with data.resize_mode='fit', not 'crop'" in caplog.text
     assert results["depth"] == {} and results["counts"]["depth_images"] == 0
     assert "2 of 2 images with ground-truth depth have no pixel inside" in caplog.text
     assert not (tmp_path / "table_depth.csv").exists()

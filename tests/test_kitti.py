@@ -181,6 +181,10 @@ def test_raw_layout_png_and_velodyne(raw_root, obj_ds, caplog):
     )  # uint16/256
     mono = KITTIDepth(raw_root, files=raw_root / "test_files.txt")
     np.testing.assert_array_equal(mono[0]["depth"], r["depth"])
+    # Image paths alone (a list, or a list file of one column): the benchmark's depth beside them.
+    (raw_root / "images.txt").write_text(f"2011_09_26/{DRIVE}/image_02/data/{FRAME}.png\n")
+    for files in ([f"2011_09_26/{DRIVE}/image_02/data/{FRAME}.png"], raw_root / "images.txt"):
+        np.testing.assert_array_equal(KITTIDepth(raw_root, files=files)[0]["depth"], r["depth"])
     velo = KITTIDepth(raw_root, files=raw_root / "test_files.txt", source="velodyne")
     np.testing.assert_array_equal(
         velo[0]["depth"], reference["depth"]

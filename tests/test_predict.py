@@ -1,6 +1,7 @@
 """The jitted pipeline (with stand-in networks of known output), intrinsics files, drawing."""
 
 import json
+import logging
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -193,3 +194,22 @@ def test_boxes_map_back_through_either_resize_mode(mode):
     resized, _ = pipeline.resize(record, (120, 120), mode)
     back = predict.input_to_image(resized["boxes"], K, resized["K"])
     np.testing.assert_allclose(back, boxes, atol=1e-6)
+
+
+def test_load_intrinsics_checks_the_image_size_the_file_declares(tmp_path, caplog):
+    bop = tmp_path / "camera.json"  # BOP camera.json: the matrix's image size beside it
+    bop.write_text(json.dumps({"fx": 100.0, "fy": 100.0, "cx": 31.5, "cy": 23.5,
+                               "width": 64, "height": 48}))  # fmt: skip
+    np.testing.assert_allclose(predict.load_intrinsics(bop, image_hw=(48, 64)), K, rtol=1e-6)
+    with pytest.raises(predict.IntrinsicsError, match=r"for 64x48 images .*the image is 128x96"):
+        predict.load_intrinsics(bop, image_hw=(96, 128))
+    ros = tmp_path / "camera_info.yaml"
+    ros.write_text("image_width: 64\nimage_height: 48\ncamera_matrix:\n  data: "
+                   + str(K.reshape(-1).tolist()))  # fmt: skip
+    with pytest.raises(predict.IntrinsicsError, match="fields image_width, image_height"):
+        predict.load_intrinsics(ros, image_hw=(24, 32))
+    plain = tmp_path / "K.json"  # no size given: only the principal point can tell
+    plain.write_text(json.dumps({"K": K.tolist()}))
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.predict"):
+        np.testing.assert_allclose(predict.load_intrinsics(plain, image_hw=(20, 30)), K)
+    assert "principal point (31.5, 23.5) lies outside the 30x20 image" in caplog.text

@@ -249,10 +249,18 @@ def evaluate(
         window=int(config.refine.window),
     )
     batch_size = int(config.eval.batch_size)
-    # Every ground-truth object is scored: no cap at the training's data.max_objects.
+    # Every ground-truth object is scored: no cap at the training's data.max_objects, and no
+    # object left out by a crop (data.resize_mode='crop' scales to cover data.image_size and
+    # cuts the overhang, fit pads: the same image where the aspect ratios agree).
+    resize_mode = data_cfg.get("resize_mode", "fit")
+    if has_detector and resize_mode != "fit":
+        log.info("evaluation resizes with data.resize_mode='fit', not %r: objects outside a "
+                 "crop would go unscored", resize_mode)  # fmt: skip
+        resize_mode = "fit"
     loader = pipeline.build_loader(
         dataset, data_cfg, train=False, batch_size=batch_size, drop_remainder=False, prefetch=2,
         max_objects=max(int(data_cfg["max_objects"]), EVAL_MAX_OBJECTS), overflow="error",
+        resize_mode=resize_mode,
     )  # fmt: skip
     rows: dict[str, list] = {
         k: []

@@ -156,15 +156,44 @@ def _from_mapping(d: Any, path: pathlib.Path, where: str = "") -> np.ndarray | N
     return None
 
 
-def load_intrinsics(path: str | pathlib.Path, image_id: int | None = None) -> np.ndarray:
+#: Fields that give the image size a camera matrix belongs to: (width, height) names.
+SIZE_FIELDS = (("width", "height"), ("image_width", "image_height"))
+
+
+def _check_size(
+    K: np.ndarray, d: Any, path: pathlib.Path, image_hw: tuple[int, int] | None
+) -> np.ndarray:
+    """``K`` if it fits an image of ``image_hw`` (H, W): the size the file declares beside it
+    (BOP ``camera.json``'s ``width, height``, ROS ``image_width, image_height``) must be the
+    image's, and the principal point must lie inside the image."""
+    if image_hw is None:
+        return K
+    h, w = (int(x) for x in image_hw)
+    for fw, fh in SIZE_FIELDS:
+        if isinstance(d, Mapping) and fw in d and fh in d and (int(d[fw]), int(d[fh])) != (w, h):
+            raise IntrinsicsError(
+                f"{path}: the camera matrix is for {d[fw]}x{d[fh]} images (fields {fw}, {fh}), "
+                f"the image is {w}x{h}; give the intrinsics of this resolution"
+            )
+    if not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+        log.warning("%s: the principal point (%g, %g) lies outside the %dx%d image: a camera "
+                    "matrix for another resolution? (a crop of the image may be one)",
+                    path, K[0, 2], K[1, 2], w, h)  # fmt: skip
+    return K
+
+
+def load_intrinsics(
+    path: str | pathlib.Path, image_id: int | None = None, image_hw: tuple[int, int] | None = None
+) -> np.ndarray:
     """Read a ``[3, 3]`` camera matrix from JSON or YAML.
 
     Accepted: a top-level ``K`` / ``cam_K`` (9 numbers, row-major, or 3x3), ``fx, fy, cx, cy``,
     a ROS ``camera_info`` YAML (``camera_matrix: {data: [...]}``), or a BOP ``scene_camera.json``
-    (``{"<im_id>": {"cam_K": [...]}}``: the entry of ``image_id``, or its only entry).
+    (``{"<im_id>": {"cam_K": [...]}}``: the entry of ``image_id``, or its only entry). With
+    ``image_hw`` (H, W) the matrix must fit that image (:data:`SIZE_FIELDS`, principal point).
 
     Raises:
-      IntrinsicsError: naming the file and the missing or malformed field.
+      IntrinsicsError: naming the file and the missing or malformed field, or a size mismatch.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -181,7 +210,7 @@ def load_intrinsics(path: str | pathlib.Path, image_id: int | None = None) -> np
         raise IntrinsicsError(f"{path}: cannot parse ({e})") from None
     K = _from_mapping(data, path)
     if K is not None:
-        return K
+        return _check_size(K, data, path, image_hw)
     if isinstance(data, Mapping) and data and all(str(k).isdigit() for k in data):
         if image_id is None and len(data) > 1:
             raise IntrinsicsError(
@@ -193,7 +222,7 @@ def load_intrinsics(path: str | pathlib.Path, image_id: int | None = None) -> np
             raise IntrinsicsError(f"{path}: no entry for image id {key}")
         K = _from_mapping(data[key], path, f"{key}.")
         if K is not None:
-            return K
+            return _check_size(K, data[key], path, image_hw)
         raise IntrinsicsError(f"{path}: entry {key} has no field 'cam_K'")
     raise IntrinsicsError(
         f"{path}: no camera matrix found (expected a field K, cam_K, camera_matrix or fx/fy/cx/cy)"
@@ -599,8 +628,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         inputs = list_inputs(args.input) if args.input else []
         if args.input:
             for path, name in zip(inputs, output_names(inputs), strict=True):
-                K = load_intrinsics(args.intrinsics, _image_id(path))
                 image = read_rgb(path)
+                K = load_intrinsics(args.intrinsics, _image_id(path), image.shape[:2])
                 note = _resize_note(image.shape[:2], predictor.image_size)
                 dets, depth = predictor(image, K)
                 _write(out_dir, name, image, K, dets, depth, predictor.info, note)
@@ -625,14 +654,15 @@ def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.
     cap = cv2.VideoCapture(source)
     if not cap.isOpened():
         raise ValueError(f"--video {args.video}: cannot be opened")
-    K = load_intrinsics(args.intrinsics)
-    writer, frames, start = None, 0, time.perf_counter()
+    K, writer, frames, start = None, None, 0, time.perf_counter()
     try:
         while args.max_frames <= 0 or frames < args.max_frames:
             ok, bgr = cap.read()
             if not ok:
                 break
             image = np.ascontiguousarray(bgr[..., ::-1])
+            if K is None:  # the frames' size is known from the first one
+                K = load_intrinsics(args.intrinsics, image_hw=image.shape[:2])
             dets, _ = predictor(image, K)
             overlay = draw_overlay(image, dets, K, predictor.info)
             if writer is None:

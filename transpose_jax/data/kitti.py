@@ -106,12 +106,23 @@ def read_scan(path: PathLike) -> np.ndarray:
     return data.reshape(-1, 4)
 
 
+def benchmark_depth_path(image: str) -> str:
+    """The depth benchmark's annotated depth PNG of a raw image path
+    ``<date>/<drive>/image_0X/data/<frame>.png``: ``<drive>/proj_depth/groundtruth/image_0X/
+    <frame>.png`` (relative to ``data_depth_annotated`` or its ``train/`` or ``val/``)."""
+    parts = pathlib.PurePosixPath(image).parts
+    if len(parts) < 5 or parts[2] not in ("image_02", "image_03"):
+        return ""  # not a raw image path: refused, with its name, by the reader
+    return f"{parts[1]}/proj_depth/groundtruth/{parts[2]}/{pathlib.PurePosixPath(image).stem}.png"
+
+
 def read_split(path: PathLike) -> list[tuple[str, str | None]]:
     """Parse an Eigen-split list into ``(image path, depth path | None)`` relative paths.
 
-    Accepts BTS/AdaBins lines (``<image> <depth | None> <focal>``) and monodepth2 lines
-    (``<date>/<drive> <frame> l|r``, mapped to ``image_02``/``image_03`` PNG paths and the depth
-    benchmark's ``<drive>/proj_depth/groundtruth/image_0X/<frame>.png``).
+    Accepts BTS/AdaBins lines (``<image> <depth | None> <focal>``; ``None`` marks a frame
+    without ground truth), lines of the image path alone (its depth at
+    :func:`benchmark_depth_path`) and monodepth2 lines (``<date>/<drive> <frame> l|r``, mapped to
+    ``image_02``/``image_03`` PNG paths and their benchmark depth).
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -122,15 +133,12 @@ def read_split(path: PathLike) -> list[tuple[str, str | None]]:
         if not parts:
             continue
         if parts[0].endswith((".png", ".jpg")):
-            depth = parts[1] if len(parts) > 1 and parts[1] != "None" else None
-            entries.append((parts[0], depth))
+            depth = parts[1] if len(parts) > 1 else benchmark_depth_path(parts[0])
+            entries.append((parts[0], None if depth == "None" else depth))
         elif len(parts) == 3 and parts[2] in ("l", "r") and parts[1].isdigit():
             cam = "image_02" if parts[2] == "l" else "image_03"
-            frame = f"{int(parts[1]):010d}.png"
-            drive = parts[0].rstrip("/").split("/")[-1]
-            entries.append(
-                (f"{parts[0]}/{cam}/data/{frame}", f"{drive}/proj_depth/groundtruth/{cam}/{frame}")
-            )
+            image = f"{parts[0].rstrip('/')}/{cam}/data/{int(parts[1]):010d}.png"
+            entries.append((image, benchmark_depth_path(image)))
         else:
             raise DatasetError(
                 f"{path}: line {n} is {line!r}; expected '<image> <depth|None> <focal>' or "
@@ -153,7 +161,8 @@ class KITTIDepth:
     Args:
       root: the raw-data folder (``raw`` layout) or a benchmark split folder holding ``image_2``,
         ``velodyne`` and ``calib`` (``object`` layout, detected from those folders).
-      files: ``raw``: an Eigen-split list path or ``(image, depth | None)`` pairs (required);
+      files: ``raw``: an Eigen-split list path, ``(image, depth | None)`` pairs or image paths
+        (their depth at :func:`benchmark_depth_path`) (required);
         ``object``: frame ids or the path of an id list (default: every image_2/*.png).
       depth_root: ``raw`` with ``source="png"``: the depth benchmark folder (default
         ``root/data_depth_annotated``); each depth path is looked up there, then in its
@@ -216,7 +225,8 @@ class KITTIDepth:
         if isinstance(files, str | pathlib.Path):
             entries = read_split(files)
         else:
-            entries = [(f, None) if isinstance(f, str) else (f[0], f[1]) for f in files]
+            entries = [(f, benchmark_depth_path(f)) if isinstance(f, str) else (f[0], f[1])
+                       for f in files]  # fmt: skip
         items, no_depth, missing = [], 0, []
         for image_rel, depth_rel in entries:
             image = self.root / image_rel
