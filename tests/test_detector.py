@@ -186,8 +186,8 @@ def test_allocentric_rotation_is_turned_along_the_ray_through_its_box(tiny):
         (camera["R"], out["R"], out["boxes"]),
         (camera["aux"]["R"], out["aux"]["R"], out["aux"]["boxes"]),
     ):
-        # The box centre's ray, in K's pixel convention (pixel centres at integers).
-        uv = np.asarray(boxes)[..., :2] * size[:, None] - 0.5
+        # The box centre's ray: boxes and K share the pixel-centre convention.
+        uv = np.asarray(boxes)[..., :2] * size[:, None]
         ray = np.asarray(geometry.backproject(uv, np.ones(uv.shape[:-1]), K[..., None, :, :]))
         expected = np.asarray(geometry.ray_rotation(ray)) @ np.asarray(R_cam)
         np.testing.assert_allclose(R, expected, atol=1e-5)

@@ -466,10 +466,10 @@ def _box_rays(
     boxes: jax.Array, image: jax.Array, mask: jax.Array | None, K: jax.Array
 ) -> jax.Array:
     """``boxes [L, B, Q, 4]`` → ``[L, B, Q, 3]``: the camera ray ``K⁻¹ (u, v, 1)`` through each
-    box centre (gradient stopped), ``(u, v) = (cx, cy) · (W, H) − ½`` of the unpadded image (the
-    boxes' pixel ``i`` spans ``[i, i + 1]``, K's pixel centres sit at integers)."""
+    box centre (gradient stopped), ``(u, v) = (cx, cy) · (W, H)`` of the unpadded image (the
+    pipeline's boxes are in K's pixel-centre coordinates, :func:`data.pipeline.resize`)."""
     size = unpadded_size(image.shape, mask)
-    uv = jax.lax.stop_gradient(boxes[..., :2]) * size[None, :, None, :] - 0.5
+    uv = jax.lax.stop_gradient(boxes[..., :2]) * size[None, :, None, :]
     ones = jnp.ones(uv.shape[:-1], uv.dtype)
     return geometry.backproject(uv, ones, jnp.asarray(K, jnp.float32)[None, :, None])
 
