@@ -119,7 +119,7 @@ def default_config() -> ml_collections.ConfigDict:
         symmetric_obj_ids=None,  # bop: obj ids scored and trained as symmetric (None: models_info)
         split_files={},  # ycbv/kitti: split name -> frame list (file or list); set in a config
         depth_root=None,  # kitti: folder of the depth PNGs (default root/data_depth_annotated)
-        depth_source=None,  # kitti: png | velodyne (default: whichever exists)
+        depth_source=None,  # kitti: png | velodyne (default: png for raw, velodyne for object)
     )
     c.optimizer = dict(  # optim.make_optimizer: AdamW + schedule + groups (see optim.py)
         lr=1e-4,  # AdamW peak learning rate (paper: 1e-3 decayed; DETR: 1e-4)
