@@ -6,7 +6,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from transpose_jax import evaluate
+from transpose_jax import evaluate, metrics
 from transpose_jax.data.ycbv import YCBVideo
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -115,6 +115,34 @@ def test_known_offsets_give_known_add_and_auc(ycbv_objects):
     assert summary["pooled"]["add_auc"] == pytest.approx(expected, rel=1e-6)
 
 
+def test_add_or_add_s_takes_add_s_for_symmetric_classes_and_01d_a_tenth_of_the_diameter():
+    """Class a (symmetric) and b (not), each half its objects 5 mm off, half 20 mm off and turned
+    30°: ADD(-S) is each class's ADD-S or ADD, and the 0.1d accuracy counts it below a tenth of
+    the 10 cm diameter."""
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(2, 200, 3)) * 0.02
+    labels = np.repeat([0, 1], 4)
+    offset = np.tile([0.005, 0.005, 0.02, 0.02], 2)
+    R = np.stack([np.eye(3)] * 8)
+    R_pred = np.stack([rot_x(a) for a in np.tile([0.0, 0.0, 30.0, 30.0], 2)])
+    t = np.tile([0.0, 0.0, 0.5], (8, 1))
+    t_pred = t + offset[:, None] * np.array([1.0, 0.0, 0.0])
+    errs = evaluate.pose_errors(R, t, R_pred, t_pred, labels, np.ones(8, bool), points)
+    assert (errs["add_s"][2:4] < errs["add"][2:4] - 1e-3).all()  # the turn: ADD-S < ADD
+    models = dict(names=["a", "b"], symmetric=[True, False], diameter=[0.1, 0.1])
+    summary = evaluate.summarise(errs, labels, models)
+    a, b = summary["classes"]["a"], summary["classes"]["b"]
+    assert a["add_or_add_s_auc"] == pytest.approx(a["add_s_auc"]) != pytest.approx(a["add_auc"])
+    assert b["add_or_add_s_auc"] == pytest.approx(b["add_auc"]) != pytest.approx(b["add_s_auc"])
+    # Within 1 cm: b's ADD for the 5 mm objects only; a's ADD-S for all (its closest points).
+    assert (errs["add"][[4, 5]] < 0.01).all() and (errs["add"][[6, 7]] > 0.01).all()
+    assert (errs["add_s"][:4] < 0.01).all()
+    assert (b["add_01d"], a["add_01d"]) == (pytest.approx(50.0), pytest.approx(100.0))
+    assert summary["pooled"]["add_or_add_s_auc"] == pytest.approx(
+        metrics.pose_auc(np.where(labels == 0, errs["add_s"], errs["add"]))
+    )
+
+
 def test_misses_count_as_failures(ycbv_objects):
     labels, R, t, models = ycbv_objects
     hit = np.arange(len(labels)) % 2 == 0
@@ -122,11 +150,18 @@ def test_misses_count_as_failures(ycbv_objects):
     assert np.isinf(errs["add"][~hit]).all() and np.isinf(errs["add_s"][~hit]).all()
     summary = evaluate.summarise(errs, labels, models)
     assert summary["pooled"]["misses"] == int((~hit).sum())
-    assert 40 < summary["pooled"]["add_auc"] < 60
+    # Exact errors score 100 up to the threshold: the AUC is the share of objects found.
+    assert summary["pooled"]["add_auc"] == pytest.approx(100 * hit.mean())
+    for c, name in enumerate(models["names"]):
+        if name in summary["classes"]:
+            expected = 100 * hit[labels == c].mean()
+            assert summary["classes"][name]["add_auc"] == pytest.approx(expected), name
     low, high = summary["class_mean_interval"]["add_auc"]
     assert low < summary["class_mean"]["add_auc"] < high
     images = np.arange(len(labels)) // 3
     by_image = evaluate.summarise(errs, labels, models, images=images)["class_mean_interval"]
+    expected = metrics.class_mean_auc_interval(errs["add"], labels, images=images)
+    np.testing.assert_allclose(by_image["add_auc"], expected)
     assert by_image["add_auc"] != [low, high]
 
 
@@ -185,3 +220,29 @@ def test_a_subset_of_the_images_writes_the_readers_bop_object_ids(tmp_path):
     evaluate._write_bop_csv(tmp_path / "r.csv", rows, evaluate._Subset(Reader(), 2))
     line = (tmp_path / "r.csv").read_text().splitlines()[1].split(",")
     assert line[:3] == ["2", "48", "8"] and line[5] == "100.000 0.000 500.000"
+
+
+def test_results_score_the_refined_t_and_the_regressed_t2_apart():
+    """The refined tables read ``t``, the unrefined ones ``t2``; misses and depth fallbacks
+    (t1 invalid, so t = t2) are counted."""
+    rng = np.random.default_rng(2)
+    n = 6
+    t_gt = np.tile([0.0, 0.0, 0.6], (n, 1))
+    along_x = np.array([1.0, 0.0, 0.0])
+    rows = dict(
+        image=np.arange(n) // 2, label=np.zeros(n, np.int64), R_gt=np.stack([np.eye(3)] * n),
+        R=np.stack([np.eye(3)] * n), t_gt=t_gt, t=t_gt + 0.004 * along_x, t2=t_gt + 0.03 * along_x,
+        hit=np.arange(n) < 5, t1_valid=np.arange(n) != 2,
+    )  # fmt: skip
+    models = dict(names=["a"], symmetric=[False], diameter=[0.1],
+                  points=rng.normal(size=(1, 50, 3)) * 0.02)  # fmt: skip
+    results = evaluate._results(rows, models, [], n_images=3, fps=10.0)
+    refined, unrefined = results["refined"]["errors"], results["unrefined"]["errors"]
+    np.testing.assert_allclose(refined["trans"][:5], 0.004, atol=1e-9)
+    np.testing.assert_allclose(unrefined["trans"][:5], 0.03, atol=1e-9)
+    # 5 of 6 found, every one 4 mm (refined) or 3 cm (unrefined) off: ADD is that offset.
+    for key, e in (("refined", 0.004), ("unrefined", 0.03)):
+        expected = metrics.pose_auc(np.array([e] * 5 + [np.inf]))
+        assert results[key]["pooled"]["add_auc"] == pytest.approx(expected, rel=1e-5), key
+    assert results["counts"] == dict(images=3, objects=6, misses=1, t1_fallbacks=1,
+                                     frames_per_second=10.0)  # fmt: skip

@@ -71,3 +71,13 @@ def test_allocentric_rotation_is_the_pose_seen_by_a_camera_turned_to_the_object(
     # There the object sits on the optical axis with the allocentric rotation.
     np.testing.assert_allclose(turned, points @ np.swapaxes(R_allo, -1, -2) + centre[:, None],
                                atol=1e-5)  # fmt: skip
+
+
+def test_project_and_backproject_with_a_skewed_camera():
+    K_skew = np.array([[500.0, 3.0, 320.0], [0.0, 480.0, 240.0], [0.0, 0.0, 1.0]])
+    pts = RNG.uniform([-0.3, -0.3, 0.4], [0.3, 0.3, 2.0], size=(20, 3))
+    x, y, z = pts.T
+    expected = np.stack([500 * x / z + 3 * y / z + 320, 480 * y / z + 240], -1)  # K @ p / z
+    uv = np.asarray(geometry.project(pts, K_skew))
+    np.testing.assert_allclose(uv, expected, rtol=1e-6)
+    np.testing.assert_allclose(geometry.backproject(uv, z, K_skew), pts, atol=1e-5)

@@ -355,6 +355,16 @@ def test_ruled_out_queries_are_as_if_absent(data, backend):
         np.testing.assert_allclose(logs[k], want[k], rtol=1e-5, atol=1e-7, err_msg=k)
 
 
+@pytest.mark.parametrize("backend", matching.BACKENDS)
+def test_targets_beyond_the_valid_queries_stay_unmatched(backend):
+    """Three targets, one valid query (two on padded tokens): the valid query takes its cheapest
+    target, the two others are left unmatched (−1), not given to a ruled-out query."""
+    cost = np.array([[[3.0, 1.0, 2.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]], np.float32)
+    query_valid = np.array([[True, False, False]])
+    idx = np.asarray(losses._match_valid_queries(cost, query_valid, np.ones((1, 3), bool), backend))
+    np.testing.assert_array_equal(idx, [[-1, 0, -1]])
+
+
 def test_detection_loss_jits_and_vmaps_over_a_data_parallel_axis(data):
     """The scipy callback inside jit and vmap (the jax backend's vmap is in test_matching.py)."""
     outputs, targets, models = data

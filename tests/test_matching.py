@@ -185,10 +185,31 @@ def test_match_cost_replaces_nan_and_inf(batch):
     bad["boxes"][1, 2] = np.inf
     cost = np.asarray(matching.match_cost(bad, targets, weights={}))
     assert np.isfinite(cost).all() and np.abs(cost).max() <= matching.PAD_COST
+    # The broken queries cost PAD_COST for every real target: never preferred to a sound one.
+    valid = targets["valid"]
+    assert (cost[0, 1, valid[0]] == matching.PAD_COST).all()
+    assert (cost[1, 2, valid[1]] == matching.PAD_COST).all()
     for backend in matching.BACKENDS:
-        idx = np.asarray(_MATCH[backend](cost, targets["valid"]))
+        idx = np.asarray(_MATCH[backend](cost, valid))
         for b in range(2):
-            check_assignment(cost[b], targets["valid"][b], idx[b])
+            check_assignment(cost[b], valid[b], idx[b])
+        assert 1 not in idx[0][valid[0]] and 2 not in idx[1][valid[1]]
+
+
+@pytest.mark.parametrize("backend", matching.BACKENDS)
+def test_hungarian_match_cleans_a_raw_cost_itself(backend):
+    rng = np.random.default_rng(5)
+    raw = rng.normal(size=(2, 5, 3)).astype(np.float32)
+    raw[0, 1] = np.nan  # never chosen while a finite query is left
+    raw[1, 3, 0] = -np.inf  # the cheapest possible: -PAD_COST
+    raw[1, 0, 1] = np.inf
+    valid = np.ones((2, 3), bool)
+    idx = np.asarray(_MATCH[backend](raw, valid))
+    clean = np.where(
+        np.isnan(raw), matching.PAD_COST, np.clip(raw, -matching.PAD_COST, matching.PAD_COST)
+    )
+    np.testing.assert_array_equal(idx, np.asarray(_MATCH[backend](clean, valid)))
+    assert 1 not in idx[0] and idx[1, 0] == 3 and idx[1, 1] != 0
 
 
 def test_backends_give_the_same_cost_on_match_costs(batch):

@@ -108,12 +108,15 @@ def test_resize_updates_K_and_boxes(mode, hw):
 
 def test_objects_outside_the_crop_window_are_left_out_with_a_warning(caplog, monkeypatch):
     monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "warned": False})
-    rec = _record(0, n=2, hw=(60, 240))  # cropped to its middle third
-    rec["boxes"] = np.array([[2.0, 10, 30, 40], [110, 10, 130, 40]])  # left edge; centre
+    rec = _record(0, n=3, hw=(60, 240))  # cropped to its middle third: columns 80-159
+    # left edge (out); centre (in); across the window's left border (clipped to it)
+    rec["boxes"] = np.array([[2.0, 10, 30, 40], [110, 10, 130, 40], [70, 5, 100, 50]])
     with caplog.at_level(logging.DEBUG, logger="transpose_jax.data.pipeline"):
         out, _ = resize(rec, (60, 80), "crop")
         resize(rec, (60, 80), "crop")
-    assert len(out["boxes"]) == len(out["labels"]) == 1
+    assert len(out["boxes"]) == len(out["labels"]) == 2
+    np.testing.assert_allclose(out["boxes"], [[30, 10, 50, 40], [0, 5, 20, 50]])
+    np.testing.assert_array_equal(out["labels"], rec["labels"][1:])
     levels = [r.levelno for r in caplog.records if "outside the crop window" in r.message]
     assert levels == [logging.WARNING, logging.DEBUG]  # once loud, then quiet
     assert "2 so far" in caplog.records[-1].message
@@ -123,11 +126,18 @@ def test_resize_image_content_and_depth():
     rec = _record(1, n=1)
     rec["image"][:] = 0
     rec["image"][40:80, 60:100] = 255  # a white square
-    rec["depth"][:] = 1.5
+    # Distinct depths with a hole of no depth (0): nearest-neighbour resizing neither blends
+    # depths into values that were never measured nor spreads the hole.
+    rng = np.random.default_rng(4)
+    rec["depth"] = rng.uniform(0.5, 2.0, rec["depth"].shape).astype(np.float32)
+    rec["depth"][40:80, 60:100] = 0
     out, _ = resize(rec, (60, 80), "fit")
     white = np.nonzero(out["image"][..., 0] > 127)
     assert (white[0].min(), white[0].max(), white[1].min(), white[1].max()) == (20, 39, 30, 49)
-    assert np.all(out["depth"] == np.float32(1.5))
+    assert np.isin(out["depth"], rec["depth"]).all()
+    hole = np.zeros((60, 80), bool)
+    hole[20:40, 30:50] = True
+    np.testing.assert_array_equal(out["depth"] == 0, hole)
     padded, (rh, rw) = resize(_record(2, hw=(100, 200)), (60, 80), "fit")
     assert (
         (rh, rw) == (40, 80) and not padded["mask"][40:].any() and np.all(padded["depth"][40:] == 0)

@@ -83,10 +83,12 @@ def test_window_median_uses_valid_depths_inside_the_patch():
     z_thin, _ = refine.centre_depth(thin, depth, (12, 16), window=5)
     col = depth[3:8, 7]
     assert float(z_thin) == pytest.approx(np.median(col[col > 0]))
-    # pixels beyond the map are ignored: a corner box still gets the median of what exists
-    corner = np.array([0.0, 0.0, 1.0, 1.0], np.float32)
-    z_corner, v_corner = refine.centre_depth(corner, depth, (12, 16), window=5)
-    assert bool(v_corner) and float(z_corner) == pytest.approx(np.median(depth[0:2, 0:2]))
+    # pixels beyond the map are ignored: a box centred on the corner pixel gets the median of
+    # the 3 x 3 of its window that exist (clipped taps would count row and column 0 again: 1.0002)
+    ramp = _ramp()
+    corner = np.array([-3.0, -3.0, 3.0, 3.0], np.float32)
+    z_corner, v_corner = refine.centre_depth(corner, ramp, ramp.shape, window=5)
+    assert bool(v_corner) and float(z_corner) == pytest.approx(np.median(ramp[0:3, 0:3]))
 
 
 def test_invalid_depth_or_outside_patch_falls_back_to_t2():
@@ -215,7 +217,8 @@ def test_calibration_per_class_and_validity():
     assert w[2] == pytest.approx(refine.calibrate_weights(t1, t2, gt))  # no samples: pooled
     valid = np.ones(400, bool)
     valid[:200] = False
-    assert refine.calibrate_weights(t1, t2, gt, valid=valid) < 0.5  # only class 1 left
+    only_b = refine.calibrate_weights(t1[200:], t2[200:], gt[200:])  # only class 1 left
+    assert refine.calibrate_weights(t1, t2, gt, valid=valid) == pytest.approx(only_b)
     assert refine.calibrate_weights(t1, t2, gt, valid=np.zeros(400, bool)) == 0.0
     with pytest.raises(ValueError, match="labels and num_classes"):
         refine.calibrate_weights(t1, t2, gt, labels=labels)
@@ -242,7 +245,7 @@ def test_calibrate_depth_offset_is_the_median_gap_per_class():
     assert refine.calibrate_depth_offset(z1, t_gt) == pytest.approx(0.03)
     per_class = refine.calibrate_depth_offset(z1, t_gt, labels=labels, num_classes=3)
     np.testing.assert_allclose(per_class, [0.03, 0.01, 0.03], atol=1e-6)
-    valid = np.array([True, True, False, True, True])
-    assert refine.calibrate_depth_offset(z1, t_gt, valid=valid) == pytest.approx(0.03)
+    valid = np.array([False, False, True, True, True])  # gaps 0.10 and 0.01 (and a NaN) left
+    assert refine.calibrate_depth_offset(z1, t_gt, valid=valid) == pytest.approx(0.055)
     with pytest.raises(ValueError, match=r"t_gt must be \[5, 3\]"):
         refine.calibrate_depth_offset(z1, t_gt[:4])
