@@ -463,7 +463,7 @@ def _coordinate_scene():
     K = np.array([[50.0, 0, 19.5], [0, 50.0, 15.5], [0, 0, 1]], np.float32)
     u = np.arange(w, dtype=np.float32)
     depth = np.broadcast_to(0.5 + 0.01 * u, (b, h, w)).astype(np.float32).copy()
-    depth[0, :, 7] = 0.0  # no depth there (a sampled column): not a target sample
+    depth[0, :, 8] = 0.0  # no depth there (a sampled column): not a target sample
     obj_map = np.zeros((b, h, w), np.int16)
     obj_map[0, :, 20:] = 1
     targets = dict(
@@ -502,8 +502,9 @@ def test_coordinate_term_compares_the_seen_surface_in_model_coordinates():
             q = idx[bi, mi]
             cx, cy, bw, bh = boxes[bi, q]
             steps = (np.arange(s) + 0.5) / s - 0.5
-            rows = np.floor((cy + bh * steps) * h).astype(int)
-            cols = np.floor((cx + bw * steps) * w).astype(int)
+            # each sample reads the pixel it falls in (pixel centres at integers)
+            rows = np.floor((cy + bh * steps) * h + 0.5).astype(int)
+            cols = np.floor((cx + bw * steps) * w + 0.5).astype(int)
             for i, r in enumerate(rows):
                 for j, c in enumerate(cols):
                     z = targets["depth"][bi, r, c]
@@ -514,7 +515,7 @@ def test_coordinate_term_compares_the_seen_surface_in_model_coordinates():
                         / np.linalg.norm(models["points"][targets["labels"][bi, mi]], axis=-1).max()
                     )
                     seen[bi, q, i, j] = targets["obj_map"][bi, r, c] == mi and z > 0
-    assert seen[0, 0].sum() == 12 and seen[0, 1].all() and not seen[1, 0].any()  # column 7
+    assert seen[0, 0].sum() == 12 and seen[0, 1].all() and not seen[1, 0].any()  # column 8
     # The truth plus 0.1 on every channel where the target is seen, anything elsewhere: 0.3 per
     # target that counts — image 0's two; image 1's are symmetric or seen nowhere — over 4 targets.
     coords = np.where(seen[..., None], gt + 0.1, 7.0).astype(np.float32)

@@ -29,7 +29,9 @@ def test_whole_image_box_returns_the_cells_and_sub_boxes_follow_the_image():
     cell; in a padded batch the box is relative to each image's own size."""
     rng = np.random.default_rng(1)
     features = rng.normal(size=(2, 4, 6, 3)).astype(np.float32)  # stride 8: 32 x 48 images
-    boxes = np.tile(np.array([0.5, 0.5, 1.0, 1.0], np.float32), (2, 1, 1))  # [B, Q=1, 4]
+    # The whole image in pixel-centre coordinates: centre ((48 − 1)/2, (32 − 1)/2), 48 x 32 px.
+    whole = np.array([23.5 / 48, 15.5 / 32, 1.0, 1.0], np.float32)
+    boxes = np.tile(whole, (2, 1, 1))  # [B, Q=1, 4]
     size = np.array([[48.0, 32.0], [48.0, 32.0]], np.float32)
     out = np.asarray(roi_align(jnp.asarray(features), jnp.asarray(boxes), size, 8, 4))
     assert out.shape == (2, 1, 4, 4, 3)
@@ -43,13 +45,14 @@ def test_whole_image_box_returns_the_cells_and_sub_boxes_follow_the_image():
     np.testing.assert_allclose(out[:, 0], expected, rtol=1e-5, atol=1e-6)
     # Image 1 has 24 of its 48 columns real: the same normalised box covers its left half only.
     size[1] = [24.0, 32.0]
-    box = np.array([[[0.5, 0.5, 1.0, 1.0]], [[0.5, 0.5, 1.0, 1.0]]], np.float32)
+    box = np.array([[whole], [[11.5 / 24, 15.5 / 32, 1.0, 1.0]]], np.float32)
     layers = np.stack([box, box])  # a leading decoder-layer axis
     out = np.asarray(roi_align(jnp.asarray(features), jnp.asarray(layers), size, 8, 3))
     assert out.shape == (2, 2, 1, 3, 3, 3)
     np.testing.assert_allclose(out[0], out[1])
-    # 3 samples over 24 px = 3 cells: exactly the centres of cells 0, 1, 2 of rows 1/6..
-    rows = (np.arange(3) + 0.5) / 3 * 32 / 8 - 0.5
+    # 3 samples over 24 px = 3 cells: exactly the centres of columns 0, 1, 2; rows at pixels
+    # 15.5 + 32 · ((i + ½)/3 − ½), cell (y + ½)/8 − ½
+    rows = (15.5 + 32 * ((np.arange(3) + 0.5) / 3 - 0.5) + 0.5) / 8 - 0.5
     r0 = np.floor(rows).astype(int)
     wr = (rows - r0)[:, None, None]
     left = features[1][:, :3]

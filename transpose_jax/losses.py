@@ -270,9 +270,9 @@ def surface_coordinates(
 ) -> tuple[jax.Array, jax.Array]:
     """Model coordinates of the surface seen at sample points, and where they are the target's.
 
-    A sample at continuous pixel ``(y, x)`` reads pixel ``(⌊y⌋, ⌊x⌋)``: its depth ``z``
-    back-projects to ``X_c = z·K⁻¹(u, v, 1)`` (pixel centres at integers, as K is given) and the
-    target's pose maps it into the model frame, ``X_m = Rᵀ(X_c − t)``.
+    A sample at pixel coordinate ``(y, x)`` (pixel centres at integers, as in K) reads the pixel
+    it falls in, ``(⌊y + ½⌋, ⌊x + ½⌋)``: its depth ``z`` back-projects to ``X_c = z·K⁻¹(u, v, 1)``
+    and the target's pose maps it into the model frame, ``X_m = Rᵀ(X_c − t)``.
 
     Args:
       obj_map: int ``[B, H, W]``: the index m of the target seen at each pixel, −1 for none.
@@ -285,8 +285,9 @@ def surface_coordinates(
     """
     obj_map, depth = jnp.asarray(obj_map), jnp.asarray(depth, jnp.float32)
     h, w = depth.shape[-2:]
-    v = jnp.floor(jnp.asarray(ys)).astype(jnp.int32)[..., :, None]  # [B, M, S, 1]
-    u = jnp.floor(jnp.asarray(xs)).astype(jnp.int32)[..., None, :]  # [B, M, 1, S]
+    # the pixel each sample falls in (pixel centres at integer coordinates)
+    v = jnp.floor(jnp.asarray(ys) + 0.5).astype(jnp.int32)[..., :, None]  # [B, M, S, 1]
+    u = jnp.floor(jnp.asarray(xs) + 0.5).astype(jnp.int32)[..., None, :]  # [B, M, 1, S]
     inside = (v >= 0) & (v < h) & (u >= 0) & (u < w)
     v, u = jnp.clip(v, 0, h - 1), jnp.clip(u, 0, w - 1)
     seen = jax.vmap(lambda m, vv, uu: m[vv, uu])(obj_map, v, u)  # [B, M, S, S]

@@ -53,8 +53,9 @@ def roi_grid(boxes: jax.Array, image_size: jax.Array, size: int) -> tuple[jax.Ar
       image_size: ``[B, 2]`` unpadded ``(W, H)`` in pixels.
       size: grid side S.
     Returns:
-      ``(ys, xs)``, each ``[..., B, Q, S]`` in continuous pixels (pixel ``i`` spans
-      ``[i, i + 1]``): sample ``(i, j)`` of a box sits at ``(ys[..., i], xs[..., j])``.
+      ``(ys, xs)``, each ``[..., B, Q, S]`` in the boxes' pixel coordinates (K's: the centre
+      of pixel ``i`` at ``i``, :func:`transpose_jax.data.pipeline.resize`): sample ``(i, j)``
+      of a box sits at ``(ys[..., i], xs[..., j])``.
     """
     scale = jnp.asarray(image_size, boxes.dtype)[:, None, :]  # [B, 1, 2] = (W, H)
     cx, cy = boxes[..., 0] * scale[..., 0], boxes[..., 1] * scale[..., 1]
@@ -70,9 +71,9 @@ def roi_align(
     :func:`roi_grid`).
 
     Args:
-      features: ``[B, h, w, C]`` feature map of stride ``stride``: cell ``k`` covers image
-        coordinates ``[k·stride, (k + 1)·stride]`` (continuous, pixel ``i`` spanning
-        ``[i, i + 1]``, as boxes are), so coordinate ``x`` is cell ``x / stride − ½``.
+      features: ``[B, h, w, C]`` feature map of stride ``stride``: cell ``k`` covers pixels
+        ``k·stride … (k + 1)·stride − 1``, so its centre is at pixel coordinate
+        ``k·stride + (stride − 1)/2`` and coordinate ``x`` is cell ``(x + ½) / stride − ½``.
       boxes: ``[..., B, Q, 4]`` normalised ``(cx, cy, w, h)`` of the unpadded image (the
         detector's patch convention); any leading axes (decoder layers).
       image_size: ``[B, 2]`` unpadded ``(W, H)`` in pixels.
@@ -84,7 +85,7 @@ def roi_align(
     lead = boxes.shape[:-3]
     b, q = boxes.shape[-3:-1]
     ys, xs = roi_grid(boxes.reshape(-1, b, q, 4), image_size, size)  # [N, B, Q, S]
-    ys, xs = ys / stride - 0.5, xs / stride - 0.5
+    ys, xs = (ys + 0.5) / stride - 0.5, (xs + 0.5) / stride - 0.5
     grid_y = jnp.broadcast_to(ys[..., :, None], (*ys.shape, size))  # [N, B, Q, S, S]
     grid_x = jnp.broadcast_to(xs[..., None, :], (*xs.shape[:-1], size, size))
 
