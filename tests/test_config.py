@@ -96,7 +96,7 @@ def test_wrong_type_names_key_and_type():
         ("data.scenes=48", r"config.data.scenes=48: must be None or a list of scene ids"),
         ("data.image_size=(64,)", r"config.data.image_size=\(64,\): must be \(H, W\)"),
         ("train.steps=True", r"config.train.steps=True: must be an int"),
-        ("train.steps=0", r"config.train.steps=0: must be an int ≥ 1"),
+        ("train.steps=-1", r"config.train.steps=-1: must be an int ≥ 1, or 0 to assemble"),
         ("train.keep_checkpoints=0", r"config.train.keep_checkpoints=0: must be an int ≥ 1"),
         ("refine.w1=1.5", r"config.refine.w1=1.5: must be a weight in \[0, 1\], or < 0"),
         ("data.rgb_noise=-1", r"config.data.rgb_noise=-1: must be None or a number ≥ 0"),

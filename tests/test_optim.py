@@ -72,6 +72,9 @@ def test_schedules():
         optim.learning_rate_schedule({**CFG, "schedule": "linear"}, 10)
     with pytest.raises(ValueError, match="warmup_steps must be in"):
         optim.learning_rate_schedule({**CFG, "warmup_steps": 10}, 10)
+    # A run of no step (networks assembled from other runs): lr 0, whatever the warmup.
+    none = optim.learning_rate_schedule({**CFG, "warmup_steps": 10}, 0)
+    np.testing.assert_array_equal([none(0), none(5)], [0.0, 0.0])
 
 
 def _numpy_adamw(params, grads_seq, labels, *, lr, mult, wd, clip):

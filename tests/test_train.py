@@ -430,6 +430,83 @@ def test_weights_for_a_network_the_stage_does_not_train_are_refused(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def _saved_run(workdir: pathlib.Path, config, state) -> pathlib.Path:
+    """A run folder as bin/train leaves it: ``config.json`` and one checkpoint of ``state``."""
+    workdir.mkdir(parents=True)
+    (workdir / "config.json").write_text(config.to_json_best_effort())
+    ck = Checkpointer(workdir / "checkpoints", keep=1, async_save=False)
+    ck.save(int(state.step), state, {"step": int(state.step)})
+    ck.close()
+    return workdir
+
+
+def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
+    """``train.steps=0`` with ``init_detector`` / ``init_depth`` naming two runs: the detector
+    of one, the depth network of the other (parameters and frozen statistics), saved at step 0
+    with the refinement calibrated; ``predict.load_run`` reads the result."""
+    from transpose_jax import predict
+
+    config, task = tiny
+    mesh = train_lib.make_mesh()
+    fresh = jax.device_get(train_lib.init_state(task, mesh))
+    runs = {}
+    for name, shift in (("a", 0.01), ("b", -0.02)):
+        state = fresh.replace(
+            params=jax.tree.map(lambda x, s=shift: x + s, fresh.params),
+            batch_stats=jax.tree.map(lambda x, s=shift: x + abs(s), fresh.batch_stats),
+            step=np.int32(40),
+        )
+        runs[name] = (_saved_run(tmp_path / name, config, state), state)
+    assemble = (*OVERRIDES, "train.steps=0", f"train.init_detector={runs['a'][0]}",
+                f"train.init_depth={runs['b'][0]}")  # fmt: skip
+    config0 = load_config(REPO / "configs" / "tiny.py", assemble)
+    result = train_lib.train(config0, tmp_path / "ab", task=task, datasets=_data())
+    assert result["status"] == "done" and result["step"] == 0
+    calibration = json.loads((tmp_path / "ab" / "calibration.json").read_text())
+    assert calibration["objects"] > 0
+    loaded = predict.load_run(config0, tmp_path / "ab")
+    for network, run in (("detector", "a"), ("depth", "b")):
+        want = runs[run][1]
+        for got, ref in ((loaded[network]["params"], want.params[network]),
+                         (loaded[network]["batch_stats"], want.batch_stats[network])):  # fmt: skip
+            for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_allclose(np.asarray(loaded["w1"]), calibration["w1"], rtol=1e-6)
+    # Running the command again finds the run done: nothing trained, nothing calibrated again.
+    before = (tmp_path / "ab" / "calibration.json").stat().st_mtime_ns
+    assert train_lib.train(config0, tmp_path / "ab", task=task, datasets=_data())["step"] == 0
+    assert (tmp_path / "ab" / "calibration.json").stat().st_mtime_ns == before
+
+    # A network the source run did not train, or trained as another function, is refused.
+    state = train_lib.init_state(task, mesh)
+    depth_only = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=depth"))
+    (tmp_path / "d" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "d" / "config.json").write_text(depth_only.to_json_best_effort())
+    with pytest.raises(train_lib.config_lib.ConfigError,
+                       match=r"init_detector=.*d': that run trained no detector network "
+                             r"\(its config.train.stage='depth'\)"):  # fmt: skip
+        train_lib.load_pretrained(state, {"detector": str(tmp_path / "d")}, task, mesh)
+    other = load_config(REPO / "configs" / "tiny.py",
+                        (*OVERRIDES, "model.rotation_frame=allocentric"))  # fmt: skip
+    (tmp_path / "e" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "e" / "config.json").write_text(other.to_json_best_effort())
+    with pytest.raises(
+        train_lib.config_lib.ConfigError,
+        match=r"config.model.rotation_frame='allocentric' where this config has 'camera'",
+    ):
+        train_lib.load_pretrained(state, {"detector": str(tmp_path / "e")}, task, mesh)
+
+
+def test_zero_steps_need_every_network_given(tmp_path):
+    overrides = (*OVERRIDES, "train.steps=0", "train.init_detector=runs/detector")
+    config = load_config(REPO / "configs" / "tiny.py", overrides)
+    message = "config.train.steps=0 trains nothing: it assembles the networks of"
+    with pytest.raises(train_lib.config_lib.ConfigError, match=message) as info:
+        train_lib.train(config, tmp_path / "run", datasets=_data())
+    assert "config.train.init_depth is empty" in str(info.value)
+    assert not (tmp_path / "run").exists()
+
+
 def test_bin_train_refuses_a_bad_config_in_one_line(tmp_path):
     """A config error found after the flags parse (here the stage; the same path carries dataset
     and checkpoint errors) ends bin/train with status 2 and one line, not a traceback."""

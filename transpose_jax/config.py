@@ -137,7 +137,7 @@ def default_config() -> ml_collections.ConfigDict:
     )
     c.train = dict(
         stage="detector",  # detector | depth | both (both: one step on the summed losses)
-        steps=1000,
+        steps=1000,  # 0: assemble the init_* networks, calibrate the refinement, no training
         seed=0,  # parameter init and dropout
         log_every=10,  # metrics.jsonl row (average of the interval) and progress bar
         eval_every=200,  # validation loss + ADD(-S) AUC on eval_batches val batches (0 = off)
@@ -146,7 +146,9 @@ def default_config() -> ml_collections.ConfigDict:
         keep_checkpoints=3,
         plot_every=100,  # redraw plots/loss.png and plots/accuracy.png
         tensorboard=False,  # also write TensorBoard events (needs tensorboardX installed)
-        init_detector="",  # bin/convert-weights output (DETR or ResNet) to start the detector from
+        # Start the detector from bin/convert-weights output (DETR or ResNet) or from a training
+        # run's folder (its newest checkpoint; the network settings must match).
+        init_detector="",
         init_depth="",  # same for the depth network (an ImageNet ResNet fills its backbone)
         calibrate_bn=True,  # networks without init_* weights: frozen BN stats from one batch
         keep_host_memory=True,  # CPU: freed step buffers stay in the process (host_memory.py)
@@ -284,7 +286,10 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "data.images_per_scene": ("None or an int ≥ 1", lambda v: v is None or (_ints([v]) and v >= 1)),
     "data.rgb_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
     "data.depth_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
-    "train.steps": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "train.steps": (
+        "an int ≥ 1, or 0 to assemble the networks of config.train.init_* without training",
+        lambda v: _ints([v]) and v >= 0,
+    ),
     "train.keep_checkpoints": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
     "eval.depth_crop": ("None, 'garg' or 'eigen'", lambda v: v in (None, "garg", "eigen")),
     "refine.window": (

@@ -102,7 +102,8 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
     Args:
       cfg: ``config.optimizer`` as a dict (keys ``lr``, ``warmup_steps``, ``schedule``,
         ``decay_factor``, ``decay_at``).
-      total_steps: ``config.train.steps``.
+      total_steps: ``config.train.steps``; 0 (a run that only assembles networks trained
+        elsewhere, ``train.init_*``) gets a learning rate of 0 whatever the warmup.
     """
     lr, warmup = float(cfg["lr"]), int(cfg["warmup_steps"])
     kind = cfg["schedule"]
@@ -110,8 +111,10 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
         raise ConfigError(
             f"config.optimizer.schedule: {kind!r} is not one of {', '.join(SCHEDULES)}"
         )
-    if total_steps < 1:
-        raise ConfigError(f"config.train.steps must be >= 1, got {total_steps}")
+    if total_steps < 0:
+        raise ConfigError(f"config.train.steps must be >= 0, got {total_steps}")
+    if total_steps == 0:  # a run that takes no step (networks assembled from other runs)
+        return optax.constant_schedule(0.0)
     if not 0 <= warmup < total_steps:
         raise ConfigError(
             f"config.optimizer.warmup_steps must be in [0, train.steps={total_steps}), got {warmup}"

@@ -247,6 +247,24 @@ def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) 
       FileNotFoundError: ``workdir`` holds no checkpoint (or not at ``step``).
       CheckpointMismatch: the checkpoint is of other networks than ``config`` builds.
     """
+    workdir = pathlib.Path(workdir)
+    out, step_restored = restore_networks(config, workdir, step)
+    if "detector" in out and "depth" in out:
+        w1, offset = _calibration(config, workdir, int(config.model.num_classes), step_restored)
+        out.update(w1=jnp.asarray(w1, jnp.float32), depth_offset=jnp.asarray(offset, jnp.float32))
+    return out
+
+
+def restore_networks(
+    config: Any, workdir: str | pathlib.Path, step: int | None = None
+) -> tuple[dict[str, dict[str, Any]], int]:
+    """``({network: dict(params, batch_stats)}, step)`` of the newest (or ``step``) checkpoint of
+    the run in ``workdir``, for the networks ``config.train.stage`` builds.
+
+    Raises:
+      FileNotFoundError: ``workdir`` holds no checkpoint (or not at ``step``).
+      CheckpointMismatch: the checkpoint is of other networks than ``config`` builds.
+    """
     from transpose_jax import train as train_lib
     from transpose_jax.checkpoint import Checkpointer, CheckpointMismatch
 
@@ -267,14 +285,11 @@ def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) 
         ) from None
     finally:
         ckpt.close()
-    out: dict[str, Any] = {
+    networks = {
         name: dict(params=state.params[name], batch_stats=state.batch_stats[name])
         for name in task.modules
     }
-    if "detector" in out and "depth" in out:
-        w1, offset = _calibration(config, workdir, int(config.model.num_classes), int(state.step))
-        out.update(w1=jnp.asarray(w1, jnp.float32), depth_offset=jnp.asarray(offset, jnp.float32))
-    return out
+    return networks, int(state.step)
 
 
 def _calibration(

@@ -22,6 +22,12 @@ Stages (``config.train.stage``):
   (eq. 9–14: the depth offset of t_z1 and the fusion weight w1 of ``t = w1·t1 + (1 − w1)·t2``) is
   calibrated on the validation split.
 
+``config.train.init_<network>`` starts a network from converted weights (``bin/convert-weights``)
+or from another training run's folder. With ``train.steps=0`` nothing trains: the networks of two
+runs (a ``detector`` and a ``depth`` stage, trained apart as in the paper) are assembled into a
+``both`` run, saved at step 0 with its refinement calibrated, which ``bin/evaluate`` and
+``bin/predict`` read like any other.
+
 A fresh network without pretrained weights (``config.train.init_<network>``) gets its frozen
 batch-norm statistics from one training batch (``config.train.calibrate_bn``). Every
 ``eval_every`` steps the validation loss, ADD-S / ADD AUC, <0.1d accuracy and depth errors of
@@ -742,18 +748,61 @@ def _check_conversion_settings(path: str, meta: Mapping[str, Any], module: Any, 
             )
 
 
+#: Network settings that change no tensor and no result (compute precision, flax's own fields).
+COMPUTE_ONLY_SETTINGS = ("dtype", "parent", "name")
+
+
+def _run_variables(path: str, name: str, module: nn.Module) -> tuple[dict[str, Any], int]:
+    """The ``name`` network of the training run in folder ``path`` (its newest checkpoint) as
+    ``(variables, step)``, refused when that run built it with other settings than ``module``:
+    a network loads only into the function it was trained as (e.g. ``model.rotation_frame``
+    changes what the same tensors mean)."""
+    from transpose_jax import predict
+
+    run_config = config_lib.load_run_config(path)
+    source = build_modules(run_config).get(name)
+    if source is None:
+        raise config_lib.ConfigError(
+            f"config.train.init_{name}={path!r}: that run trained no {name} network "
+            f"(its config.train.stage={run_config.train.stage!r})"
+        )
+    if type(source) is type(module):  # a task of your own modules is checked by its shapes
+        section = "model" if name == "detector" else "depth"
+        differ = [
+            f.name
+            for f in dataclasses.fields(module)
+            if f.name not in COMPUTE_ONLY_SETTINGS
+            and json.dumps(getattr(module, f.name), default=str)
+            != json.dumps(getattr(source, f.name), default=str)
+        ]
+        if differ:
+            raise config_lib.ConfigError(
+                f"config.train.init_{name}={path!r}: that run's {name} network has "
+                + ", ".join(f"config.{section}.{k}={getattr(source, k)!r}" for k in differ)
+                + " where this config has "
+                + ", ".join(repr(getattr(module, k)) for k in differ)
+                + f"; set them to the run's values (its {pathlib.Path(path) / 'config.json'})"
+            )
+    networks, step = predict.restore_networks(run_config, path)
+    return networks[name], step
+
+
 def load_pretrained(
     state: TrainState, paths: Mapping[str, str], task: Task, mesh: Mesh
 ) -> TrainState:
-    """Overwrite a fresh state's networks with converted weights (``bin/convert-weights``).
+    """Overwrite a fresh state's networks with pretrained ones.
 
     Args:
       state: from :func:`init_state`.
-      paths: network name -> folder written by ``convert.save_variables``: a ``TransPose``
-        (DETR) for the detector, or a ``ResNet`` (ImageNet), which fills the network's
-        ``backbone``. Empty strings are skipped.
+      paths: network name -> a training run's folder (the network of its newest checkpoint,
+        trained with the same network settings: the detector of a ``detector`` run and the
+        depth network of a ``depth`` run make a ``both`` run), or a folder written by
+        ``convert.save_variables`` (``bin/convert-weights``): a ``TransPose`` (DETR) for the
+        detector, or a ``ResNet`` (ImageNet), which fills the network's ``backbone``. Empty
+        strings are skipped.
     Raises:
       ValueError: a converted tensor has no counterpart, or another shape (the message names it).
+      ConfigError: a run without that network, or trained with other network settings.
     """
     from flax import traverse_util
 
@@ -766,8 +815,12 @@ def load_pretrained(
             continue
         if name not in params:
             raise ValueError(f"config.train.init_{name}={path!r}: stage trains no {name} network")
-        variables, meta = convert.load_variables(path)
-        _check_conversion_settings(path, meta, task.modules[name], name)
+        if (pathlib.Path(path) / "checkpoints").is_dir():
+            variables, run_step = _run_variables(path, name, task.modules[name])
+            meta = {"model": f"the run's step {run_step}"}
+        else:
+            variables, meta = convert.load_variables(path)
+            _check_conversion_settings(path, meta, task.modules[name], name)
         prefix = ("backbone",) if meta.get("model") == "ResNet" else ()
         loaded = 0
         for collection, target in (("params", params[name]), ("batch_stats", batch_stats[name])):
@@ -880,6 +933,15 @@ def train(
             raise config_lib.ConfigError(
                 f"config.train.init_{name}={config.train[f'init_{name}']!r}: "
                 f"config.train.stage={config.train.stage!r} trains no {name} network"
+            )
+    if steps == 0:
+        missing = [n for n in networks if not config.train[f"init_{n}"]]
+        if missing:
+            raise config_lib.ConfigError(
+                "config.train.steps=0 trains nothing: it assembles the networks of "
+                "config.train.init_* (and calibrates the refinement), but "
+                + ", ".join(f"config.train.init_{n}" for n in missing)
+                + " is empty"
             )
     data_cfg = config.data.to_dict()
     datasets = dict(datasets or {})
@@ -1051,7 +1113,7 @@ def train(
                     break
             else:
                 resolve()
-                if start < steps:
+                if start < steps or ckpt.latest_step() is None:  # steps=0: assembled, saved
                     save(steps)
                     ckpt.wait()  # the trained state is on disk before the calibration runs
                 else:
