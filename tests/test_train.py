@@ -479,6 +479,10 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
 
     # A network the source run did not train, or trained as another function, is refused.
     state = train_lib.init_state(task, mesh)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "config.json").write_text(config.to_json_best_effort())
+    with pytest.raises(train_lib.config_lib.ConfigError, match=r"that run has no checkpoints/"):
+        train_lib.load_pretrained(state, {"depth": str(tmp_path / "c")}, task, mesh)
     depth_only = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=depth"))
     (tmp_path / "d" / "checkpoints").mkdir(parents=True)
     (tmp_path / "d" / "config.json").write_text(depth_only.to_json_best_effort())

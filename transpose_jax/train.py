@@ -759,6 +759,11 @@ def _run_variables(path: str, name: str, module: nn.Module) -> tuple[dict[str, A
     changes what the same tensors mean)."""
     from transpose_jax import predict
 
+    if not (pathlib.Path(path) / "checkpoints").is_dir():
+        raise config_lib.ConfigError(
+            f"config.train.init_{name}={path!r}: that run has no checkpoints/ (it stopped "
+            "before its first save?)"
+        )
     run_config = config_lib.load_run_config(path)
     source = build_modules(run_config).get(name)
     if source is None:
@@ -815,7 +820,7 @@ def load_pretrained(
             continue
         if name not in params:
             raise ValueError(f"config.train.init_{name}={path!r}: stage trains no {name} network")
-        if (pathlib.Path(path) / "checkpoints").is_dir():
+        if any((pathlib.Path(path) / f).exists() for f in ("checkpoints", "config.json")):
             variables, run_step = _run_variables(path, name, task.modules[name])
             meta = {"model": f"the run's step {run_step}"}
         else:
