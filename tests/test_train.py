@@ -511,6 +511,24 @@ def test_zero_steps_need_every_network_given(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("stage, mode", [("both", "fit"), ("detector", "fit"), ("depth", "crop")])
+def test_validation_resizes_as_the_evaluation_does(monkeypatch, stage, mode):
+    """data.resize_mode=crop trains on crops; validation and the refinement's calibration score
+    objects on fit images, as bin/evaluate does (a crop would cut objects away unscored), and a
+    depth network's run keeps its crop."""
+    seen, original = {}, pipeline.build_loader
+
+    def build_loader(dataset, data_cfg, *, train, **overrides):
+        seen.update(overrides)
+        return original(dataset, data_cfg, train=train, **overrides)
+
+    monkeypatch.setattr(pipeline, "build_loader", build_loader)
+    overrides = (*OVERRIDES, f"train.stage={stage}", "data.resize_mode=crop")
+    config = load_config(REPO / "configs" / "tiny.py", overrides)
+    batches = list(train_lib._val_batches(config, BoxesDataset(n=4), None, pad=True))
+    assert len(batches) == 4 // config.data.batch_size and seen["resize_mode"] == mode
+
+
 def test_bin_train_refuses_a_bad_config_in_one_line(tmp_path):
     """A config error found after the flags parse (here the stage; the same path carries dataset
     and checkpoint errors) ends bin/train with status 2 and one line, not a traceback."""

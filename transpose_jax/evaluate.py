@@ -252,11 +252,10 @@ def evaluate(
     # Every ground-truth object is scored: no cap at the training's data.max_objects, and no
     # object left out by a crop (data.resize_mode='crop' scales to cover data.image_size and
     # cuts the overhang, fit pads: the same image where the aspect ratios agree).
-    resize_mode = data_cfg.get("resize_mode", "fit")
-    if has_detector and resize_mode != "fit":
+    resize_mode = pipeline.scoring_resize_mode(data_cfg, has_detector)
+    if resize_mode != data_cfg.get("resize_mode", "fit"):
         log.info("evaluation resizes with data.resize_mode='fit', not %r: objects outside a "
-                 "crop would go unscored", resize_mode)  # fmt: skip
-        resize_mode = "fit"
+                 "crop would go unscored", data_cfg["resize_mode"])  # fmt: skip
     loader = pipeline.build_loader(
         dataset, data_cfg, train=False, batch_size=batch_size, drop_remainder=False, prefetch=2,
         max_objects=max(int(data_cfg["max_objects"]), EVAL_MAX_OBJECTS), overflow="error",

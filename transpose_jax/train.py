@@ -860,13 +860,16 @@ def _val_batches(
 ) -> Iterator[Mapping[str, Any]]:
     """The first ``limit`` (None: all) batches of the validation split, in order: full ones, or
     with ``pad`` (the refinement's calibration, which should see every object) the last one too,
-    filled up with padding targets (``pipeline.pad_batch``)."""
+    filled up with padding targets (``pipeline.pad_batch``). Resized as ``bin/evaluate`` does
+    (``pipeline.scoring_resize_mode``: no object cut away by a crop)."""
     from transpose_jax.data import pipeline
 
     size = int(config.data.batch_size) // jax.process_count()
+    data_cfg = config.data.to_dict()
+    scores_objects = "detector" in stage_networks(config.train.stage)
     loader = pipeline.build_loader(
-        dataset, config.data.to_dict(), train=False, batch_size=size, drop_remainder=not pad,
-        prefetch=1,
+        dataset, data_cfg, train=False, batch_size=size, drop_remainder=not pad, prefetch=1,
+        resize_mode=pipeline.scoring_resize_mode(data_cfg, scores_objects),
     )  # fmt: skip
     with loader:
         for i, batch in enumerate(loader):

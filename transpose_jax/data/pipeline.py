@@ -129,6 +129,14 @@ def model_arrays(models: Mapping[str, Any], num_points: int, seed: int) -> dict[
 _CROPPED = {"objects": 0, "warned": False}
 
 
+def scoring_resize_mode(data_cfg: Mapping[str, Any], scores_objects: bool) -> str:
+    """The resize of images that are scored: ``fit`` wherever objects are (validation, the
+    refinement's calibration, ``bin/evaluate``), since ``crop`` would leave the objects outside
+    its window unscored; ``data.resize_mode`` where only depth is (a KITTI run's own crop)."""
+    mode = str(_cfg_get(data_cfg, "resize_mode", "fit"))
+    return "fit" if scores_objects else mode
+
+
 def resize(
     record: Mapping[str, Any],
     image_size: tuple[int, int],
