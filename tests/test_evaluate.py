@@ -1,12 +1,14 @@
 """The YCB-Video protocol: detection picking, per-object errors and the per-class summary, on the
 real YCB-Video frames (ground truth as predictions gives 100; known offsets give known ADD)."""
 
+import logging
 import pathlib
 
 import numpy as np
 import pytest
 
 from transpose_jax import evaluate, metrics
+from transpose_jax.config import load_config
 from transpose_jax.data.ycbv import YCBVideo
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -34,8 +36,6 @@ def test_pick_detections_takes_the_best_query_of_the_class():
 def test_table_i_over_a_kitti_crop_of_the_real_image():
     """eval.depth_crop: Garg's crop (rows from 40.8 % of the real image's height) leaves out an
     error in its top third; the padding below the real image takes no part in the fractions."""
-    from transpose_jax.config import load_config
-
     real = np.zeros((120, 200), bool)
     real[:100] = True  # a 100 x 200 image, padded to 120 rows
     gt = np.where(real, 1.0, 0.0)  # m; tiny's depth.max_depth is 2 m
@@ -246,3 +246,15 @@ def test_results_score_the_refined_t_and_the_regressed_t2_apart():
         assert results[key]["pooled"]["add_auc"] == pytest.approx(expected, rel=1e-5), key
     assert results["counts"] == dict(images=3, objects=6, misses=1, t1_fallbacks=1,
                                      frames_per_second=10.0)  # fmt: skip
+
+
+@pytest.mark.parametrize("split, warned", [("val", True), ("test", False)])
+def test_image_ids_outside_the_test_split_are_named(tmp_path, caplog, split, warned):
+    """data.image_ids (a BOP targets file, say) restricts data.splits[2] alone: evaluating
+    another split with it set says that split is read whole."""
+    config = load_config(REPO / "configs" / "tiny.py", ["data.image_ids=((0, 1),)"])
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.evaluate"):
+        with pytest.raises(FileNotFoundError, match="is --workdir a training run"):
+            evaluate.evaluate(config, tmp_path / "no_run", split=split)
+    message = "data.image_ids restricts the test split (data.splits[2]='test') only: split 'val'"
+    assert (message in caplog.text) is warned, caplog.text
