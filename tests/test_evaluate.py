@@ -33,21 +33,23 @@ def test_pick_detections_takes_the_best_query_of_the_class():
     )
 
 
-def test_table_i_over_a_kitti_crop_of_the_real_image():
-    """eval.depth_crop: Garg's crop (rows from 40.8 % of the real image's height) leaves out an
-    error in its top third; the padding below the real image takes no part in the fractions."""
-    real = np.zeros((120, 200), bool)
-    real[:100] = True  # a 100 x 200 image, padded to 120 rows
-    gt = np.where(real, 1.0, 0.0)  # m; tiny's depth.max_depth is 2 m
+def test_table_i_over_a_kitti_crop_of_the_camera_image():
+    """eval.depth_crop: Garg's crop (rows from 40.8 % of the image's height) leaves out an error
+    in its top third; pixels the prediction does not cover (a crop resize's overhang) take no
+    part either."""
+    gt = np.ones((100, 200))  # m; tiny's depth.max_depth is 2 m
+    covered = np.ones((100, 200), bool)
     pred = gt.copy()
     pred[:30] = 1.5  # wrong above row 30 of 100: outside the crop
     config = load_config(REPO / "configs" / "tiny.py", ["eval.depth_crop=garg"])
-    cropped = evaluate._depth_errors(gt, pred, real, config)
+    cropped = evaluate._depth_errors(gt, pred, covered, config)
     assert float(cropped["abs_rel"]) == 0.0
-    whole = evaluate._depth_errors(gt, pred, real, load_config(REPO / "configs" / "tiny.py"))
+    whole = evaluate._depth_errors(gt, pred, covered, load_config(REPO / "configs" / "tiny.py"))
     assert float(whole["abs_rel"]) == pytest.approx(0.15)  # 30 % of the pixels off by 50 %
     pred[45] = 1.5  # inside it
-    assert float(evaluate._depth_errors(gt, pred, real, config)["abs_rel"]) > 0
+    assert float(evaluate._depth_errors(gt, pred, covered, config)["abs_rel"]) > 0
+    covered[45] = False  # not covered: out again
+    assert float(evaluate._depth_errors(gt, pred, covered, config)["abs_rel"]) == 0.0
 
 
 def test_pick_detections_shares_out_instances_of_one_class():

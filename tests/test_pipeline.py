@@ -106,6 +106,41 @@ def test_resize_updates_K_and_boxes(mode, hw):
     np.testing.assert_allclose(box_centres[inside], centres[inside], atol=1e-6)
 
 
+@pytest.mark.parametrize("mode", ["fit", "crop"])
+@pytest.mark.parametrize("hw", [(120, 160), (100, 180), (90, 60)])
+def test_unresize_depth_returns_a_prediction_to_the_camera_image(mode, hw):
+    """A depth field known at every input pixel comes back to the record's pixels through the
+    two intrinsics alone: exact (bilinear of a linear field) inside, nothing from the padding,
+    and a crop's overhang not covered."""
+    rec = _record(0, n=1, hw=hw)
+    out, (rh, rw) = resize(rec, (60, 80), mode)
+    scale = min(60 / hw[0], 80 / hw[1]) if mode == "fit" else max(60 / hw[0], 80 / hw[1])
+    nh, nw = round(hw[0] * scale), round(hw[1] * scale)
+    (sy, sx), (oy, ox) = (nh / hw[0], nw / hw[1]), (0, 0)
+    if mode == "crop":
+        oy, ox = (nh - 60) // 2, (nw - 80) // 2
+
+    def field(u, v):
+        return 1.0 + 0.01 * u + 0.005 * v
+
+    y, x = np.mgrid[0:60, 0:80].astype(float)
+    pred = field((x + 0.5 + ox) / sx - 0.5, (y + 0.5 + oy) / sy - 0.5).astype(np.float32)
+    pred[~out["mask"]] = 99.0  # the network's output over the padding
+    back, covered = pipeline.unresize_depth(pred, out["K"], rec["K"], hw)
+    assert back.shape == covered.shape == hw
+    v, u = np.mgrid[0 : hw[0], 0 : hw[1]].astype(float)
+    xi, yi = (u + 0.5) * sx - 0.5 - ox, (v + 0.5) * sy - 0.5 - oy  # where each pixel went
+    want_covered = (xi >= -0.5) & (xi <= rw - 0.5) & (yi >= -0.5) & (yi <= rh - 0.5)
+    np.testing.assert_array_equal(covered, want_covered)
+    assert covered.all() == (mode == "fit" or hw[0] * 80 == hw[1] * 60)
+    inside = (xi >= 0) & (xi <= rw - 1) & (yi >= 0) & (yi <= rh - 1)
+    np.testing.assert_allclose(back[inside], field(u, v)[inside], atol=1e-4)
+    # At the border an edge pixel extends (half an input pixel): never the padding's 99.
+    edge = covered & ~inside
+    assert np.abs(back[edge] - field(u, v)[edge]).max(initial=0) < 0.02
+    assert not back[~covered].any()
+
+
 def test_objects_outside_the_crop_window_are_left_out_with_a_warning(caplog, monkeypatch):
     monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "warned": False})
     rec = _record(0, n=3, hw=(60, 240))  # cropped to its middle third: columns 80-159
@@ -333,6 +368,23 @@ def test_restore_rewinds_a_running_loader(records):
 def test_num_epochs_stops(records):
     with _loader(records, train=True, num_epochs=2, augment=False) as loader:
         assert len(list(loader)) == 6
+
+
+def test_native_depth_carries_each_records_own_ground_truth(records):
+    """native_depth: every example also carries its record's depth and K as read (its own size),
+    as a list that a padded last batch extends like ``id``."""
+    with _loader(records, native_depth=True) as loader:
+        batches = list(loader)
+    last, n = pipeline.pad_batch(batches[-1], 3)
+    assert n == 2 and len(last["native_depth"]) == 3 and last["id"][2] == last["id"][1]
+    for batch in batches:
+        for name, (depth, K) in zip(batch["id"], batch["native_depth"], strict=True):
+            rec = records[int(name[3:])]
+            np.testing.assert_array_equal(depth, rec["depth"])
+            np.testing.assert_array_equal(K, rec["K"])
+            assert depth.shape == (120, 160) != batch["depth"].shape[1:]
+    with _loader(records) as loader:
+        assert "native_depth" not in next(iter(loader))
 
 
 def test_prefetch_runs_ahead_on_threads():

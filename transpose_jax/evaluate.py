@@ -194,16 +194,14 @@ def _finite_mean(x: np.ndarray) -> float:
 
 
 def _depth_errors(
-    gt: np.ndarray, pred: np.ndarray, real: np.ndarray, config: Any
+    gt: np.ndarray, pred: np.ndarray, covered: np.ndarray, config: Any
 ) -> dict[str, Any]:
-    """``metrics.depth_errors`` of one image ``[H, W]`` (m) over its real (unpadded) pixels, and
-    with ``config.eval.depth_crop`` over that crop of the real region (Garg's or Eigen's KITTI
-    crop: fractions of the image the camera took, not of the padded input)."""
-    crop = config.eval.depth_crop
-    if crop is not None:
-        h, w = int(real.any(axis=1).sum()), int(real.any(axis=0).sum())  # from the top left
-        gt, pred, real = gt[:h, :w], pred[:h, :w], real[:h, :w]
-    return metrics.depth_errors(gt, pred, real, max_depth=float(config.depth.max_depth), crop=crop)
+    """``metrics.depth_errors`` of one image at the camera's resolution ``[h, w]`` (m: the
+    record's own ground truth, the prediction brought there by ``pipeline.unresize_depth``) over
+    the pixels the prediction covers and, with ``config.eval.depth_crop``, Garg's or Eigen's
+    KITTI crop: fractions of the image the camera took, as the KITTI protocol scores."""
+    return metrics.depth_errors(gt, pred, covered, max_depth=float(config.depth.max_depth),
+                                crop=config.eval.depth_crop)  # fmt: skip
 
 
 def evaluate(
@@ -262,7 +260,7 @@ def evaluate(
     loader = pipeline.build_loader(
         dataset, data_cfg, train=False, batch_size=batch_size, drop_remainder=False, prefetch=2,
         max_objects=max(int(data_cfg["max_objects"]), EVAL_MAX_OBJECTS), overflow="error",
-        resize_mode=resize_mode,
+        resize_mode=resize_mode, native_depth=has_depth,
     )  # fmt: skip
     rows: dict[str, list] = {
         k: []
@@ -301,13 +299,16 @@ def evaluate(
             for b in range(n):
                 if has_detector:
                     _collect(rows, batch, out, pick, b, n_images + b, per_image_s)
-                gt_depth, pred_depth = batch["depth"][b], None
-                if has_depth:
-                    pred_depth = cv2.resize(
-                        out["depth"][b], gt_depth.shape[::-1], interpolation=cv2.INTER_LINEAR
+                pred_depth = None
+                if has_depth:  # input resolution (the plots), then the camera's (the scores)
+                    pred_depth = cv2.resize(out["depth"][b], batch["depth"][b].shape[::-1],
+                                            interpolation=cv2.INTER_LINEAR)  # fmt: skip
+                    gt_native, K_native = batch["native_depth"][b]
+                if has_depth and (gt_native > 0).any():
+                    pred_native, covered = pipeline.unresize_depth(
+                        pred_depth, batch["K"][b], K_native, gt_native.shape
                     )
-                if has_depth and (gt_depth > 0).any():
-                    errs = _depth_errors(gt_depth, pred_depth, batch["mask"][b], config)
+                    errs = _depth_errors(gt_native, pred_native, covered, config)
                     row = {k: float(errs[k]) for k in DEPTH_METRICS}
                     if all(math.isfinite(v) for v in row.values()):
                         depth_rows.append(row)

@@ -17,8 +17,11 @@ float32 [B, H, W] (m, 0 = invalid), K float32 [B, 3, 3], labels int32 [B, M], bo
 [B, M, 4] (normalised cxcywh of the unpadded image), boxes_xyxy float32 [B, M, 4] (pixels),
 R float32 [B, M, 3, 3], t float32 [B, M, 3] (m), valid bool [B, M], mask bool [B, H, W]
 (True = real pixel), id list[str]; with ``object_map`` also obj_map int16 [B, H, W] (index m
-of the object visible at each pixel, −1 for none). Padded objects hold finite dummies (label 0,
-the whole-image box, R = I, t = (0, 0, 1)) and ``valid = False``.
+of the object visible at each pixel, −1 for none); with ``native_depth`` also native_depth
+list[(depth float32 [h, w] m, K float64 [3, 3])], the record's own ground truth at the camera's
+resolution (:func:`unresize_depth` brings a prediction there, as depth benchmarks score).
+Padded objects hold finite dummies (label 0, the whole-image box, R = I, t = (0, 0, 1)) and
+``valid = False``.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ log = logging.getLogger(__name__)
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 RESIZE_MODES = ("fit", "crop")
+#: Batch keys that stay Python lists (per-image values of their own shapes), not stacked arrays.
+LIST_KEYS = ("id", "native_depth")
 OVERFLOW_POLICIES = ("keep_most_visible", "error")
 # Colour-jitter strengths: factors drawn from [1 - s, 1 + s]; hue as a fraction of a turn;
 # noise as the largest standard deviation of additive zero-mean noise (image in [0, 1]).
@@ -135,6 +140,36 @@ def scoring_resize_mode(data_cfg: Mapping[str, Any], scores_objects: bool) -> st
     its window unscored; ``data.resize_mode`` where only depth is (a KITTI run's own crop)."""
     mode = str(_cfg_get(data_cfg, "resize_mode", "fit"))
     return "fit" if scores_objects else mode
+
+
+def unresize_depth(
+    depth: np.ndarray, K_input: np.ndarray, K_image: np.ndarray, image_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """A depth map of the network input ``[H, W]`` (m) brought back to the camera's image
+    ``image_hw = (h, w)``: the inverse of :func:`resize`'s ``u' = (u + ½) s − ½ − o``, whose
+    scales and offsets are read off the two intrinsics (``fx' = s_x fx``, ``cx' = (cx + ½) s_x −
+    ½ − o_x``), sampled bilinearly from the input's real region only (a ``fit`` padding takes no
+    part; its edge pixels extend to the image's border).
+
+    Returns:
+      (depth float32 [h, w], covered bool [h, w]): covered is False where the image pixel falls
+      outside the input (a ``crop`` window's overhang), whose depth is 0.
+    """
+    K_input, K_image = np.asarray(K_input, np.float64), np.asarray(K_image, np.float64)
+    sx, sy = K_input[0, 0] / K_image[0, 0], K_input[1, 1] / K_image[1, 1]
+    ox = (K_image[0, 2] + 0.5) * sx - 0.5 - K_input[0, 2]
+    oy = (K_image[1, 2] + 0.5) * sy - 0.5 - K_input[1, 2]
+    h, w = int(image_hw[0]), int(image_hw[1])
+    H, W = np.shape(depth)
+    rh, rw = min(H, round(h * sy - oy)), min(W, round(w * sx - ox))  # the real region
+    to_input = np.array([[sx, 0, 0.5 * sx - 0.5 - ox], [0, sy, 0.5 * sy - 0.5 - oy]])
+    real = np.ascontiguousarray(np.asarray(depth, np.float32)[:rh, :rw])
+    out = cv2.warpAffine(real, to_input, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    x = to_input[0, 0] * np.arange(w) + to_input[0, 2]
+    y = to_input[1, 1] * np.arange(h) + to_input[1, 2]
+    covered = ((y >= -0.5) & (y <= rh - 0.5))[:, None] & ((x >= -0.5) & (x <= rw - 0.5))[None]
+    return np.where(covered, out, 0.0).astype(np.float32), covered
 
 
 def resize(
@@ -362,8 +397,8 @@ def make_example(
 
 def collate(examples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Stack examples into a batch; ``boxes`` = normalised cxcywh of ``boxes_xyxy``."""
-    batch = {k: np.stack([e[k] for e in examples]) for k in examples[0] if k != "id"}
-    batch["id"] = [e["id"] for e in examples]
+    batch = {k: np.stack([e[k] for e in examples]) for k in examples[0] if k not in LIST_KEYS}
+    batch.update({k: [e[k] for e in examples] for k in LIST_KEYS if k in examples[0]})
     wh = batch.pop("image_wh")[:, None, :]
     batch["boxes"] = np.asarray(box_ops.xyxy_to_cxcywh(batch["boxes_xyxy"] / wh), np.float32)
     return batch
@@ -378,7 +413,7 @@ def pad_batch(batch: Mapping[str, Any], size: int) -> tuple[dict[str, Any], int]
     if n == size:
         return out, n
     for k, v in batch.items():
-        if k == "id":
+        if k in LIST_KEYS:
             out[k] = list(v) + [v[-1]] * (size - n)
         else:
             out[k] = np.concatenate([v, np.repeat(v[-1:], size - n, axis=0)])
@@ -415,6 +450,8 @@ class Loader:
       process_index, process_count: this process's shard (default: ``jax.process_index()`` and
         ``jax.process_count()``).
       object_map: batches carry ``obj_map`` (:func:`make_example`; the dataset must give masks).
+      native_depth: batches carry ``native_depth``, each record's depth and K as read (module
+        docstring), for scoring depth at the camera's resolution.
     """
 
     def __init__(
@@ -437,6 +474,7 @@ class Loader:
         process_index: int | None = None,
         process_count: int | None = None,
         object_map: bool = False,
+        native_depth: bool = False,
     ) -> None:
         if process_index is None or process_count is None:
             import jax
@@ -479,6 +517,7 @@ class Loader:
         self.resize_mode = resize_mode
         self.overflow = overflow
         self.object_map = bool(object_map)
+        self.native_depth = bool(native_depth)
         self.process_index, self.process_count = int(process_index), int(process_count)
         self._depth = max(int(prefetch), int(num_threads), 1)
         self._pool = concurrent.futures.ThreadPoolExecutor(
@@ -534,9 +573,10 @@ class Loader:
         examples = []
         for j in indices:
             rng = np.random.default_rng([self.seed, epoch, int(j)]) if self.augment else None
+            record = self.dataset[int(j)]
             examples.append(
                 make_example(
-                    self.dataset[int(j)],
+                    record,
                     image_size=self.image_size,
                     max_objects=self.max_objects,
                     rng=rng,
@@ -547,6 +587,9 @@ class Loader:
                     object_map=self.object_map,
                 )
             )
+            if self.native_depth:
+                native = (np.asarray(record["depth"], np.float32), np.asarray(record["K"], "f8"))
+                examples[-1]["native_depth"] = native
         return collate(examples)
 
     def _fill(self) -> None:
