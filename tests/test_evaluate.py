@@ -260,3 +260,38 @@ def test_image_ids_outside_the_test_split_are_named(tmp_path, caplog, split, war
             evaluate.evaluate(config, tmp_path / "no_run", split=split)
     message = "data.image_ids restricts the test split (data.splits[2]='test') only: split 'val'"
     assert (message in caplog.text) is warned, caplog.text
+
+
+@pytest.mark.parametrize("mode", ["fit", "crop"])
+def test_depth_is_scored_against_the_records_own_ground_truth(mode):
+    """The quarter-resolution output of a resized input goes back to the camera's pixels: a
+    prediction that is the ground truth's own (linear) field scores ~0 there, whatever the
+    padding holds; the intrinsics swapped, it does not. A crop covers part of the image."""
+    from transpose_jax.data import pipeline
+
+    hw, K = (100, 180), np.array([[150.0, 0, 89.5], [0, 150.0, 49.5], [0, 0, 1]])
+    v, u = np.mgrid[0 : hw[0], 0 : hw[1]].astype(float)
+
+    def field(u, v):
+        return 1.0 + 0.002 * u + 0.001 * v  # m, inside tiny's depth.max_depth of 2 m
+
+    record = dict(id="r", image=np.zeros((*hw, 3), np.uint8), depth=field(u, v).astype("f4"),
+                  K=K, labels=np.zeros(0, int), R=np.zeros((0, 3, 3)), t=np.zeros((0, 3)),
+                  boxes=np.zeros((0, 4)), visib_fract=np.zeros(0))  # fmt: skip
+    out, (rh, rw) = pipeline.resize(record, (64, 96), mode)
+    K_out = pipeline.scale_intrinsics(out["K"], 0.25, 0.25)  # the depth network's stride 4
+    yq, xq = np.mgrid[0:16, 0:24].astype(float)
+    # each output cell's centre, back through K_out to the record's pixel it shows
+    uq = (xq - K_out[0, 2]) / K_out[0, 0] * K[0, 0] + K[0, 2]
+    vq = (yq - K_out[1, 2]) / K_out[1, 1] * K[1, 1] + K[1, 2]
+    depth = field(uq, vq).astype(np.float32)
+    depth[int(np.ceil(rh / 4)) :] = 99.0  # output cells wholly over the padding
+    depth[:, int(np.ceil(rw / 4)) :] = 99.0
+    config = load_config(REPO / "configs" / "tiny.py")
+    errs, share = evaluate.native_depth_errors(depth, out["K"], (64, 96), record["depth"], K,
+                                               config)  # fmt: skip
+    assert float(errs["abs_rel"]) < 2e-3 and float(errs["a1"]) == 1.0
+    assert (share == 1.0) == (mode == "fit") and share > 0.5
+    swapped, _ = evaluate.native_depth_errors(depth, K, (64, 96), record["depth"], out["K"],
+                                              config)  # fmt: skip
+    assert not float(swapped["abs_rel"]) < 2e-3

@@ -430,43 +430,54 @@ def test_weights_for_a_network_the_stage_does_not_train_are_refused(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def _saved_run(workdir: pathlib.Path, config, state) -> pathlib.Path:
-    """A run folder as bin/train leaves it: ``config.json`` and one checkpoint of ``state``."""
+def _saved_run(workdir: pathlib.Path, config, state, names=None) -> pathlib.Path:
+    """A run folder as bin/train leaves it: ``config.json``, ``models.json`` (the class names of
+    BoxesDataset, or ``names``) and one checkpoint of ``state``."""
+    from transpose_jax import predict
+
     workdir.mkdir(parents=True)
     (workdir / "config.json").write_text(config.to_json_best_effort())
+    models = BoxesDataset().models
+    predict.save_model_info(workdir, {**models, "names": names or models["names"]})
     ck = Checkpointer(workdir / "checkpoints", keep=1, async_save=False)
     ck.save(int(state.step), state, {"step": int(state.step)})
     ck.close()
     return workdir
 
 
+def _stage_run(workdir: pathlib.Path, stage: str, shift: float, names=None):
+    """A ``stage`` run whose parameters are a fresh init shifted by ``shift`` (batch stats by
+    ``|shift|``), at step 40: ``(folder, host state)``."""
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, f"train.stage={stage}"))
+    task = train_lib.build_task(config)
+    fresh = jax.device_get(train_lib.init_state(task, train_lib.make_mesh()))
+    state = fresh.replace(
+        params=jax.tree.map(lambda x: x + shift, fresh.params),
+        batch_stats=jax.tree.map(lambda x: x + abs(shift), fresh.batch_stats),
+        step=np.int32(40),
+    )
+    return _saved_run(workdir, config, state, names), state
+
+
 def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
-    """``train.steps=0`` with ``init_detector`` / ``init_depth`` naming two runs: the detector
-    of one, the depth network of the other (parameters and frozen statistics), saved at step 0
-    with the refinement calibrated; ``predict.load_run`` reads the result."""
+    """``train.steps=0`` with ``init_detector`` / ``init_depth`` naming a detector run and a
+    depth run, as the README joins them: each network with its parameters and frozen statistics,
+    saved at step 0 with the refinement calibrated; ``predict.load_run`` reads the result, and
+    the same command again finds it done. Assembling other runs into it is refused."""
     from transpose_jax import predict
 
-    config, task = tiny
-    mesh = train_lib.make_mesh()
-    fresh = jax.device_get(train_lib.init_state(task, mesh))
-    runs = {}
-    for name, shift in (("a", 0.01), ("b", -0.02)):
-        state = fresh.replace(
-            params=jax.tree.map(lambda x, s=shift: x + s, fresh.params),
-            batch_stats=jax.tree.map(lambda x, s=shift: x + abs(s), fresh.batch_stats),
-            step=np.int32(40),
-        )
-        runs[name] = (_saved_run(tmp_path / name, config, state), state)
-    assemble = (*OVERRIDES, "train.steps=0", f"train.init_detector={runs['a'][0]}",
-                f"train.init_depth={runs['b'][0]}")  # fmt: skip
+    _, task = tiny
+    det, det_state = _stage_run(tmp_path / "det", "detector", 0.01)
+    dep, dep_state = _stage_run(tmp_path / "dep", "depth", -0.02)
+    assemble = (*OVERRIDES, "train.steps=0", f"train.init_detector={det}",
+                f"train.init_depth={dep}")  # fmt: skip
     config0 = load_config(REPO / "configs" / "tiny.py", assemble)
     result = train_lib.train(config0, tmp_path / "ab", task=task, datasets=_data())
     assert result["status"] == "done" and result["step"] == 0
     calibration = json.loads((tmp_path / "ab" / "calibration.json").read_text())
     assert calibration["objects"] > 0
     loaded = predict.load_run(config0, tmp_path / "ab")
-    for network, run in (("detector", "a"), ("depth", "b")):
-        want = runs[run][1]
+    for network, want in (("detector", det_state), ("depth", dep_state)):
         for got, ref in ((loaded[network]["params"], want.params[network]),
                          (loaded[network]["batch_stats"], want.batch_stats[network])):  # fmt: skip
             for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
@@ -476,29 +487,75 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
     before = (tmp_path / "ab" / "calibration.json").stat().st_mtime_ns
     assert train_lib.train(config0, tmp_path / "ab", task=task, datasets=_data())["step"] == 0
     assert (tmp_path / "ab" / "calibration.json").stat().st_mtime_ns == before
+    other = load_config(REPO / "configs" / "tiny.py", (*assemble[:-1], f"train.init_depth={det}"))
+    with pytest.raises(
+        train_lib.config_lib.ConfigError,
+        match=r"already holds networks assembled from config.train.init_depth=",
+    ):
+        train_lib.train(other, tmp_path / "ab", task=task, datasets=_data())
+    # A run's own folder as its init is refused before anything is written.
+    own = load_config(REPO / "configs" / "tiny.py",
+                      (*OVERRIDES, f"train.init_depth={tmp_path / 'new'}"))  # fmt: skip
+    with pytest.raises(train_lib.config_lib.ConfigError, match=r"is this run's own --workdir"):
+        train_lib.train(own, tmp_path / "new", task=task, datasets=_data())
+    assert not (tmp_path / "new").exists()
 
-    # A network the source run did not train, or trained as another function, is refused.
+
+def test_run_folders_that_cannot_serve_as_init_are_named(tiny, tmp_path, caplog):
+    """A run without a checkpoint, without that network, with other network settings or other
+    classes; a converted backbone for a zero-step run (its heads would stay random)."""
+    from transpose_jax import convert
+
+    config, task = tiny
+    mesh = train_lib.make_mesh()
     state = train_lib.init_state(task, mesh)
-    (tmp_path / "c").mkdir()
+    error = train_lib.config_lib.ConfigError
+
+    def refused(path, match, network="detector", **kw):
+        with pytest.raises(error, match=match):
+            train_lib.load_pretrained(state, {network: str(path)}, task, mesh, **kw)
+
+    (tmp_path / "c" / "checkpoints").mkdir(parents=True)  # bin/train creates it at once
     (tmp_path / "c" / "config.json").write_text(config.to_json_best_effort())
-    with pytest.raises(train_lib.config_lib.ConfigError, match=r"that run has no checkpoints/"):
-        train_lib.load_pretrained(state, {"depth": str(tmp_path / "c")}, task, mesh)
+    refused(tmp_path / "c", r"init_depth=.*c': that run has no checkpoint yet", "depth")
     depth_only = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=depth"))
     (tmp_path / "d" / "checkpoints").mkdir(parents=True)
     (tmp_path / "d" / "config.json").write_text(depth_only.to_json_best_effort())
-    with pytest.raises(train_lib.config_lib.ConfigError,
-                       match=r"init_detector=.*d': that run trained no detector network "
-                             r"\(its config.train.stage='depth'\)"):  # fmt: skip
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "d")}, task, mesh)
+    ck = Checkpointer(tmp_path / "d" / "checkpoints", keep=1, async_save=False)
+    ck.save(1, {"x": np.zeros(1)}, {})
+    ck.close()
+    refused(
+        tmp_path / "d",
+        r"d': that run trained no detector network \(its config.train.stage='depth'\)",
+    )
     other = load_config(REPO / "configs" / "tiny.py",
                         (*OVERRIDES, "model.rotation_frame=allocentric"))  # fmt: skip
-    (tmp_path / "e" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "e").mkdir()
     (tmp_path / "e" / "config.json").write_text(other.to_json_best_effort())
-    with pytest.raises(
-        train_lib.config_lib.ConfigError,
-        match=r"config.model.rotation_frame='allocentric' where this config has 'camera'",
-    ):
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "e")}, task, mesh)
+    (tmp_path / "d" / "checkpoints").rename(tmp_path / "e" / "checkpoints")
+    refused(
+        tmp_path / "e", r"config.model.rotation_frame='allocentric' where this config has 'camera'"
+    )
+    names = ["c0", "c1", "c2", "c3", "c4"]
+    fruit, _ = _stage_run(tmp_path / "f", "detector", 0.0, names=names)
+    refused(fruit, r"trained on the classes \['c0', .*this config's data has \['class0'",
+            class_names=BoxesDataset().models["names"])  # fmt: skip
+    bigger = load_config(
+        REPO / "configs" / "tiny.py",
+        (*OVERRIDES, "train.stage=detector", "data.image_size=(64, 96)"),
+    )
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "config.json").write_text(bigger.to_json_best_effort())
+    (fruit / "checkpoints").rename(tmp_path / "g" / "checkpoints")
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
+        train_lib.load_pretrained(state, {"detector": str(tmp_path / "g")}, task, mesh)
+    assert "that run trained at data.image_size=(64, 96), this config has (64, 64)" in caplog.text
+    params, stats = jax.device_get((state.params, state.batch_stats))
+    backbone = {"params": params["depth"]["backbone"], "batch_stats": stats["depth"]["backbone"]}
+    convert.save_variables(tmp_path / "r18", backbone, {"model": "ResNet", "kwargs": {}})
+    refused(tmp_path / "r18", r"init_depth=.*r18' fills \d+ of the depth network's \d+ tensors, "
+            r"and config.train.steps=0 trains none", "depth", complete=True)  # fmt: skip
+    train_lib.load_pretrained(state, {"depth": str(tmp_path / "r18")}, task, mesh)  # to train
 
 
 def test_zero_steps_need_every_network_given(tmp_path):

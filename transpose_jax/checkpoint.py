@@ -33,9 +33,18 @@ class Checkpointer:
       directory: the checkpoint folder (created when missing).
       keep: how many steps to keep (``config.train.keep_checkpoints``); older ones are deleted.
       async_save: write in a background thread; :meth:`wait` (or the next save) blocks on it.
+      read_only: only restore: the folder is neither created nor cleaned of the unfinished saves
+        of a run still training (another run reading its networks, an evaluation).
     """
 
-    def __init__(self, directory: str | pathlib.Path, *, keep: int, async_save: bool = True):
+    def __init__(
+        self,
+        directory: str | pathlib.Path,
+        *,
+        keep: int,
+        async_save: bool = True,
+        read_only: bool = False,
+    ):
         if keep < 1:
             raise ConfigError(f"config.train.keep_checkpoints must be >= 1, got {keep}")
         self.directory = pathlib.Path(directory).absolute()
@@ -44,8 +53,8 @@ class Checkpointer:
             options=ocp.CheckpointManagerOptions(
                 max_to_keep=keep,
                 enable_async_checkpointing=async_save,
-                cleanup_tmp_directories=True,
-                create=True,
+                cleanup_tmp_directories=not read_only,  # another process may be saving
+                create=not read_only,
             ),
         )
 

@@ -193,6 +193,33 @@ def _finite_mean(x: np.ndarray) -> float:
 # ------------------------------------------------------------------------------ the run
 
 
+def native_depth_errors(
+    depth: np.ndarray,
+    K_input: np.ndarray,
+    input_hw: tuple[int, int],
+    gt: np.ndarray,
+    K_image: np.ndarray,
+    config: Any,
+) -> tuple[dict[str, Any], float]:
+    """Table I's errors of one image at the camera's resolution, as the KITTI protocol scores.
+
+    Args:
+      depth: the depth network's output ``[H/4, W/4]`` (m; any stride of the input).
+      K_input, input_hw: the network input's intrinsics and ``(H, W)``.
+      gt: the record's own ground-truth depth ``[h, w]`` (m, 0 = none), with ``K_image``.
+      config: reads ``eval.depth_crop`` and ``depth.max_depth``.
+    Returns:
+      (``metrics.depth_errors`` of the image, the share of its pixels the prediction covers:
+      below 1 only where a ``crop`` resize cut the image).
+    """
+    from transpose_jax.data import pipeline
+
+    sy, sx = depth.shape[0] / input_hw[0], depth.shape[1] / input_hw[1]
+    K_depth = pipeline.scale_intrinsics(K_input, sx, sy)
+    pred, covered = pipeline.unresize_depth(depth, K_depth, K_image, gt.shape)
+    return _depth_errors(gt, pred, covered, config), float(covered.mean())
+
+
 def _depth_errors(
     gt: np.ndarray, pred: np.ndarray, covered: np.ndarray, config: Any
 ) -> dict[str, Any]:
@@ -228,7 +255,8 @@ def evaluate(
     data_cfg = config.data.to_dict()
     split = split or data_cfg["splits"][2]
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split}"
-    if data_cfg.get("image_ids") is not None and split != data_cfg["splits"][2]:
+    restricts = data_cfg["dataset"] in ("bop", "synthetic") and len(data_cfg["splits"]) >= 3
+    if data_cfg.get("image_ids") is not None and restricts and split != data_cfg["splits"][2]:
         log.warning("data.image_ids restricts the test split (data.splits[2]=%r) only: split %r "
                     "is evaluated whole", data_cfg["splits"][2], split)  # fmt: skip
     variables = predict.load_run(config, workdir)  # first: a wrong --workdir fails at once
@@ -282,6 +310,7 @@ def evaluate(
     }
     depth_rows: list[dict[str, float]] = []
     depth_skipped = 0
+    covered_shares: list[float] = []
     samples: list[dict[str, Any]] = []
     n_images, start = 0, time.perf_counter()
     bar = tqdm(total=len(dataset), desc=f"evaluate {split}", unit="img", dynamic_ncols=True)
@@ -300,15 +329,16 @@ def evaluate(
                 if has_detector:
                     _collect(rows, batch, out, pick, b, n_images + b, per_image_s)
                 pred_depth = None
-                if has_depth:  # input resolution (the plots), then the camera's (the scores)
+                if has_depth:  # at the input's resolution for the plots
                     pred_depth = cv2.resize(out["depth"][b], batch["depth"][b].shape[::-1],
                                             interpolation=cv2.INTER_LINEAR)  # fmt: skip
                     gt_native, K_native = batch["native_depth"][b]
                 if has_depth and (gt_native > 0).any():
-                    pred_native, covered = pipeline.unresize_depth(
-                        pred_depth, batch["K"][b], K_native, gt_native.shape
-                    )
-                    errs = _depth_errors(gt_native, pred_native, covered, config)
+                    errs, share = native_depth_errors(
+                        out["depth"][b], batch["K"][b], batch["depth"][b].shape, gt_native,
+                        K_native, config,
+                    )  # fmt: skip
+                    covered_shares.append(share)
                     row = {k: float(errs[k]) for k in DEPTH_METRICS}
                     if all(math.isfinite(v) for v in row.values()):
                         depth_rows.append(row)
@@ -322,10 +352,15 @@ def evaluate(
     bar.close()
     fps = n_images / (time.perf_counter() - start)
     rows_np = {k: np.asarray(v) for k, v in rows.items()}
+    if covered_shares and min(covered_shares) < 1:
+        share = 100 * float(np.mean(covered_shares))
+        log.info("depth scored over %.1f %% of the image pixels on average: a data.resize_mode="
+                 "'crop' window leaves the rest unpredicted", share)  # fmt: skip
     if depth_skipped:
         log.warning(
             "%d of %d images with ground-truth depth have no pixel inside the depth range "
-            "(config.depth.max_depth=%s): left out of the depth errors",
+            "(config.depth.max_depth=%s) where the prediction covers the image: left out of the "
+            "depth errors",
             depth_skipped, depth_skipped + len(depth_rows), config.depth.max_depth,
         )  # fmt: skip
     if has_detector:

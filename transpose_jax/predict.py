@@ -232,6 +232,10 @@ def load_intrinsics(
 # ---------------------------------------------------------------------------- loading a run
 
 
+#: The run's class names, diameters, symmetries and model points (:func:`save_model_info`).
+MODEL_INFO_FILE = "models.json"
+
+
 def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) -> dict[str, Any]:
     """The inference variables of a training run: ``dict(detector, depth, w1, depth_offset)``,
     with only the networks the run trained (``config.train.stage``) and the refinement's
@@ -275,7 +279,7 @@ def restore_networks(
         )
     task = train_lib.build_task(config, for_training=False)
     mesh = train_lib.make_mesh(jax.local_devices()[:1])
-    ckpt = Checkpointer(workdir / "checkpoints", keep=1000, async_save=False)
+    ckpt = Checkpointer(workdir / "checkpoints", keep=1000, async_save=False, read_only=True)
     try:
         state, _ = ckpt.restore(train_lib.abstract_state(task, mesh), step)
     except CheckpointMismatch as e:
@@ -339,14 +343,14 @@ def save_model_info(workdir: str | pathlib.Path, models: Mapping[str, Any]) -> p
         bbox_min=points.min(axis=1).tolist(),
         bbox_max=points.max(axis=1).tolist(),
     )
-    path = pathlib.Path(workdir) / "models.json"
+    path = pathlib.Path(workdir) / MODEL_INFO_FILE
     path.write_text(json.dumps(info, indent=1))
     return path
 
 
 def load_model_info(workdir: str | pathlib.Path) -> dict[str, Any]:
     """Read ``workdir/models.json`` (see :func:`save_model_info`)."""
-    path = pathlib.Path(workdir) / "models.json"
+    path = pathlib.Path(workdir) / MODEL_INFO_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {workdir} a training run folder?")
     return json.loads(path.read_text())

@@ -748,22 +748,31 @@ def _check_conversion_settings(path: str, meta: Mapping[str, Any], module: Any, 
             )
 
 
-#: Network settings that change no tensor and no result (compute precision, flax's own fields).
-COMPUTE_ONLY_SETTINGS = ("dtype", "parent", "name")
+#: Network settings that change no tensor and no inference result (compute precision, the
+#: training's dropout, flax's own fields).
+COMPUTE_ONLY_SETTINGS = ("dtype", "dropout", "parent", "name")
 
 
-def _run_variables(path: str, name: str, module: nn.Module) -> tuple[dict[str, Any], int]:
+def _run_variables(
+    path: str, name: str, module: nn.Module, task: Task, class_names: Sequence[str] | None
+) -> tuple[dict[str, Any], int]:
     """The ``name`` network of the training run in folder ``path`` (its newest checkpoint) as
-    ``(variables, step)``, refused when that run built it with other settings than ``module``:
-    a network loads only into the function it was trained as (e.g. ``model.rotation_frame``
-    changes what the same tensors mean)."""
+    ``(variables, step)``, refused when that run built it with other settings than ``module``
+    (a network loads only into the function it was trained as: ``model.rotation_frame``, say,
+    changes what the same tensors mean) or, for a detector, for other classes than
+    ``class_names`` (in order). Another ``data.image_size`` is warned about."""
     from transpose_jax import predict
 
-    if not (pathlib.Path(path) / "checkpoints").is_dir():
-        raise config_lib.ConfigError(
-            f"config.train.init_{name}={path!r}: that run has no checkpoints/ (it stopped "
-            "before its first save?)"
-        )
+    where = f"config.train.init_{name}={path!r}"
+    ckpt = Checkpointer(pathlib.Path(path) / "checkpoints", keep=1000, async_save=False,
+                        read_only=True)  # fmt: skip
+    try:
+        if ckpt.latest_step() is None:
+            raise config_lib.ConfigError(
+                f"{where}: that run has no checkpoint yet (it stopped before its first save?)"
+            )
+    finally:
+        ckpt.close()
     run_config = config_lib.load_run_config(path)
     source = build_modules(run_config).get(name)
     if source is None:
@@ -788,12 +797,36 @@ def _run_variables(path: str, name: str, module: nn.Module) -> tuple[dict[str, A
                 + ", ".join(repr(getattr(module, k)) for k in differ)
                 + f"; set them to the run's values (its {pathlib.Path(path) / 'config.json'})"
             )
-    networks, step = predict.restore_networks(run_config, path)
+    if name == "detector" and class_names is not None:
+        saved = pathlib.Path(path) / predict.MODEL_INFO_FILE
+        if saved.is_file():
+            names = list(predict.load_model_info(path)["names"])
+            if names != list(class_names):
+                raise config_lib.ConfigError(
+                    f"{where}: that run's detector was trained on the classes {names} "
+                    f"({saved}), this config's data has {list(class_names)}: the class outputs "
+                    "would be mislabelled (same objects, same order: data.obj_ids / "
+                    "data.class_names)"
+                )
+    trained_size = tuple(int(v) for v in run_config.data.image_size)
+    if trained_size != tuple(task.image_size):
+        log.warning("%s: that run trained at data.image_size=%s, this config has %s", where,
+                    trained_size, tuple(task.image_size))  # fmt: skip
+    try:
+        networks, step = predict.restore_networks(run_config, path)
+    except (FileNotFoundError, ValueError) as e:  # CheckpointMismatch is a ValueError
+        raise config_lib.ConfigError(f"{where}: {e}") from None
     return networks[name], step
 
 
 def load_pretrained(
-    state: TrainState, paths: Mapping[str, str], task: Task, mesh: Mesh
+    state: TrainState,
+    paths: Mapping[str, str],
+    task: Task,
+    mesh: Mesh,
+    *,
+    class_names: Sequence[str] | None = None,
+    complete: bool = False,
 ) -> TrainState:
     """Overwrite a fresh state's networks with pretrained ones.
 
@@ -805,9 +838,14 @@ def load_pretrained(
         ``convert.save_variables`` (``bin/convert-weights``): a ``TransPose`` (DETR) for the
         detector, or a ``ResNet`` (ImageNet), which fills the network's ``backbone``. Empty
         strings are skipped.
+      class_names: the classes the detector will be trained or scored on, in order; a run's
+        detector trained on others is refused.
+      complete: every tensor of each network named must be loaded (``train.steps=0``, which
+        trains nothing: a ResNet's backbone alone would leave random heads).
     Raises:
       ValueError: a converted tensor has no counterpart, or another shape (the message names it).
-      ConfigError: a run without that network, or trained with other network settings.
+      ConfigError: a run without that network or checkpoint, trained with other network
+        settings or classes; with ``complete``, a network left partly at its initialisation.
     """
     from flax import traverse_util
 
@@ -821,7 +859,8 @@ def load_pretrained(
         if name not in params:
             raise ValueError(f"config.train.init_{name}={path!r}: stage trains no {name} network")
         if any((pathlib.Path(path) / f).exists() for f in ("checkpoints", "config.json")):
-            variables, run_step = _run_variables(path, name, task.modules[name])
+            variables, run_step = _run_variables(path, name, task.modules[name], task,
+                                                 class_names)  # fmt: skip
             meta = {"model": f"the run's step {run_step}"}
         else:
             variables, meta = convert.load_variables(path)
@@ -849,6 +888,13 @@ def load_pretrained(
                 loaded += 1
             unflat = traverse_util.unflatten_dict(flat_target)
             (params if collection == "params" else batch_stats)[name] = unflat
+        total = len(jax.tree.leaves((params[name], batch_stats[name])))
+        if complete and loaded < total:
+            raise config_lib.ConfigError(
+                f"config.train.init_{name}={path!r} fills {loaded} of the {name} network's "
+                f"{total} tensors, and config.train.steps=0 trains none: name a training run's "
+                "folder, or train the rest (train.steps >= 1)"
+            )
         log.info("%s: %d tensors loaded from %s (%s)", name, loaded, path, meta.get("model"))
     sharding = NamedSharding(mesh, P())
     params, batch_stats = jax.device_put((params, batch_stats), sharding)
@@ -951,6 +997,13 @@ def train(
                 + ", ".join(f"config.train.init_{n}" for n in missing)
                 + " is empty"
             )
+    for name in networks:
+        source = str(config.train[f"init_{name}"])
+        if source and pathlib.Path(source).resolve() == workdir.resolve():
+            raise config_lib.ConfigError(
+                f"config.train.init_{name}={source!r} is this run's own --workdir: a run "
+                "starts from another run's folder (resuming a run needs no init_*)"
+            )
     data_cfg = config.data.to_dict()
     datasets = dict(datasets or {})
     if "train" not in datasets:
@@ -1012,6 +1065,8 @@ def train(
             {n: str(config.train[f"init_{n}"]) for n in networks},
             task,
             mesh,
+            class_names=list(train_ds.models["names"]) if "detector" in networks else None,
+            complete=steps == 0,
         )
         scratch = [n for n in networks if not config.train[f"init_{n}"]]
         if config.train.calibrate_bn and scratch:
@@ -1033,6 +1088,15 @@ def train(
                 "(config.data.batch_size, config.data.seed or the training split's images "
                 "differ); restore them, or train into a new --workdir"
             ) from None
+        saved_train = meta.get("config", {}).get("train", {})
+        for name in networks:
+            before, now = saved_train.get(f"init_{name}", ""), str(config.train[f"init_{name}"])
+            if steps == 0 and before != now:
+                raise config_lib.ConfigError(
+                    f"{ckpt.directory} already holds networks assembled from "
+                    f"config.train.init_{name}={before!r}, not {now!r}: assemble into a new "
+                    "--workdir"
+                )
         _warn_config_changes(meta.get("config", {}), config, start)
         log.info("resumed from %s at step %d of %d", ckpt.directory, start, steps)
     if primary:  # after a successful restore: a refused resume leaves the run's own config

@@ -29,6 +29,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import logging
+import math
 import pathlib
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
@@ -142,14 +143,29 @@ def scoring_resize_mode(data_cfg: Mapping[str, Any], scores_objects: bool) -> st
     return "fit" if scores_objects else mode
 
 
+def scale_intrinsics(
+    K: np.ndarray, sx: float, sy: float, ox: float = 0.0, oy: float = 0.0
+) -> np.ndarray:
+    """K of an image scaled by ``(sx, sy)`` then cropped at ``(ox, oy)``, pixel centres at
+    integers: ``u' = (u + ½) s − ½ − o``, so ``fx' = s_x fx``, ``cx' = (cx + ½) s_x − ½ − o_x``
+    (same for y; a skew scales with x). Also a stride-s feature map's K, with ``s = 1/stride``."""
+    K = np.array(K, dtype=np.float64)
+    K[0] *= sx
+    K[1] *= sy
+    K[0, 2] += 0.5 * sx - 0.5 - ox
+    K[1, 2] += 0.5 * sy - 0.5 - oy
+    return K
+
+
 def unresize_depth(
     depth: np.ndarray, K_input: np.ndarray, K_image: np.ndarray, image_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A depth map of the network input ``[H, W]`` (m) brought back to the camera's image
+    """A depth map of the network input ``[H, W]`` (m), or of a stride of it (the depth network's
+    quarter resolution, with :func:`scale_intrinsics`' K), brought back to the camera's image
     ``image_hw = (h, w)``: the inverse of :func:`resize`'s ``u' = (u + ½) s − ½ − o``, whose
     scales and offsets are read off the two intrinsics (``fx' = s_x fx``, ``cx' = (cx + ½) s_x −
-    ½ − o_x``), sampled bilinearly from the input's real region only (a ``fit`` padding takes no
-    part; its edge pixels extend to the image's border).
+    ½ − o_x``), sampled bilinearly from the cells over the real image only (a ``fit`` padding
+    takes no part; the edge cells extend to the image's border).
 
     Returns:
       (depth float32 [h, w], covered bool [h, w]): covered is False where the image pixel falls
@@ -161,14 +177,17 @@ def unresize_depth(
     oy = (K_image[1, 2] + 0.5) * sy - 0.5 - K_input[1, 2]
     h, w = int(image_hw[0]), int(image_hw[1])
     H, W = np.shape(depth)
-    rh, rw = min(H, round(h * sy - oy)), min(W, round(w * sx - ox))  # the real region
+    y_end, x_end = h * sy - oy - 0.5, w * sx - ox - 0.5  # the real image's far edge, in cells
+    rh, rw = min(H, math.ceil(y_end + 0.5 - 1e-6)), min(W, math.ceil(x_end + 0.5 - 1e-6))
     to_input = np.array([[sx, 0, 0.5 * sx - 0.5 - ox], [0, sy, 0.5 * sy - 0.5 - oy]])
     real = np.ascontiguousarray(np.asarray(depth, np.float32)[:rh, :rw])
     out = cv2.warpAffine(real, to_input, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                          borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
     x = to_input[0, 0] * np.arange(w) + to_input[0, 2]
     y = to_input[1, 1] * np.arange(h) + to_input[1, 2]
-    covered = ((y >= -0.5) & (y <= rh - 0.5))[:, None] & ((x >= -0.5) & (x <= rw - 0.5))[None]
+    covered = ((y >= -0.5) & (y <= min(y_end, H - 0.5)))[:, None] & (
+        (x >= -0.5) & (x <= min(x_end, W - 0.5))
+    )[None]
     return np.where(covered, out, 0.0).astype(np.float32), covered
 
 
@@ -221,11 +240,7 @@ def resize(
     mask = np.zeros((H, W), bool)
     mask[:rh, :rw] = True
 
-    K = np.array(record["K"], dtype=np.float64)
-    K[0] *= sx
-    K[1] *= sy
-    K[0, 2] += 0.5 * sx - 0.5 - ox
-    K[1, 2] += 0.5 * sy - 0.5 - oy
+    K = scale_intrinsics(record["K"], sx, sy, ox, oy)
     scale4 = np.array([sx, sy, sx, sy])
     offset4 = np.array([0.5 * sx - 0.5 - ox, 0.5 * sy - 0.5 - oy] * 2)
     bxs = np.asarray(record["boxes"], dtype=np.float64).reshape(-1, 4) * scale4 + offset4
