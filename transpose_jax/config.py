@@ -106,7 +106,7 @@ def default_config() -> ml_collections.ConfigDict:
         min_visib_fract=0.0,  # drop GT objects less visible than this
         prefetch=2,  # batches prepared ahead on background threads
         num_threads=2,  # loader worker threads (decoding and resizing release the GIL)
-        resize_mode="fit",  # fit (keep aspect, pad) | crop (cover, centre crop); scored on fit
+        resize_mode="fit",  # fit (keep aspect, pad) | crop (cover, centre crop; objects: fit)
         overflow="keep_most_visible",  # > max_objects: keep the most visible (warns) | error
         object_map=False,  # batches carry obj_map from the visible masks (the coords loss term)
         # Reader options (None = the reader's default); see data/pipeline.build_dataset.
