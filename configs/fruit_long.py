@@ -10,7 +10,10 @@ RoIAligned stride-4 (C2) features of its box (``model.rotation_input="roi"``,
 ``model.roi_level="C2"``; the paper's head reads the query alone, ``"query"``, the package
 default). Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79); measured
 (BENCHMARKS.md, 76 min): ADD-S AUC 91.5, ADD 60.0 (56.5 after 9,000 steps; there 51.2 reading
-C3 and 47.5 with neither change). Converted DETR weights (``--config.train.init_detector=DIR``, README
+C3 and 47.5 with neither change). Twice the schedule for the detector, in a run of its own
+(``--config.train.stage=detector --config.train.steps=32000``, 100 min beside CI runs), with a
+depth network joined by ``--config.train.steps=0`` (README): refined test ADD 67.2, ADD-S 91.5.
+Converted DETR weights (``--config.train.init_detector=DIR``, README
 "Convert PyTorch weights") need DETR's own query and norm settings:
 ``--config.model.query_selection=learned --config.model.pre_norm=False``.
 """
