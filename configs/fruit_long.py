@@ -12,7 +12,8 @@ default). Aimed at the paper's fruit numbers (Table III: ADD 85.30, ADD-S 90.79)
 (BENCHMARKS.md, 76 min): ADD-S AUC 91.5, ADD 60.0 (56.5 after 9,000 steps; there 51.2 reading
 C3 and 47.5 with neither change). Twice the schedule for the detector, in a run of its own
 (``--config.train.stage=detector --config.train.steps=32000``, 100 min beside CI runs), with a
-depth network joined by ``--config.train.steps=0`` (README): refined test ADD 67.2, ADD-S 91.5.
+depth network of a 32,000-step depth run joined by ``--config.train.steps=0`` (README): refined
+test ADD 67.4, ADD-S 91.8.
 Converted DETR weights (``--config.train.init_detector=DIR``, README
 "Convert PyTorch weights") need DETR's own query and norm settings:
 ``--config.model.query_selection=learned --config.model.pre_norm=False``.
