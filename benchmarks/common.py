@@ -11,6 +11,8 @@ script from ``benchmarks/``, or ``from benchmarks.common import ...`` from the r
 - :func:`environment` / :func:`print_environment` — versions, CPU, thread settings, XLA flags and
   load average, printed at the top of every table;
 - :func:`peak_rss_mb` — this process's peak resident memory;
+- :func:`read_bop_results` / :func:`pair_with_ground_truth` — an evaluation's BOP results CSV,
+  each prediction paired with its ground truth (the rotation-analysis scripts);
 - :func:`synthetic_batch` — a training batch in the layout of ``data/pipeline.py`` with random,
   well-formed targets, and the per-class model arrays, identical for JAX and the PyTorch reference.
 
@@ -20,8 +22,11 @@ thread pool.
 
 from __future__ import annotations
 
+import csv
 import importlib.metadata
+import json
 import os
+import pathlib
 import platform
 import resource
 import statistics
@@ -250,3 +255,39 @@ def synthetic_batch(
         "diameter": (2 * np.linalg.norm(extent[:, 0], axis=-1)).astype(np.float32),
     }
     return batch, models
+
+
+def read_bop_results(path: pathlib.Path) -> list[tuple[int, int, int, np.ndarray, np.ndarray]]:
+    """``(scene_id, im_id, obj_id, R [3, 3], t [3] m)`` of every row of a BOP results CSV (its
+    ``t`` in mm, as ``bin/evaluate`` writes it)."""
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            R = np.array(r["R"].split(), np.float64).reshape(3, 3)
+            t = np.array(r["t"].split(), np.float64) / 1000.0
+            rows.append((int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]), R, t))
+    return rows
+
+
+def pair_with_ground_truth(
+    rows: Sequence[tuple[int, int, int, np.ndarray, np.ndarray]], split_dir: pathlib.Path
+) -> dict[int, dict[str, np.ndarray]]:
+    """Per obj_id, the arrays ``R_gt, t_gt, R_pred, t_pred`` of the predictions paired with the
+    ground truth of their class and image nearest in translation (``scene_gt.json``, mm → m)."""
+    gt: dict[tuple[int, int], list] = {}
+    for path in sorted(split_dir.glob("*/scene_gt.json")):
+        for im, objects in json.loads(path.read_text()).items():
+            gt[(int(path.parent.name), int(im))] = objects
+    out: dict[int, dict[str, list]] = {}
+    for scene, im, obj_id, R, t in rows:
+        candidates = [o for o in gt.get((scene, im), []) if o["obj_id"] == obj_id]
+        if not candidates:
+            raise SystemExit(f"{split_dir}: no ground truth of obj_id {obj_id} in {scene}/{im}")
+        t_gts = np.array([o["cam_t_m2c"] for o in candidates], np.float64) / 1000.0
+        best = int(np.argmin(np.linalg.norm(t_gts - t, axis=1)))
+        entry = out.setdefault(obj_id, {"R_gt": [], "t_gt": [], "R_pred": [], "t_pred": []})
+        entry["R_gt"].append(np.reshape(candidates[best]["cam_R_m2c"], (3, 3)))
+        entry["t_gt"].append(t_gts[best])
+        entry["R_pred"].append(R)
+        entry["t_pred"].append(t)
+    return {k: {n: np.asarray(v, np.float64) for n, v in e.items()} for k, e in out.items()}

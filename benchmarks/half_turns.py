@@ -16,12 +16,11 @@ its image nearest in translation (the evaluation's own pairing, for one instance
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import pathlib
 from collections.abc import Sequence
 
 import numpy as np
+from common import pair_with_ground_truth, read_bop_results
 
 from transpose_jax import metrics
 from transpose_jax.data.bop import BOPDataset
@@ -60,42 +59,6 @@ def undone_half_turns(
     for axis, H in HALF_TURNS.items():
         out[f"undone_{axis}"] = auc(np.where(turned[:, None, None], R_pred @ H, R_pred))
     return out
-
-
-def read_bop_results(path: pathlib.Path) -> list[tuple[int, int, int, np.ndarray, np.ndarray]]:
-    """``(scene_id, im_id, obj_id, R [3, 3], t [3] m)`` of every row of a BOP results CSV (its
-    ``t`` in mm, as ``bin/evaluate`` writes it)."""
-    rows = []
-    with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            R = np.array(r["R"].split(), np.float64).reshape(3, 3)
-            t = np.array(r["t"].split(), np.float64) / 1000.0
-            rows.append((int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]), R, t))
-    return rows
-
-
-def pair_with_ground_truth(
-    rows: Sequence[tuple[int, int, int, np.ndarray, np.ndarray]], split_dir: pathlib.Path
-) -> dict[int, dict[str, np.ndarray]]:
-    """Per obj_id, the arrays ``R_gt, t_gt, R_pred, t_pred`` of the predictions paired with the
-    ground truth of their class and image nearest in translation (``scene_gt.json``, mm → m)."""
-    gt: dict[tuple[int, int], list] = {}
-    for path in sorted(split_dir.glob("*/scene_gt.json")):
-        for im, objects in json.loads(path.read_text()).items():
-            gt[(int(path.parent.name), int(im))] = objects
-    out: dict[int, dict[str, list]] = {}
-    for scene, im, obj_id, R, t in rows:
-        candidates = [o for o in gt.get((scene, im), []) if o["obj_id"] == obj_id]
-        if not candidates:
-            raise SystemExit(f"{split_dir}: no ground truth of obj_id {obj_id} in {scene}/{im}")
-        t_gts = np.array([o["cam_t_m2c"] for o in candidates], np.float64) / 1000.0
-        best = int(np.argmin(np.linalg.norm(t_gts - t, axis=1)))
-        entry = out.setdefault(obj_id, {"R_gt": [], "t_gt": [], "R_pred": [], "t_pred": []})
-        entry["R_gt"].append(np.reshape(candidates[best]["cam_R_m2c"], (3, 3)))
-        entry["t_gt"].append(t_gts[best])
-        entry["R_pred"].append(R)
-        entry["t_pred"].append(t)
-    return {k: {n: np.asarray(v, np.float64) for n, v in e.items()} for k, e in out.items()}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -223,10 +223,51 @@ def test_half_turns_undo_the_axis_the_estimator_confuses(tmp_path):
         f"0,0,1,0.9,{' '.join(['1', '0', '0', '0', '1', '0', '0', '0', '1'])},0 0 880,1\n"
         f"0,0,1,0.8,{' '.join(['1', '0', '0', '0', '-1', '0', '0', '0', '-1'])},0 0 510,1\n"
     )
-    paired = half_turns.pair_with_ground_truth(half_turns.read_bop_results(csv_path), scene.parent)
+    paired = common.pair_with_ground_truth(common.read_bop_results(csv_path), scene.parent)
     np.testing.assert_allclose(paired[1]["t_gt"][:, 2], [0.9, 0.5])
     np.testing.assert_allclose(paired[1]["t_pred"][:, 2], [0.88, 0.51])
     assert half_turns.undone_half_turns(**paired[1], points=points)["undone_x"] > 80.0
+
+
+def test_spin_axis_splits_the_errors_about_a_class_axis():
+    """``E = S·T`` exactly, ``T`` about the axis and ``S`` about an axis perpendicular to it;
+    predictions off by turns about the model's x axis alone: the errors' axis is x with all of
+    ``Σ θ²``, their twist about z is 0 and their swing the turn itself, so putting the axis (z)
+    or the x turn right gives 100 and putting the spin about z right changes nothing."""
+    import spin_axis
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    n = 60
+    a = np.array([1.0, 2.0, 0.5]) / np.linalg.norm([1.0, 2.0, 0.5])
+    E = Rotation.random(n, random_state=2).as_matrix()
+    S, T = spin_axis.swing_twist(E, a)
+    np.testing.assert_allclose(S @ T, E, atol=1e-9)
+    np.testing.assert_allclose(T @ a, np.tile(a, (n, 1)), atol=1e-9)
+    np.testing.assert_allclose(Rotation.from_matrix(S).as_rotvec() @ a, 0.0, atol=1e-9)
+
+    points = rng.normal(size=(300, 3)) * [0.04, 0.04, 0.03]
+    R = Rotation.random(n, random_state=3).as_matrix()
+    t = np.tile([0.0, 0.0, 0.6], (n, 1))
+    angles = rng.uniform(20.0, 120.0, n)
+    E_x = Rotation.from_rotvec(np.radians(angles)[:, None] * [1.0, 0.0, 0.0]).as_matrix()
+    r = spin_axis.spin_errors(R, t, R @ E_x, t, points, axis=np.array([0.0, 0.0, 1.0]))
+    assert abs(r["error_axis"][0]) > 0.999 and r["error_axis_share"] > 0.999
+    assert r["twist"] < 1e-6
+    assert r["swing"] == pytest.approx(np.median(angles), abs=1e-3)
+    assert r["rotation"] == pytest.approx(np.median(angles), abs=1e-3)
+    assert r["measured"] < 90.0
+    assert r["spin_right"] == pytest.approx(r["measured"])
+    assert r["axis_right"] == pytest.approx(100.0) and r["error_axis_right"] == pytest.approx(100.0)
+
+    # The class axes: the orange's two spots lie on z, the avocado's symmetry axis is z, a class
+    # without either takes its model's longest extent.
+    assert np.abs(spin_axis.class_axis("orange", {}, points)[0]) @ [0, 0, 1] > 0.999
+    info = {"symmetries_continuous": [{"axis": [0, 0, 2], "offset": [0, 0, 0]}]}
+    np.testing.assert_allclose(spin_axis.class_axis("avocado", info, points)[0], [0, 0, 1])
+    long_x = rng.normal(size=(500, 3)) * [0.1, 0.02, 0.01]
+    axis, source = spin_axis.class_axis("mug", {}, long_x)
+    assert source == "principal" and abs(axis[0]) > 0.99
 
 
 def test_rotation_chance_with_a_pose_prior(tmp_path):
