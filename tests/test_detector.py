@@ -247,6 +247,12 @@ def test_bad_input_raises(options, image_shape, kwargs, match):
         # backbone_width 8, basic blocks: C2 = width, C3 = 2 · width; one block: 8 -> 4 cells
         ("C3", {}, {"conv_0": (3, 3, 16, 16), "conv_1": (3, 3, 16, 16), "proj": (16 * 16, 32)}),
         ("C2", {}, {"conv_0": (3, 3, 8, 8), "conv_1": (3, 3, 8, 8), "proj": (8 * 16, 32)}),
+        # C1, the stem's map (width channels) at stride 2, on a 16 x 16 grid: 16 -> 8 cells
+        (
+            "C1",
+            dict(roi_size=16),
+            {"conv_0": (3, 3, 8, 8), "conv_1": (3, 3, 8, 8), "proj": (8 * 64, 32)},
+        ),
         (  # two blocks of width 12 then 24 on a 16 x 16 grid: 16 -> 8 -> 4 cells
             "C2",
             dict(roi_size=16, roi_width=12, roi_blocks=2),
@@ -261,7 +267,7 @@ def test_bad_input_raises(options, image_shape, kwargs, match):
     ],
 )
 def test_roi_rotation_input_reads_the_box_features(level, head, shapes):
-    """rotation_input="roi": the rotation FFN reads the query and its box's C3 (or C2) features
+    """rotation_input="roi": the rotation FFN reads the query and its box's C3 (C2, C1) features
     (an S x S grid, blocks of two convolutions, a projection to d_model); the rotation depends on
     those parameters and gets a gradient through them, the other outputs do not depend on them."""
     model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": level, **head})

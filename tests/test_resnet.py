@@ -146,7 +146,7 @@ def test_feature_shapes_and_channels(depth, dilation):
     model = ResNet(depth, 8, dilation)
     variables = jax.eval_shape(model.init, jax.random.key(0), x)
     out = jax.eval_shape(model.apply, variables, x)
-    strides = dict(C2=4, C3=8, C4=16, C5=16 if dilation else 32)
+    strides = dict(C1=2, C2=4, C3=8, C4=16, C5=16 if dilation else 32)
     channels = resnet.feature_channels(depth, 8)
     for name, s in strides.items():
         assert out[name].shape == (2, -(-96 // s), -(-130 // s), channels[name]), name
@@ -212,7 +212,7 @@ def test_padded_image_matches_image_alone(r18):
     apply = jax.jit(ResNet(18, 8).apply)
     ref = apply(variables, alone, np.ones((1, 64, 64), bool))
     out = apply(variables, batch, mask)
-    for name, s in dict(C2=4, C3=8, C4=16, C5=32).items():
+    for name, s in dict(C1=2, C2=4, C3=8, C4=16, C5=32).items():
         real = out[name][0, : 64 // s, : 64 // s]
         np.testing.assert_allclose(real, ref[name][0], rtol=1e-5, atol=1e-5, err_msg=name)
         assert np.all(np.asarray(out[name][0, 64 // s :]) == 0)

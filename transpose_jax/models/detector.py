@@ -68,7 +68,7 @@ ROTATION_INPUTS = ("query", "roi")
 #: ``rotation_frame``: what the rotation head regresses (module doc).
 ROTATION_FRAMES = ("camera", "allocentric")
 #: The backbone maps ``rotation_input="roi"`` may read (name -> stride).
-ROI_LEVELS = {"C2": 4, "C3": 8}
+ROI_LEVELS = {"C1": 2, "C2": 4, "C3": 8}
 #: Side of a token's anchor box in feature cells (``query_selection="encoder"``).
 ANCHOR_CELLS = 2.0
 _LOGIT_EPS = 1e-4
@@ -120,8 +120,10 @@ class TransPose(nn.Module):
       rotation_input: ``"query"`` (the paper: the rotation FFN reads the decoder output) or
         ``"roi"`` (it also reads :class:`RoIRotationFeatures` of the query's box, so it sees the
         object at the backbone's resolution rather than through a query vector).
-      roi_level: the backbone map ``"roi"`` samples: ``"C3"`` (stride 8, default) or ``"C2"``
-        (stride 4: twice the detail on small objects, fewer channels).
+      roi_level: the backbone map ``"roi"`` samples: ``"C3"`` (stride 8, default), ``"C2"``
+        (stride 4: twice the detail on small objects, fewer channels) or ``"C1"`` (stride 2, the
+        stem convolution's output: the image's detail after one 7×7 convolution; pair it with a
+        larger ``roi_size``, whose samples would otherwise skip cells).
       roi_size, roi_width, roi_blocks: the ``"roi"`` head's grid side S, its first convolutions'
         width (0: the sampled map's channels) and its number of blocks (each a 3×3 convolution
         and a strided one, the width doubling from block to block); see
@@ -413,7 +415,7 @@ def _inverse_sigmoid(x: jax.Array) -> jax.Array:
 
 class RoIRotationFeatures(nn.Module):
     """``rotation_input="roi"``: the decoder's boxes (gradient stopped) sampled from a backbone map
-    of stride ``stride`` (C3: 8, C2: 4) on a ``size × size`` grid
+    of stride ``stride`` (C3: 8, C2: 4, C1: 2) on a ``size × size`` grid
     (:func:`~transpose_jax.models.roi.roi_align`), then ``blocks`` blocks of a 3×3 convolution
     and a strided one with ReLU — ``width`` channels (0: the map's) doubling from block to block
     — and a dense layer → ``[..., d_model]`` per query. The defaults (8, the map's width, one

@@ -73,9 +73,10 @@ EXPANSION = {"basic": 1, "bottleneck": 4}
 
 
 def feature_channels(depth: int, width: int = 64) -> dict[str, int]:
-    """Channels of the C2..C5 maps of ``ResNet(depth, width)`` (C5 = 8·width·expansion)."""
+    """Channels of the C1..C5 maps of ``ResNet(depth, width)`` (C1, the stem's, = width;
+    C5 = 8·width·expansion)."""
     kind, _ = _spec(depth)
-    return {f"C{i + 2}": width * 2**i * EXPANSION[kind] for i in range(4)}
+    return {"C1": width} | {f"C{i + 2}": width * 2**i * EXPANSION[kind] for i in range(4)}
 
 
 def output_stride(dilation: bool = False) -> int:
@@ -419,7 +420,7 @@ class Bottleneck(nn.Module):
 
 
 class ResNet(nn.Module):
-    """ResNet backbone returning the C2..C5 feature maps.
+    """ResNet backbone returning the C1..C5 feature maps.
 
     Attributes:
       depth: 18, 34, 50 or 101.
@@ -443,8 +444,10 @@ class ResNet(nn.Module):
           x: ``[B, H, W, 3]`` ImageNet-normalised image, H and W at least the output stride.
           mask: optional ``bool[B, H, W]``, True on real pixels (see the module docstring).
         Returns:
-          ``dict(C2, C3, C4, C5)``: ``[B, ⌈H/s⌉, ⌈W/s⌉, C]`` at strides 4, 8, 16, 32 (C5 at 16
-          with ``dilation``), channels :func:`feature_channels`, in ``dtype``.
+          ``dict(C1, C2, C3, C4, C5)``: ``[B, ⌈H/s⌉, ⌈W/s⌉, C]`` at strides 2, 4, 8, 16, 32 (C5
+          at 16 with ``dilation``), channels :func:`feature_channels`, in ``dtype``. C1 is the
+          stem convolution's output (after its batch norm and ReLU, before the max pool); the
+          detector's RoI rotation head may read it, the FPN reads C2..C5.
         Raises:
           ValueError: bad depth, image rank/channels, image smaller than the stride, mask shape.
         """
@@ -457,10 +460,10 @@ class ResNet(nn.Module):
         x = conv_bn(_masked(x, mask), self.width, 7, stride=2, dtype=dt, conv="conv1", bn="bn1")
         mask = None if mask is None else feature_mask(mask, 2)
         x = _masked(nn.relu(x), mask)  # post-ReLU zeros at padding = max-pool's -inf padding
+        features = {"C1": x}
         x = max_pool(x)
         mask = None if mask is None else feature_mask(mask, 2)
 
-        features = {}
         in_channels, dilation = self.width, 1
         for i, num_blocks in enumerate(blocks):
             planes = self.width * 2**i
