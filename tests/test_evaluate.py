@@ -1,7 +1,6 @@
 """The YCB-Video protocol: detection picking, per-object errors and the per-class summary, on the
 real YCB-Video frames (ground truth as predictions gives 100; known offsets give known ADD)."""
 
-import logging
 import pathlib
 
 import numpy as np
@@ -248,18 +247,6 @@ def test_results_score_the_refined_t_and_the_regressed_t2_apart():
         assert results[key]["pooled"]["add_auc"] == pytest.approx(expected, rel=1e-5), key
     assert results["counts"] == dict(images=3, objects=6, misses=1, t1_fallbacks=1,
                                      frames_per_second=10.0)  # fmt: skip
-
-
-@pytest.mark.parametrize("split, warned", [("val", True), ("test", False)])
-def test_image_ids_outside_the_test_split_are_named(tmp_path, caplog, split, warned):
-    """data.image_ids (a BOP targets file, say) restricts data.splits[2] alone: evaluating
-    another split with it set says that split is read whole."""
-    config = load_config(REPO / "configs" / "tiny.py", ["data.image_ids=((0, 1),)"])
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.evaluate"):
-        with pytest.raises(FileNotFoundError, match="is --workdir a training run"):
-            evaluate.evaluate(config, tmp_path / "no_run", split=split)
-    message = "data.image_ids restricts the test split (data.splits[2]='test') only: split 'val'"
-    assert (message in caplog.text) is warned, caplog.text
 
 
 @pytest.mark.parametrize("mode", ["fit", "crop"])

@@ -466,7 +466,7 @@ def test_build_loader_reads_the_data_section(records):
         _loader(records, augment="yes")
 
 
-def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path):
+def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path, caplog):
     from transpose_jax.config import ConfigError, default_config
 
     assert pipeline.split_scenes("test") == ("test", None)
@@ -482,9 +482,18 @@ def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path):
     rest = pipeline.build_dataset(data, "train:0-1")
     assert len(everything) == 6 and len(held_out) == 2 and len(rest) == 4
     assert {r["id"] for r in (held_out[0], held_out[1])}.isdisjoint(rest[i]["id"] for i in range(4))
-    # data.image_ids (a BOP targets file) picks test images; the training split is not cut by it.
+    # data.image_ids (a BOP targets file) picks test images; the training split is not cut by it,
+    # and building it says so (train, evaluate and the API alike).
     data.image_ids = [build_dataset(data, "test").image_ids[0]]
-    assert len(build_dataset(data, "test")) == 1 and len(build_dataset(data, "train")) == 6
+    message = "data.image_ids restricts the test split (data.splits[2]='test') only: split 'train'"
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.pipeline"):
+        assert len(build_dataset(data, "test")) == 1
+        assert message not in caplog.text
+        assert len(build_dataset(data, "train")) == 6
+    assert message in caplog.text
+    for kind in ("ycbv", "kitti"):  # no BOP image ids there: refused, not ignored
+        with pytest.raises(ConfigError, match=f"data.image_ids is read for .* not '{kind}'"):
+            build_dataset({**data.to_dict(), "dataset": kind}, "train")
     data.image_ids, data.scenes = None, [0]  # ids of which folder's scenes?
     with pytest.raises(
         ConfigError, match=r"config.data.scenes=\[0\] would select .* test, train, val"

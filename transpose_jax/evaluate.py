@@ -255,10 +255,6 @@ def evaluate(
     data_cfg = config.data.to_dict()
     split = split or data_cfg["splits"][2]
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split}"
-    restricts = data_cfg["dataset"] in ("bop", "synthetic") and len(data_cfg["splits"]) >= 3
-    if data_cfg.get("image_ids") is not None and restricts and split != data_cfg["splits"][2]:
-        log.warning("data.image_ids restricts the test split (data.splits[2]=%r) only: split %r "
-                    "is evaluated whole", data_cfg["splits"][2], split)  # fmt: skip
     variables = predict.load_run(config, workdir)  # first: a wrong --workdir fails at once
     dataset = pipeline.build_dataset(data_cfg, split)
     stage = str(config.train.stage)

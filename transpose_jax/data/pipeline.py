@@ -687,7 +687,8 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
       (``test``, ``train_pbr``, …), optionally with its own scenes (``train_real:44-47``,
       :func:`split_scenes`). ``scenes`` applies to every split, so it is refused when
       ``splits`` name different folders (scene ids are a folder's own); ``image_ids`` (a BOP
-      targets JSON, say) restricts the test split ``splits[2]`` only.
+      targets JSON, say) restricts the test split ``splits[2]`` only (building another split
+      with it set logs a warning that the split is read whole).
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
       classes, symmetric, box, min_visib_fract)``.
     - ``kitti``: ``KITTIDepth(root, files=split_files[split] or root/<split>.txt, depth_root,
@@ -700,6 +701,10 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
       ``regenerate`` True; otherwise :class:`ConfigError` names the differences.
 
     Keys that a config does not set (or sets to None) take the readers' defaults.
+
+    Raises:
+      ConfigError: ``image_ids`` set for a ``ycbv`` or ``kitti`` dataset, which have no BOP
+        image ids; a synthetic dataset in ``root`` made with other settings; bad splits.
     """
     from transpose_jax.data.bop import BOPDataset
     from transpose_jax.data.kitti import KITTIDepth, MissingSplitList
@@ -710,6 +715,12 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
         raise ValueError(f"data.dataset={kind!r}: expected one of {DATASETS}")
     root = pathlib.Path(data_cfg["root"])
     split_files = dict(_cfg_get(data_cfg, "split_files", {}))
+    image_ids = _cfg_get(data_cfg, "image_ids")
+    if image_ids is not None and kind not in ("bop", "synthetic"):
+        raise ConfigError(
+            f"data.image_ids is read for data.dataset 'bop' and 'synthetic' only, not {kind!r}: "
+            "list the frames to read in data.split_files instead"
+        )
     if kind in ("bop", "synthetic"):
         if kind == "synthetic":
             from transpose_jax.data import synthetic
@@ -761,11 +772,14 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
                 "entry instead (e.g. 'train_real:0-43')"
             )
         test_split = len(splits) < 3 or split == splits[2]
+        if image_ids is not None and not test_split:
+            log.warning("data.image_ids restricts the test split (data.splits[2]=%r) only: split "
+                        "%r is read whole", splits[2], split)  # fmt: skip
         return BOPDataset(
             root,
             folder,
             scenes=scenes if scenes is not None else _cfg_get(data_cfg, "scenes"),
-            image_ids=_cfg_get(data_cfg, "image_ids") if test_split else None,
+            image_ids=image_ids if test_split else None,
             min_visib_fract=_cfg_get(data_cfg, "min_visib_fract", 0.0),
             obj_ids=_cfg_get(data_cfg, "obj_ids"),
             class_names=_cfg_get(data_cfg, "class_names"),
