@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -102,4 +104,68 @@ def test_kill_during_save_keeps_previous_checkpoint(tmp_path):
     ck.wait()
     assert ck.all_steps() == [1, 2]
     assert not [p.name for p in directory.iterdir() if not p.name.isdigit()]
+    ck.close()
+
+
+def _damaged(tmp_path: pathlib.Path, how: str) -> pathlib.Path:
+    """Steps 1 and 2 of a small state saved, then step 2 damaged: its array files zeroed (orbax:
+    ValueError DATA_LOSS / OUT_OF_RANGE) or its ``meta`` deleted (orbax: KeyError)."""
+    directory = tmp_path / "ck"
+    ck = Checkpointer(directory, keep=3, async_save=False)
+    for s in (1, 2):
+        ck.save(s, _state(s), {"step": s})
+    ck.close()
+    if how == "zeroed":
+        for p in (directory / "2" / "state").rglob("*"):
+            if p.is_file() and p.parent.name == "d":  # the OCDBT data files
+                p.write_bytes(b"\0" * p.stat().st_size)
+    else:
+        shutil.rmtree(directory / "2" / "meta")
+    return directory
+
+
+@pytest.mark.parametrize("how", ["zeroed", "no_meta"])
+def test_a_damaged_newest_step_is_named_and_resuming_falls_back(tmp_path, caplog, how):
+    """Reading the damaged newest step names its folder and the older step that restores;
+    resuming restores that one with a warning and sets the damaged folder aside (kept), so the
+    run can save that step again."""
+    from transpose_jax.checkpoint import CheckpointDamaged
+    from transpose_jax.config import USER_ERRORS
+
+    directory = _damaged(tmp_path, how)
+    reader = Checkpointer(directory, keep=3, read_only=True)
+    with pytest.raises(CheckpointDamaged) as info:
+        reader.restore(_state(0))
+    message = str(info.value)
+    assert f"{directory / '2'}: checkpoint step 2 cannot be read" in message, message
+    assert "step 1 restores" in message, message
+    assert isinstance(info.value, USER_ERRORS)
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.checkpoint"):
+        step, _, meta = reader.restore_newest_intact(_state(0))
+    assert (step, meta) == (1, {"step": 1})
+    assert f"{directory / '2'}: checkpoint step 2 cannot be read" in caplog.text
+    assert (directory / "2").is_dir()  # read-only: nothing renamed
+    reader.close()
+
+    ck = Checkpointer(directory, keep=3, async_save=False)
+    step, state, meta = ck.restore_newest_intact(_state(0))
+    assert (step, meta, int(state["step"])) == (1, {"step": 1}, 1)
+    assert ck.all_steps() == [1] and (directory / "2.damaged").is_dir()
+    ck.save(2, _state(2), {"step": 2})
+    ck.wait()
+    assert ck.restore(_state(0))[1] == {"step": 2}
+    ck.close()
+
+
+def test_no_readable_step_names_every_folder(tmp_path):
+    from transpose_jax.checkpoint import CheckpointDamaged
+
+    directory = _damaged(tmp_path, "no_meta")
+    shutil.rmtree(directory / "1" / "meta")
+    ck = Checkpointer(directory, keep=3)
+    with pytest.raises(CheckpointDamaged, match=r"no older step restores either"):
+        ck.restore(_state(0))
+    with pytest.raises(CheckpointDamaged, match=r"can be read: .*ck/2: .* \| .*ck/1: "):
+        ck.restore_newest_intact(_state(0))
+    assert ck.all_steps() == [1, 2]  # nothing set aside when nothing restores
     ck.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -131,8 +132,9 @@ def test_cli_converts_a_torchvision_resnet(tmp_path):
     image = np.random.default_rng(3).normal(size=(1, 64, 64, 3)).astype(np.float32)
     ours = jax.jit(ResNet(**meta["kwargs"]).apply)(variables, image)
     assert rel_err(ours["C5"], torch_features(tmodel, image)["C5"]) < 1e-4
-    with pytest.raises(SystemExit, match="--overwrite"):
+    with pytest.raises(SystemExit) as info:
         convert.main([str(tmp_path / "resnet18.pth"), str(tmp_path / "out")])
+    assert info.value.code == 2
 
 
 def test_cli_converts_a_detr_checkpoint_with_parity(tmp_path, torch_detr):
@@ -214,3 +216,69 @@ def test_bin_script_documents_every_flag():
         for flag in action.option_strings:
             assert flag in done.stdout
         assert action.help, action.dest
+
+
+def _cli_error(capsys, *argv) -> str:
+    """Run ``convert.main``; it must exit 2 with one ``convert-weights: error:`` line (stderr)."""
+    with pytest.raises(SystemExit) as info:
+        convert.main([str(a) for a in argv])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("convert-weights: error: ") and "Traceback" not in "".join(err), err
+    return err[-1]
+
+
+def test_cli_reports_bad_checkpoints_in_one_line(tmp_path, capsys):
+    """Every input the CLI cannot convert is one argparse-style line naming the file, exit 2;
+    NaN or inf weights are refused naming the keys, and nothing is written."""
+    out = tmp_path / "out"
+    assert "checkpoint not found: " + str(tmp_path / "none.pth") in _cli_error(
+        capsys, tmp_path / "none.pth", out
+    )
+    (tmp_path / "bad.pth").write_text("garbage\n")
+    assert f"{tmp_path / 'bad.pth'}: torch.load" in _cli_error(capsys, tmp_path / "bad.pth", out)
+    state = make_torch_resnet(18, 8, seed=1).state_dict()
+    short = {k: v for k, v in state.items() if k != "layer2.0.bn1.running_var"}
+    torch.save(short, tmp_path / "short.pth")
+    line = _cli_error(capsys, tmp_path / "short.pth", out)
+    assert line.startswith(f"convert-weights: error: {tmp_path / 'short.pth'}: ")
+    assert "missing 1 key(s): 'layer2.0.bn1.running_var'" in line
+    nan = dict(state)
+    nan["layer1.0.conv1.weight"] = nan["layer1.0.conv1.weight"].clone()
+    nan["layer1.0.conv1.weight"][0, 0, :2, 0] = float("nan")
+    nan["bn1.running_var"] = torch.full_like(state["bn1.running_var"], float("inf"))
+    nan["fc.weight"] = torch.full_like(state["fc.weight"], float("nan"))  # dropped: not named
+    torch.save(nan, tmp_path / "nan.pth")
+    line = _cli_error(capsys, tmp_path / "nan.pth", out)
+    assert "NaN or inf values in 2 key(s)" in line, line
+    assert "'layer1.0.conv1.weight' (2 of 576 values)" in line and "'bn1.running_var' (8" in line
+    assert str(tmp_path / "nan.pth") in line and not out.exists()
+
+
+def test_bin_script_exits_2_without_a_traceback(tmp_path):
+    script = pathlib.Path(__file__).resolve().parents[1] / "bin" / "convert-weights"
+    done = subprocess.run([sys.executable, str(script), str(tmp_path / "none.pth"),
+                           str(tmp_path / "out")], capture_output=True, text=True)  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and "none.pth" in done.stderr.splitlines()[-1]
+
+
+def test_load_variables_names_a_damaged_file(tmp_path):
+    variables = {"params": {"conv1": {"kernel": np.ones((3, 3, 3, 8), np.float32)}}}
+    convert.save_variables(tmp_path / "w", variables, {"model": "ResNet", "kwargs": {}})
+    assert not [p.name for p in (tmp_path / "w").iterdir() if p.name.startswith(".")]
+    blob = (tmp_path / "w" / convert.VARIABLES_FILE).read_bytes()
+    (tmp_path / "w" / convert.VARIABLES_FILE).write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(
+        convert.ConversionError, match=re.escape(f"{tmp_path / 'w'}/variables.msgpack: not a")
+    ):
+        convert.load_variables(tmp_path / "w")
+    (tmp_path / "w" / convert.VARIABLES_FILE).write_bytes(blob)
+    (tmp_path / "w" / convert.META_FILE).write_text('{"model": "ResNet", "kwa')
+    with pytest.raises(
+        convert.ConversionError, match=re.escape(f"{tmp_path / 'w'}/model.json: not valid JSON")
+    ):
+        convert.load_variables(tmp_path / "w")
+    (tmp_path / "w" / convert.META_FILE).write_text("[1, 2]")
+    with pytest.raises(convert.ConversionError, match=r"model\.json: expected an object"):
+        convert.load_variables(tmp_path / "w")

@@ -5,6 +5,13 @@ TrainState arrays) and ``meta/`` (JSON). orbax writes a step into a temporary fo
 it only when every file is written, so a process killed during a save (``kill -9`` included) leaves
 the previous steps intact; the half-written folder is ignored and removed by the next
 :class:`Checkpointer` on the same directory.
+
+A complete step whose files were damaged later (a zeroed or truncated file, a deleted ``meta/``)
+raises :class:`CheckpointDamaged` naming its folder. Resuming
+(:meth:`Checkpointer.restore_newest_intact`) falls back on the newest older step that restores,
+with a warning, and renames the damaged folder ``<step>.damaged``; an explicit
+:meth:`Checkpointer.restore` (evaluation, prediction, another run's init) refuses, naming the
+older step that restores.
 """
 
 from __future__ import annotations
@@ -24,6 +31,11 @@ log = logging.getLogger(__name__)
 
 class CheckpointMismatch(ConfigError):
     """A saved state whose tree or shapes differ from the networks it is restored into."""
+
+
+class CheckpointDamaged(ConfigError):
+    """A saved step whose folder cannot be read (truncated, zeroed or deleted files); the message
+    names the folder."""
 
 
 class Checkpointer:
@@ -48,6 +60,7 @@ class Checkpointer:
         if keep < 1:
             raise ConfigError(f"config.train.keep_checkpoints must be >= 1, got {keep}")
         self.directory = pathlib.Path(directory).absolute()
+        self._read_only = read_only
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
@@ -90,6 +103,8 @@ class Checkpointer:
           FileNotFoundError: no checkpoint (or not that step) in the directory.
           CheckpointMismatch: the saved state is not of ``abstract_state``'s networks (another
             model config), naming the first differing entries.
+          CheckpointDamaged: the step's folder cannot be read (truncated or zeroed files, a
+            deleted part), naming the folder and the newest older step that does restore.
         """
         if step is None:
             step = self.latest_step()
@@ -99,6 +114,52 @@ class Checkpointer:
                 f"(steps present: {self.all_steps()})"
             )
         abstract = jax.tree.map(_abstract, abstract_state)
+        try:
+            return self._restore(step, abstract)
+        except CheckpointDamaged as e:
+            older = self._newest_intact(abstract, below=step)
+            hint = (
+                f"step {older} restores: move {self.directory / str(step)} aside to use it "
+                "(rerunning the training command resumes from it by itself)"
+                if older is not None
+                else f"no older step restores either (steps present: {self.all_steps()})"
+            )
+            raise CheckpointDamaged(f"{e}; {hint}") from e.__cause__
+
+    def restore_newest_intact(self, abstract_state: Any) -> tuple[int, Any, dict[str, Any]]:
+        """Resume: read the newest step that restores, ``(step, state, meta)``.
+
+        A newer step that cannot be read is logged as a warning naming its folder and, unless the
+        Checkpointer is ``read_only``, renamed ``<step>.damaged`` (kept, not deleted), so that the
+        resumed run can save that step number again.
+
+        Raises:
+          FileNotFoundError: no checkpoint in the directory.
+          CheckpointMismatch: the newest step is of other networks than ``abstract_state``'s.
+          CheckpointDamaged: no step restores, naming each one's folder.
+        """
+        steps = self.all_steps()
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        abstract = jax.tree.map(_abstract, abstract_state)
+        damaged: list[str] = []
+        for step in reversed(steps):
+            try:
+                state, meta = self._restore(step, abstract)
+            except CheckpointDamaged as e:
+                damaged.append(str(e))
+                continue
+            for line in damaged:
+                log.warning("%s; resuming from step %d instead", line, step)
+            self._set_aside([s for s in steps if s > step])
+            return step, state, meta
+        raise CheckpointDamaged(
+            f"no checkpoint in {self.directory} can be read: " + " | ".join(damaged)
+        )
+
+    def _restore(self, step: int, abstract: Any) -> tuple[Any, dict[str, Any]]:
+        """One step's ``(state, meta)``; :class:`CheckpointMismatch` or
+        :class:`CheckpointDamaged` (naming the step folder) when it cannot be read."""
         self._check_shapes(step, abstract)
         try:
             out = self._manager.restore(
@@ -107,19 +168,50 @@ class Checkpointer:
                     state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
                 ),
             )
-        except (ValueError, TypeError) as e:
+            meta = dict(out.meta)
+        except Exception as e:  # orbax raises ValueError, KeyError, OSError, plain Exception
+            # the shapes and tree agree with the saved metadata (or it cannot be read): the
+            # step's files are what fails
             lines = [line.strip() for line in str(e).splitlines() if line.strip()]
-            raise CheckpointMismatch(
-                f"{self.directory}, step {step}: the saved state does not fit the networks of this "
-                f"config ({'; '.join(lines[:4])})"
+            detail = "; ".join(lines[:2])
+            if len(detail) > 300:
+                detail = detail[:300] + " ..."
+            raise CheckpointDamaged(
+                f"{self.directory / str(step)}: checkpoint step {step} cannot be read, its files "
+                f"are damaged or incomplete ({type(e).__name__}: {detail})"
             ) from e
-        return out.state, dict(out.meta)
+        return out.state, meta
+
+    def _newest_intact(self, abstract: Any, below: int) -> int | None:
+        """The newest step under ``below`` that restores, or None."""
+        for step in reversed([s for s in self.all_steps() if s < below]):
+            try:
+                self._restore(step, abstract)
+            except (CheckpointDamaged, CheckpointMismatch):
+                continue
+            return step
+        return None
+
+    def _set_aside(self, steps: list[int]) -> None:
+        """Rename unreadable step folders ``<step>.damaged`` (orbax ignores them), so the run
+        can save those step numbers again; nothing is deleted."""
+        if self._read_only or not steps or jax.process_index() != 0:
+            return
+        for step in steps:
+            folder = self.directory / str(step)
+            target = folder.with_name(f"{step}.damaged")
+            n = 1
+            while target.exists():
+                target, n = folder.with_name(f"{step}.damaged-{n}"), n + 1
+            folder.rename(target)
+            log.warning("checkpoint step %d moved aside to %s", step, target)
+        self._manager.reload()
 
     def _check_shapes(self, step: int, abstract: Any) -> None:
         """Compare the saved arrays' paths and shapes with ``abstract``'s before reading any."""
         try:
             saved = ocp.StandardCheckpointHandler().metadata(self.directory / str(step) / "state")
-        except (OSError, ValueError):  # no metadata to compare with: orbax's restore checks
+        except Exception:  # no metadata to compare with (damaged?): the restore finds out
             return
         have, want = _shapes(saved), _shapes(abstract)
         problems = [f"{k}: not in the checkpoint" for k in sorted(set(want) - set(have))]

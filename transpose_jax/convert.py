@@ -31,8 +31,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import pathlib
 import re
+import tempfile
 from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
@@ -85,8 +87,9 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
+        first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")
         raise ConversionError(
-            f"{path}: torch.load(weights_only=True) failed ({type(e).__name__}: {e}). A DETR "
+            f"{path}: torch.load(weights_only=True) failed ({type(e).__name__}: {first}). A DETR "
             "training checkpoint also pickles 'args' and optimiser state: re-save only its "
             "'model' entry, torch.save({'model': ckpt['model']}, path)"
         ) from e
@@ -215,10 +218,12 @@ def convert_state_dict(
       flax paths that kept their initial value.
     Raises:
       ConversionError: a missing, unexpected or mis-shaped key outside ``reinit``, naming both
-        the torch key and the flax path.
+        the torch key and the flax path; NaN or inf values in a tensor that is used, naming
+        the keys (how many, the first five).
     """
     flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(reference))
     out, reinitialised, used, missing = {}, [], set(), []
+    nonfinite: dict[str, str] = {}
     for path, ref in flat.items():
         name = "/".join(path)
         key, chunk = torch_key(path, prefixes)
@@ -229,6 +234,10 @@ def convert_state_dict(
             value = _to_flax(state_dict[key], path[-1], len(ref.shape), chunk)
         if value is not None and value.shape == tuple(ref.shape):
             out[path] = value
+            if key not in nonfinite and not np.isfinite(value).all():
+                raw = np.asarray(state_dict[key])
+                bad = raw.size - np.count_nonzero(np.isfinite(raw))
+                nonfinite[key] = f"{key!r} ({bad} of {raw.size} values)"
         elif top in reinit:
             out[path] = np.asarray(ref, np.float32)
             reinitialised.append(name)
@@ -251,6 +260,13 @@ def convert_state_dict(
         raise ConversionError(
             f"checkpoint has {len(unexpected)} unexpected key(s) the target model does not use: "
             f"{', '.join(map(repr, unexpected[:8]))}" + (" ..." if len(unexpected) > 8 else "")
+        )
+    if nonfinite:
+        listed = list(nonfinite.values())
+        raise ConversionError(
+            f"checkpoint has NaN or inf values in {len(listed)} key(s): {', '.join(listed[:5])}"
+            + (" ..." if len(listed) > 5 else "")
+            + "; the file is damaged or was saved from a diverged training: convert a good copy"
         )
     return flax.traverse_util.unflatten_dict(out), reinitialised
 
@@ -315,12 +331,30 @@ def convert_detr(
 
 
 def save_variables(out_dir: str | pathlib.Path, variables: Any, meta: Mapping[str, Any]) -> None:
-    """Write ``variables.msgpack`` and ``model.json`` (``meta``) into ``out_dir`` (created)."""
+    """Write ``variables.msgpack`` and ``model.json`` (``meta``) into ``out_dir`` (created).
+
+    Each file is written to a temporary name and renamed, so an interrupted conversion leaves no
+    truncated file behind."""
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     state = jax.tree.map(np.asarray, flax.core.unfreeze(variables))
-    (out_dir / VARIABLES_FILE).write_bytes(flax.serialization.msgpack_serialize(state))
-    (out_dir / META_FILE).write_text(json.dumps(dict(meta), indent=2, sort_keys=True) + "\n")
+    _write_atomic(out_dir / VARIABLES_FILE, flax.serialization.msgpack_serialize(state))
+    text = json.dumps(dict(meta), indent=2, sort_keys=True) + "\n"
+    _write_atomic(out_dir / META_FILE, text.encode())
+
+
+def _write_atomic(path: pathlib.Path, data: bytes) -> None:
+    """``path.write_bytes(data)`` through a temporary file in the same folder and ``os.replace``."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def load_variables(out_dir: str | pathlib.Path) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -328,13 +362,37 @@ def load_variables(out_dir: str | pathlib.Path) -> tuple[dict[str, Any], dict[st
 
     ``meta["model"]`` is ``"TransPose"`` or ``"ResNet"``, ``meta["kwargs"]`` its constructor
     arguments: ``TransPose(**meta["kwargs"]).apply(variables, image)``.
+
+    Raises:
+      FileNotFoundError: ``variables.msgpack`` or ``model.json`` is not in ``out_dir``.
+      ConversionError: either file cannot be read or holds something else (truncated, not
+        written by ``bin/convert-weights``), naming the file.
     """
     out_dir = pathlib.Path(out_dir)
     for name in (VARIABLES_FILE, META_FILE):
         if not (out_dir / name).is_file():
             raise FileNotFoundError(f"converted weights: {out_dir / name} not found")
-    variables = flax.serialization.msgpack_restore((out_dir / VARIABLES_FILE).read_bytes())
-    return variables, json.loads((out_dir / META_FILE).read_text())
+    again = "convert the weights again (bin/convert-weights)"
+    path = out_dir / VARIABLES_FILE
+    try:
+        variables = flax.serialization.msgpack_restore(path.read_bytes())
+    except Exception as e:  # msgpack raises its own types (ExtraData, FormatError, ValueError)
+        raise ConversionError(
+            f"{path}: not a readable flax msgpack ({type(e).__name__}: {e}); {again}"
+        ) from None
+    if not isinstance(variables, Mapping) or not isinstance(variables.get("params"), Mapping):
+        raise ConversionError(f"{path}: holds no 'params' collection of variables; {again}")
+    path = out_dir / META_FILE
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConversionError(f"{path}: not valid JSON ({e}); {again}") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("kwargs", {}), Mapping):
+        raise ConversionError(
+            f"{path}: expected an object with 'model' and 'kwargs' (an object), got "
+            f"{json.dumps(meta)[:80]}; {again}"
+        )
+    return dict(variables), meta
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -390,13 +448,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point (``bin/convert-weights``, ``transpose-convert-weights``)."""
+    """Command-line entry point (``bin/convert-weights``, ``transpose-convert-weights``).
+
+    A checkpoint that cannot be converted (missing, unreadable, foreign keys or shapes, NaN or
+    inf values) or an output that cannot be written exits with status 2 and one line naming the
+    file, as argparse does for a bad flag."""
     from transpose_jax.logs import setup_logging
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     setup_logging(args.verbosity)
     if not args.overwrite and (args.output / VARIABLES_FILE).exists():
-        raise SystemExit(f"{args.output / VARIABLES_FILE} exists; pass --overwrite to replace it")
+        parser.error(f"{args.output / VARIABLES_FILE} exists; pass --overwrite to replace it")
+    try:
+        return _convert(args)
+    except (ConversionError, OSError) as e:
+        message = " ".join(line.strip() for line in str(e).splitlines() if line.strip())
+        if str(args.input) not in message and str(args.output) not in message:
+            message = f"{args.input}: {message}"
+        parser.error(message)
+
+
+def _convert(args: argparse.Namespace) -> int:
+    """:func:`main` once the flags are parsed."""
     state_dict = load_torch_state_dict(args.input)
     layout = detect_layout(state_dict) if args.layout == "auto" else args.layout
     if layout == "torchvision":
