@@ -165,3 +165,28 @@ def test_predict_cli_on_a_test_image(run, tmp_path):
     assert {"class", "score", "box", "R", "quaternion", "t", "t1", "t2"} <= set(det)
     assert (out / f"{image.stem}_overlay.png").is_file()
     assert (out / f"{image.stem}_depth.png").is_file()
+
+
+@pytest.mark.slow
+def test_evaluation_scores_the_ground_truth_eval_min_visib_fract_keeps(run, tmp_path):
+    """data.min_visib_fract filters the training targets only: the evaluation scores every
+    ground-truth object unless eval.min_visib_fract asks otherwise; --max-images < 1 is refused."""
+    from transpose_jax.data import pipeline
+
+    config, workdir = run
+    data = config.data.to_dict()
+    every = sum(len(pipeline.build_dataset(data, "test")[i]["labels"]) for i in range(2))
+    visible = sum(
+        len(pipeline.build_dataset({**data, "min_visib_fract": 0.9}, "test")[i]["labels"])
+        for i in range(2)
+    )
+    assert 0 < visible < every  # some test objects are occluded: the filter has work to do
+    for key, expected in (("data", every), ("eval", visible)):
+        c = config.copy_and_resolve_references()
+        with c.unlocked():
+            c[key].min_visib_fract = 0.9
+        results = evaluate.evaluate(c, workdir, split="test", max_images=2, out_dir=tmp_path / key)
+        assert results["counts"]["objects"] == expected, key
+        assert results["counts"]["min_visib_fract"] == (0.9 if key == "eval" else 0.0)
+    with pytest.raises(config_lib.ConfigError, match=r"--max-images=0: must be ≥ 1"):
+        evaluate.evaluate(config, workdir, split="test", max_images=0)

@@ -160,6 +160,10 @@ def default_config() -> ml_collections.ConfigDict:
     )
     c.eval = dict(
         score_threshold=0.0,  # detections scoring below it count as misses (0: any query counts)
+        # ground truth scored: objects at least this visible (0: every one, the YCB-Video
+        # protocol; a BOP targets file in data.image_ids already lists the 10 %-visible ones).
+        # Not data.min_visib_fract, which filters the training targets.
+        min_visib_fract=0.0,
         depth_crop=None,  # Table I over a KITTI crop of the real image: None | garg | eigen
         batch_size=8,
         num_plot_frames=20,
@@ -264,6 +268,21 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: _ints(v, 3) and min(v) >= 0,
     ),
     "data.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "data.splits": (
+        "(train, val, test): three split names (a dataset without a test split may name its "
+        "validation split twice)",
+        lambda v: (
+            isinstance(v, list | tuple) and len(v) == 3 and all(isinstance(x, str) and x for x in v)
+        ),
+    ),
+    "data.max_objects": ("an int ≥ 1 (objects per image)", lambda v: _ints([v]) and v >= 1),
+    "data.num_points": ("an int ≥ 1 (model points per class)", lambda v: _ints([v]) and v >= 1),
+    "data.min_visib_fract": (
+        "a fraction in [0, 1] (0.1 keeps the objects at least 10 % visible)",
+        lambda v: _number(v) and 0 <= v <= 1,
+    ),
+    "data.prefetch": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "data.num_threads": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
     "data.augment": (
         "True, False, or strengths ≥ 0 named brightness, contrast, saturation, hue, noise",
         _augment,
@@ -291,7 +310,33 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: _ints([v]) and v >= 0,
     ),
     "train.keep_checkpoints": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "train.eval_batches": (
+        "an int ≥ 1 (validation batches; train.eval_every=0 turns validation off)",
+        lambda v: _ints([v]) and v >= 1,
+    ),
     "eval.depth_crop": ("None, 'garg' or 'eigen'", lambda v: v in (None, "garg", "eigen")),
+    "eval.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "eval.score_threshold": (
+        "a score in [0, 1] (detections below it count as misses)",
+        lambda v: _number(v) and 0 <= v <= 1,
+    ),
+    "eval.num_plot_frames": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "eval.min_visib_fract": (
+        "a fraction in [0, 1] (0 scores every ground-truth object)",
+        lambda v: _number(v) and 0 <= v <= 1,
+    ),
+    "optimizer.lr": ("a learning rate > 0", lambda v: _number(v) and v > 0),
+    "optimizer.weight_decay": ("a number ≥ 0", lambda v: _number(v) and v >= 0),
+    "optimizer.clip_norm": (
+        "a gradient norm ≥ 0 (0 disables clipping)",
+        lambda v: _number(v) and v >= 0,
+    ),
+    "optimizer.backbone_lr_mult": ("a number ≥ 0", lambda v: _number(v) and v >= 0),
+    "optimizer.decay_factor": ("a number > 0", lambda v: _number(v) and v > 0),
+    "optimizer.decay_at": (
+        "a fraction of train.steps in (0, 1)",
+        lambda v: _number(v) and 0 < v < 1,
+    ),
     "refine.window": (
         "an odd number of pixels ≥ 1 (the window is centred)",
         lambda v: _ints([v]) and v >= 1 and v % 2 == 1,
@@ -303,13 +348,38 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
 }
 
 
+#: Keys that take one of a fixed set of names: the module and the constant that holds them (read
+#: when a config is checked, so each list is written once, beside the code that reads the key),
+#: and whether None (the reader's default) is allowed.
+CHOICES: dict[str, tuple[str, str, bool]] = {
+    "data.dataset": ("transpose_jax.data.pipeline", "DATASETS", False),
+    "data.preset": ("transpose_jax.data.meshes", "PRESETS", False),
+    "data.textures": ("transpose_jax.data.synthetic", "TEXTURES", False),
+    "data.poses": ("transpose_jax.data.synthetic", "POSES", False),
+    "data.cues": ("transpose_jax.data.meshes", "CUES", False),
+    "data.resize_mode": ("transpose_jax.data.pipeline", "RESIZE_MODES", False),
+    "data.overflow": ("transpose_jax.data.pipeline", "OVERFLOW_POLICIES", False),
+    "data.box": ("transpose_jax.data.io", "BOX_SOURCES", False),
+    "data.symmetric": ("transpose_jax.data.ycbv", "SYMMETRIC_SETS", False),
+    "data.depth_source": ("transpose_jax.data.kitti", "SOURCES", True),
+    "optimizer.schedule": ("transpose_jax.optim", "SCHEDULES", False),
+}
+
+
 def check_values(config: ml_collections.ConfigDict) -> None:
-    """Check the :data:`VALUE_CHECKS` of ``config``, and that a ``coords`` loss weight comes
-    with the settings that term reads.
+    """Check the :data:`VALUE_CHECKS` and :data:`CHOICES` of ``config``, and that a ``coords``
+    loss weight comes with the settings that term reads.
 
     Raises:
       ConfigError: naming the first key whose value fails, its value and what it must be.
     """
+    for key, (module, constant, none_ok) in CHOICES.items():
+        section, name = key.split(".")
+        value = config[section][name]
+        choices = tuple(getattr(importlib.import_module(module), constant))
+        if value not in choices and not (none_ok and value is None):
+            allowed = ", ".join(repr(c) for c in (*choices, *((None,) if none_ok else ())))
+            raise ConfigError(f"config.{key}={value!r}: must be one of {allowed}")
     for key, (what, ok) in VALUE_CHECKS.items():
         section, name = key.split(".")
         value = config[section][name]

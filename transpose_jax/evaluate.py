@@ -244,15 +244,32 @@ def evaluate(
 
     A run of ``train.stage=both`` gets Tables I–III with and without the refinement; a
     ``detector`` run Tables II–III of its regressed t2 (``counts.refinement`` False); a ``depth``
-    run Table I alone."""
+    run Table I alone.
+
+    The split's ground truth is read with ``config.eval.min_visib_fract`` (0: every object), not
+    the training's ``data.min_visib_fract``, so filtering the training targets never hides test
+    objects from the tables.
+
+    Raises:
+      ConfigError: ``max_images`` below 1; the config's errors (``pipeline.build_dataset``).
+      FileNotFoundError: ``workdir`` holds no run.
+    """
     from tqdm import tqdm
 
+    from transpose_jax import config as config_lib
     from transpose_jax.data import pipeline
     from transpose_jax.models.depth import DepthNetwork
     from transpose_jax.models.detector import TransPose
 
+    if max_images is not None and max_images < 1:
+        raise config_lib.ConfigError(f"--max-images={max_images}: must be ≥ 1 (images)")
     workdir = pathlib.Path(workdir)
     data_cfg = config.data.to_dict()
+    data_cfg["min_visib_fract"] = float(config.eval.min_visib_fract)
+    if data_cfg["min_visib_fract"] != float(config.data.min_visib_fract):
+        log.info("scoring the ground-truth objects at least %.2f visible (eval.min_visib_fract), "
+                 "not %.2f (data.min_visib_fract, the training targets' filter)",
+                 data_cfg["min_visib_fract"], config.data.min_visib_fract)  # fmt: skip
     split = split or data_cfg["splits"][2]
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split}"
     variables = predict.load_run(config, workdir)  # first: a wrong --workdir fails at once
@@ -366,6 +383,8 @@ def evaluate(
         results = dict(depth=_mean_depth(depth_rows),
                        counts=dict(images=int(n_images), frames_per_second=float(fps)))  # fmt: skip
     results["counts"]["depth_images"] = len(depth_rows)
+    if has_detector:
+        results["counts"]["min_visib_fract"] = data_cfg["min_visib_fract"]
     _write_all(out_dir, results, rows_np, models, samples, dataset, split)
     log.info("evaluation of %d images (%.1f frames/s) written to %s", n_images, fps, out_dir)
     return results
