@@ -119,6 +119,11 @@ def test_wrong_type_names_key_and_type():
         ("data.symmetric=all", r"config.data.symmetric='all': must be one of 'ycbv', 'bop'"),
         ("data.depth_source=lidar", r"config.data.depth_source='lidar': must be one of 'png', "),
         ("optimizer.schedule=linear", r"config.optimizer.schedule='linear': must be one of"),
+        # the networks' own settings, checked by the networks
+        ("model.roi_level=C0", r"config.model: TransPose.roi_level='C0': choose one of"),
+        ("model.num_heads=3", r"config.model: TransPose.d_model=.* divisible by num_heads=3"),
+        ("model.backbone_depth=20", r"config.model: .*20"),
+        ("depth.min_depth=0.0", r"config.depth: DepthNetwork: need 0 < min_depth < max_depth"),
     ],
 )
 def test_values_the_defaults_cannot_type_are_checked_at_load(override, message, tmp_path):

@@ -367,8 +367,9 @@ CHOICES: dict[str, tuple[str, str, bool]] = {
 
 
 def check_values(config: ml_collections.ConfigDict) -> None:
-    """Check the :data:`VALUE_CHECKS` and :data:`CHOICES` of ``config``, and that a ``coords``
-    loss weight comes with the settings that term reads.
+    """Check the :data:`VALUE_CHECKS` and :data:`CHOICES` of ``config``, the networks' own
+    settings (``TransPose.check_settings``, ``DepthNetwork.check_settings``), and that a
+    ``coords`` loss weight comes with the settings that term reads.
 
     Raises:
       ConfigError: naming the first key whose value fails, its value and what it must be.
@@ -380,6 +381,14 @@ def check_values(config: ml_collections.ConfigDict) -> None:
         if value not in choices and not (none_ok and value is None):
             allowed = ", ".join(repr(c) for c in (*choices, *((None,) if none_ok else ())))
             raise ConfigError(f"config.{key}={value!r}: must be one of {allowed}")
+    from transpose_jax.models.depth import DepthNetwork
+    from transpose_jax.models.detector import TransPose
+
+    for section, network in (("model", TransPose), ("depth", DepthNetwork)):
+        try:
+            network(**config[section].to_dict()).check_settings()
+        except ValueError as e:
+            raise ConfigError(f"config.{section}: {e}") from None
     for key, (what, ok) in VALUE_CHECKS.items():
         section, name = key.split(".")
         value = config[section][name]

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from transpose_jax.models.carafe import CARAFE
-from transpose_jax.models.resnet import ResNet
+from transpose_jax.models.resnet import ResNet, feature_channels
 
 LEVELS = ("C2", "C3", "C4", "C5")
 OUTPUT_STRIDE = 4
@@ -62,6 +62,20 @@ class DepthNetwork(nn.Module):
     max_depth: float = 10.0
     dtype: str = "float32"
 
+    def check_settings(self) -> None:
+        """Check the attributes alone (``config.check_values`` calls it when a config loads).
+
+        Raises:
+          ValueError: a backbone depth other than 18, 34, 50, 101; not ``0 < min_depth <
+            max_depth``.
+        """
+        feature_channels(self.backbone_depth)
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError(
+                f"DepthNetwork: need 0 < min_depth < max_depth, got min_depth={self.min_depth}, "
+                f"max_depth={self.max_depth} (config.depth)"
+            )
+
     @nn.compact
     def __call__(self, image: jax.Array, *, train: bool = False) -> jax.Array:
         """Predict depth.
@@ -79,11 +93,7 @@ class DepthNetwork(nn.Module):
             ResNet's check).
         """
         del train  # same function in training and inference (module docstring)
-        if not 0 < self.min_depth < self.max_depth:
-            raise ValueError(
-                f"DepthNetwork: need 0 < min_depth < max_depth, got min_depth={self.min_depth}, "
-                f"max_depth={self.max_depth} (config.depth)"
-            )
+        self.check_settings()
         dtype = jnp.dtype(self.dtype)
         features = ResNet(
             self.backbone_depth, self.backbone_width, False, self.dtype, name="backbone"

@@ -57,7 +57,13 @@ import numpy as np
 from transpose_jax import geometry
 from transpose_jax.models import matmul
 from transpose_jax.models.position import box_sine_encoding, sine_position_encoding
-from transpose_jax.models.resnet import ResNet, check_image, feature_mask, output_stride
+from transpose_jax.models.resnet import (
+    ResNet,
+    check_image,
+    feature_channels,
+    feature_mask,
+    output_stride,
+)
 from transpose_jax.models.roi import roi_align, unpadded_size
 from transpose_jax.models.transformer import Transformer
 
@@ -163,7 +169,14 @@ class TransPose(nn.Module):
     translation: str = "xyz"
     dtype: str = "float32"
 
-    def _check(self, image: Any, mask: Any, K: Any) -> None:
+    def check_settings(self) -> None:
+        """Check the attributes alone (no input needed): ``config.check_values`` calls it when a
+        config loads, so a bad ``config.model`` value fails before any data is read.
+
+        Raises:
+          ValueError: naming the attribute, its value and what it must be.
+        """
+        feature_channels(self.backbone_depth)  # 18, 34, 50 or 101
         if self.rotation not in ROTATION_SIZES:
             raise ValueError(
                 f"TransPose.rotation={self.rotation!r}: choose one of {sorted(ROTATION_SIZES)}"
@@ -213,12 +226,15 @@ class TransPose(nn.Module):
             )
         if self.num_decoder_layers < 1:
             raise ValueError(f"TransPose.num_decoder_layers={self.num_decoder_layers}: need >= 1")
-        check_image(image, mask, output_stride(self.dilation), "TransPose")
         if self.rotation_frame not in ROTATION_FRAMES:
             raise ValueError(
                 f"TransPose.rotation_frame={self.rotation_frame!r}: choose one of "
                 f"{list(ROTATION_FRAMES)}"
             )
+
+    def _check(self, image: Any, mask: Any, K: Any) -> None:
+        self.check_settings()
+        check_image(image, mask, output_stride(self.dilation), "TransPose")
         for option, value, needs_k in (
             ("translation", self.translation, "centre_depth"),
             ("rotation_frame", self.rotation_frame, "allocentric"),
