@@ -400,3 +400,119 @@ def test_synthetic_output_round_trips(tmp_path):
         sel = r["masks"][k] & np.isfinite(z)
         assert sel.mean() > 0.9 * r["masks"][k].mean()
         assert np.median(np.abs(r["depth"][sel] - z[sel])) < 2e-4
+
+
+# ---- hand-made datasets: non-numeric fields, units, rotations, missing entries ---------------
+
+
+def _info_path(root: pathlib.Path) -> pathlib.Path:
+    return root / "models" / "models_info.json"
+
+
+def test_non_numeric_fields_name_the_file_and_field(broken):
+    """Each of these was a bare ``ValueError: invalid literal for int()`` / ``could not convert
+    string to float`` that named neither the file nor the field."""
+    info = json.loads(_info_path(broken).read_text())
+    _info_path(broken).write_text(json.dumps({"obj_1": info["1"], "2": info["2"]}))
+    with pytest.raises(DatasetError, match=r"models_info\.json: key 'obj_1' is not an obj_id"):
+        BOPDataset(broken, "test")
+    _info_path(broken).write_text(json.dumps(info))
+    _edit(_info_path(broken), lambda d: d["2"].update(diameter="84mm"))
+    with pytest.raises(
+        DatasetError, match=r"models_info\.json: obj_id 2 field 'diameter' is '84mm', expected a"
+    ):
+        _ = BOPDataset(broken, "test").models
+    _info_path(broken).write_text(json.dumps(info))
+    _edit(_scene(broken, "gt_info"), lambda d: d["2"][0].update(visib_fract="high"))
+    with pytest.raises(
+        DatasetError,
+        match=r"scene_gt_info\.json: image 2, gt 0 field 'visib_fract' is 'high', expected a",
+    ):
+        BOPDataset(broken, "test")[2]
+    _edit(_scene(broken, "gt"), lambda d: d["2"][0].update(obj_id="apple"))
+    with pytest.raises(
+        DatasetError, match=r"scene_gt\.json: image 2, gt 0 field 'obj_id' is 'apple', expected"
+    ):
+        BOPDataset(broken, "test")[2]
+    _edit(_scene(broken, "camera"), lambda d: d.update(x=d.pop("2")))
+    with pytest.raises(DatasetError, match=r"scene_camera\.json: key 'x' is not an image id"):
+        BOPDataset(broken, "test")
+
+
+def test_image_missing_from_scene_camera_is_refused(broken):
+    """Image 2 of scene 1 in scene_gt.json (one object) and rgb/ but not in scene_camera.json:
+    it and its objects used to drop out of the dataset without a word."""
+    _edit(_scene(broken, "camera"), lambda d: d.pop("2"))
+    with pytest.raises(
+        DatasetError,
+        match=r"000001/scene_gt\.json: 1 image id\(s\) absent from .*000001/scene_camera\.json, "
+        r"first \[2\]",
+    ):
+        BOPDataset(broken, "test")
+
+
+def test_flat_image_ids_are_refused(bop_root):
+    """``data.image_ids=[0, 1]`` (image ids without their scene) was ``TypeError: cannot unpack
+    non-iterable int object``."""
+    with pytest.raises(
+        DatasetError, match=r"config\.data\.image_ids\): entry 0 is 0, expected a \(scene_id, im_id"
+    ):
+        BOPDataset(bop_root, "test", image_ids=[0, 1])
+    with pytest.raises(DatasetError, match=r"entry 0 is '10'"):
+        BOPDataset(bop_root, "test", image_ids=["10"])  # a string unpacked to ('1', '0')
+
+
+def test_translation_in_metres_is_refused(broken):
+    def to_metres(d: dict) -> None:  # object 2 of image 0, 750 mm away, written as 0.75
+        d["0"][1]["cam_t_m2c"] = [v / 1000 for v in d["0"][1]["cam_t_m2c"]]
+
+    _edit(_scene(broken, "gt"), to_metres)
+    with pytest.raises(
+        DatasetError,
+        match=r"000001/scene_gt\.json: image 0, gt 1 field 'cam_t_m2c' = \[0\.03, 0\.0, 0\.75\] "
+        r"puts the object 0\.7506 mm from the camera.*cam_t_m2c is in mm in BOP",
+    ):
+        BOPDataset(broken, "test")[0]
+
+
+@pytest.mark.parametrize(
+    "R, match",
+    [
+        (1000 * np.eye(3), r"not a rotation matrix: max \|R Rᵀ - I\| = 1e\+06"),
+        (np.diag([1.0, 1.0, -1.0]), r"not a rotation matrix \(a reflection: det -1\)"),
+    ],
+)
+def test_non_rotation_is_refused(broken, R, match):
+    _edit(_scene(broken, "gt"), lambda d: d["2"][0].update(cam_R_m2c=R.ravel().tolist()))
+    with pytest.raises(
+        DatasetError, match=r"scene_gt\.json: image 2, gt 0 field 'cam_R_m2c' is " + match
+    ):
+        BOPDataset(broken, "test")[2]
+
+
+def test_rotation_rounded_in_json_is_accepted(broken, ds):
+    """A true rotation written with 5 decimals (coarser than BOP's) still reads."""
+
+    def rounded(d: dict) -> None:
+        d["2"][0]["cam_R_m2c"] = np.round(d["2"][0]["cam_R_m2c"], 5).tolist()
+
+    _edit(_scene(broken, "gt"), rounded)
+    np.testing.assert_allclose(BOPDataset(broken, "test")[2]["R"], ds[2]["R"], atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "cam_K, match",
+    [
+        ([0.0] * 9, r"the bottom row is \[0\.0, 0\.0, 0\.0\], expected \[0, 0, 1\]"),
+        (K.T.ravel().tolist(), r"the matrix looks transposed \(MATLAB"),
+        ([-266.7, 0, 78.2, 0, 266.9, 60.3, 0, 0, 1], r"fx = -266\.7 and fy = 266\.9 must be > 0"),
+    ],
+)
+def test_bad_cam_K_is_refused(broken, cam_K, match):
+    _edit(_scene(broken, "camera"), lambda d: d["2"].update(cam_K=cam_K))
+    with pytest.raises(
+        DatasetError,
+        match=r"scene_camera\.json: image 2 field 'cam_K' is not a valid camera matrix \(.*"
+        + match,
+    ):
+        BOPDataset(broken, "test")[2]

@@ -2,6 +2,7 @@
 
 import json
 import logging
+import pathlib
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from transpose_jax import geometry, predict
+from transpose_jax.data.io import DatasetError
 
 K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]], np.float32)
 
@@ -213,3 +215,132 @@ def test_load_intrinsics_checks_the_image_size_the_file_declares(tmp_path, caplo
     with caplog.at_level(logging.WARNING, logger="transpose_jax.predict"):
         np.testing.assert_allclose(predict.load_intrinsics(plain, image_hw=(20, 30)), K)
     assert "principal point (31.5, 23.5) lies outside the 30x20 image" in caplog.text
+
+
+# ---- bad input ----------------------------------------------------------------------------
+
+
+def _intrinsics(tmp_path, content, name="cam.json"):
+    path = tmp_path / name
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    return path
+
+
+def test_transposed_camera_matrix_is_refused(tmp_path):
+    """MATLAB's IntrinsicMatrix (K transposed) used to pass: cx = cy = 0 lies "inside" the image,
+    and the poses came out computed with it."""
+    path = _intrinsics(tmp_path, {"K": K.T.tolist()})
+    with pytest.raises(predict.IntrinsicsError, match=r"field 'K' is not a valid camera matrix "
+                       r"\(the last column is \[0, 0, 1\].*looks transposed") as e:  # fmt: skip
+        predict.load_intrinsics(path, image_hw=(48, 64))
+    assert str(path) in str(e.value)
+    assert isinstance(e.value, DatasetError)  # one line from every entry point (USER_ERRORS)
+    skewed = K.astype(np.float64).copy()
+    skewed[0, 1] = 0.5  # a skew is allowed
+    path = _intrinsics(tmp_path, {"K": skewed.tolist()})
+    np.testing.assert_allclose(predict.load_intrinsics(path), skewed)
+
+
+@pytest.mark.parametrize(
+    "content, suffix, field",
+    [
+        ({"K": K.tolist(), "D": [0.1, -0.05, 0, 0, 0]}, ".json", "D"),
+        ({"fx": 100.0, "fy": 100.0, "cx": 31.5, "cy": 23.5, "k1": -0.2}, ".json", "k1"),
+        ({"camera_matrix": {"data": K.ravel().tolist()},
+          "distortion_coefficients": {"rows": 1, "cols": 5, "data": [0.1, 0, 0, 0, 0]}},
+         ".yaml", "distortion_coefficients"),
+        ({"3": {"cam_K": K.ravel().tolist(), "dist_coeffs": [0.1, 0, 0, 0]}}, ".json",
+         r"3\.dist_coeffs"),
+    ],
+)  # fmt: skip
+def test_distortion_coefficients_are_not_dropped(tmp_path, content, suffix, field):
+    """Non-zero distortion beside K was ignored; poses of a distorted image would be wrong."""
+    path = _intrinsics(tmp_path, content, f"cam{suffix}")  # JSON is valid YAML
+    with pytest.raises(predict.IntrinsicsError, match=rf"field {field} holds non-zero lens "
+                       r"distortion .*Undistort the images first") as e:  # fmt: skip
+        predict.load_intrinsics(path, 3)
+    assert str(path) in str(e.value)
+
+
+def test_zero_distortion_coefficients_are_accepted(tmp_path):
+    path = tmp_path / "camera_info.yaml"  # a ROS camera_info of a rectified stream
+    zeros = "\ndistortion_coefficients:\n  data: [0.0, 0.0, 0.0, 0.0, 0.0]\n"
+    path.write_text("camera_matrix:\n  data: " + str(K.reshape(-1).tolist()) + zeros)
+    np.testing.assert_allclose(predict.load_intrinsics(path), K, rtol=1e-6)
+
+
+def test_damaged_calibration_names_the_file_and_the_rerun(tmp_path):
+    path = tmp_path / "calibration.json"
+    path.write_text('{"w1": [0.5, 0.5')  # a write cut short
+    rerun = r"delete it and run the command .*--config\.train\.steps=4 "
+    with pytest.raises(
+        DatasetError, match=r"calibration\.json: truncated or invalid JSON .*" + rerun
+    ) as e:
+        predict._calibration(None, tmp_path, 2, 4)
+    assert str(path) in str(e.value)
+    path.write_text(json.dumps({"w1": [0.5, 0.5], "depth_offset": [0.0, 0.1, 0.2]}))
+    with pytest.raises(
+        DatasetError, match=r"field 'depth_offset' is \[0\.0, 0\.1, 0\.2\], expected 1 or 2 finite"
+    ):
+        predict._calibration(None, tmp_path, 2, 4)
+    path.write_text(json.dumps({"w1": [0.5, 0.5]}))
+    with pytest.raises(DatasetError, match=r"field 'depth_offset' is missing"):
+        predict._calibration(None, tmp_path, 2, 4)
+    path.write_text(json.dumps({"w1": 0.5, "depth_offset": [0.0, 0.1]}))  # one w1 for all
+    w1, offset = predict._calibration(None, tmp_path, 2, 4)
+    np.testing.assert_allclose(w1, [0.5, 0.5])
+    np.testing.assert_allclose(offset, [0.0, 0.1])
+
+
+def test_damaged_model_info_names_the_file(tmp_path):
+    models = dict(names=["a", "b"], diameter=[0.1, 0.2], symmetric=[False, True],
+                  points=np.zeros((2, 4, 3)))  # fmt: skip
+    path = predict.save_model_info(tmp_path, models)
+    assert predict.load_model_info(tmp_path, 2)["names"] == ["a", "b"]
+    (tmp_path / "checkpoints" / "7").mkdir(parents=True)
+    text = path.read_text()
+    path.write_text(text[: len(text) // 2])
+    with pytest.raises(DatasetError, match=r"models\.json: truncated or invalid JSON .*"
+                       r"--config\.train\.steps=7 .*models\.json is written again"):  # fmt: skip
+        predict.load_model_info(tmp_path)
+    path.write_text(text)
+    with pytest.raises(DatasetError, match=r"field 'names' is \(2,\), expected shape \(3,\) "
+                       r"\(3 classes, config\.model\.num_classes\)"):  # fmt: skip
+        predict.load_model_info(tmp_path, 3)
+    info = json.loads(text)
+    info["bbox_max"] = info["bbox_max"][:1]
+    path.write_text(json.dumps(info))
+    with pytest.raises(
+        DatasetError, match=r"field 'bbox_max' is \(1, 3\), expected shape \(2, 3\)"
+    ):
+        predict.load_model_info(tmp_path)
+
+
+def test_empty_input_list_is_refused(tmp_path):
+    listing = tmp_path / "empty.txt"
+    listing.write_text("\n  \n")
+    with pytest.raises(FileNotFoundError, match=r"--input .*empty\.txt: the list names no image"):
+        predict.list_inputs(str(listing))
+
+
+def test_an_image_that_cannot_be_written_raises(tmp_path):
+    """cv2.imwrite's False return (full disk, no permission) was ignored: the overlay was lost."""
+    (tmp_path / "a_overlay.png").mkdir()  # imwrite cannot write over a folder
+    image = np.zeros((48, 64, 3), np.uint8)
+    info = dict(bbox_min=[[-0.02] * 3], bbox_max=[[0.02] * 3])
+    with pytest.raises(OSError, match=r"a_overlay\.png: "):
+        predict._write(tmp_path, "a", image, K, [], np.ones((12, 16)), info, "")
+    assert (tmp_path / "a.json").is_file()
+
+
+def test_out_pointing_at_a_file_is_refused(tmp_path, capsys):
+    """``--out FILE`` was a raw ``FileExistsError`` traceback."""
+    taken = tmp_path / "afile"
+    taken.write_text("")
+    argv = ["--config", str(pathlib.Path(__file__).parents[1] / "configs" / "tiny.py"),
+            "--workdir", str(tmp_path / "run"), "--input", str(tmp_path / "x.png"),
+            "--intrinsics", str(tmp_path / "cam.json"), "--out", str(taken)]  # fmt: skip
+    with pytest.raises(SystemExit) as e:
+        predict.main(argv)
+    assert e.value.code == 2
+    assert f"--out {taken}: exists and is not a folder" in capsys.readouterr().err

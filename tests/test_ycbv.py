@@ -258,6 +258,11 @@ def test_bad_meta(broken):
     scipy.io.savemat(_meta(broken), {**good, "intrinsic_matrix": np.eye(3, 4)})
     with pytest.raises(DatasetError, match=r"000001-meta\.mat: field 'intrinsic_matrix'.*\(3, 3\)"):
         YCBVideo(broken)[0]
+    # MATLAB's IntrinsicMatrix is K transposed: [[fx, 0, 0], [s, fy, 0], [cx, cy, 1]].
+    scipy.io.savemat(_meta(broken), {**good, "intrinsic_matrix": good["intrinsic_matrix"].T})
+    with pytest.raises(DatasetError, match=r"000001-meta\.mat: field 'intrinsic_matrix' is not a "
+                       r"valid camera matrix .*looks transposed"):  # fmt: skip
+        YCBVideo(broken)[0]
     scipy.io.savemat(_meta(broken), {**good, "cls_indexes": np.array([[3], [6], [9], [40]])})
     with pytest.raises(DatasetError, match=r"field 'cls_indexes' entry 3 is 40"):
         YCBVideo(broken)[0]

@@ -34,6 +34,8 @@ import numpy as np
 
 from transpose_jax import boxes as box_ops
 from transpose_jax import geometry, refine
+from transpose_jax.data import io
+from transpose_jax.data.io import DatasetError
 
 log = logging.getLogger(__name__)
 
@@ -121,26 +123,71 @@ def make_predict_fn(
 # ------------------------------------------------------------------------------ intrinsics
 
 
-class IntrinsicsError(ValueError):
+class IntrinsicsError(DatasetError):
     """An intrinsics file that cannot be read; the message names the file and the field."""
 
 
+#: Fields of an intrinsics file that hold lens distortion: OpenCV / ROS arrays and single terms.
+DISTORTION_FIELDS = ("distortion_coefficients", "dist_coeffs", "dist_coeff", "distortion", "dist",
+                     "D", "k1", "k2", "k3", "k4", "p1", "p2")  # fmt: skip
+
+
 def _matrix(value: Any, path: pathlib.Path, field: str) -> np.ndarray:
+    """``value`` as a ``[3, 3]`` camera matrix (9 numbers row-major, or 3x3), in pixels.
+
+    Raises:
+      IntrinsicsError: non-numeric, not 9 values, or no camera matrix
+        (:func:`transpose_jax.data.io.check_camera_matrix`: finite, bottom row [0, 0, 1] (else
+        a hint that it is transposed), fx, fy > 0).
+    """
     try:
         K = np.asarray(value, np.float64)
     except (TypeError, ValueError):
         raise IntrinsicsError(f"{path}: field {field!r} is not numeric") from None
     if K.size != 9:
         raise IntrinsicsError(f"{path}: field {field!r} has {K.size} values, expected 9 (3x3)")
-    K = K.reshape(3, 3)
-    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise IntrinsicsError(f"{path}: field {field!r} is not a valid camera matrix: {K.tolist()}")
-    return K
+    try:
+        return io.check_camera_matrix(K.reshape(3, 3), file=path, field=field)
+    except DatasetError as e:
+        raise IntrinsicsError(str(e)) from None
+
+
+def _check_distortion(d: Mapping[str, Any], path: pathlib.Path, where: str) -> None:
+    """Refuse non-zero lens distortion beside the camera matrix: the pipeline projects with K
+    alone (a pinhole camera), so the poses of a distorted image would be wrong.
+
+    Raises:
+      IntrinsicsError: naming the file and the field, saying to undistort the images first.
+    """
+    for key in DISTORTION_FIELDS:
+        if key not in d:
+            continue
+        value = d[key]
+        if isinstance(value, Mapping):  # ROS / OpenCV YAML: {rows, cols, data}
+            value = value.get("data", [])
+        if value is None:
+            continue
+        try:
+            coeffs = np.asarray(value, np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise IntrinsicsError(
+                f"{path}: field {where}{key} (lens distortion) is not numeric: {value!r}"
+            ) from None
+        if not np.all(np.isfinite(coeffs)) or np.any(np.abs(coeffs) > 1e-12):
+            raise IntrinsicsError(
+                f"{path}: field {where}{key} holds non-zero lens distortion coefficients "
+                f"{coeffs.tolist()}: bin/predict projects with K alone (a pinhole camera), so "
+                "the poses of distorted images would be wrong. Undistort the images first "
+                "(cv2.undistort with this K and these coefficients, or a rectified ROS "
+                "image_rect stream) and give the undistorted images' K with the distortion "
+                "field removed or zero"
+            )
 
 
 def _from_mapping(d: Any, path: pathlib.Path, where: str = "") -> np.ndarray | None:
     if not isinstance(d, Mapping):
         return None
+    K = None
     for key in ("K", "cam_K", "intrinsic_matrix", "camera_matrix"):
         if key in d:
             value = d[key]
@@ -148,12 +195,13 @@ def _from_mapping(d: Any, path: pathlib.Path, where: str = "") -> np.ndarray | N
                 if "data" not in value:
                     raise IntrinsicsError(f"{path}: field {where}{key} has no 'data'")
                 value = value["data"]
-            return _matrix(value, path, where + key)
-    if all(k in d for k in ("fx", "fy", "cx", "cy")):
-        return _matrix(
-            [[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]], path, where + "fx"
-        )
-    return None
+            K = _matrix(value, path, where + key)
+            break
+    if K is None and all(k in d for k in ("fx", "fy", "cx", "cy")):
+        K = _matrix([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]], path, where + "fx")
+    if K is not None:
+        _check_distortion(d, path, where)
+    return K
 
 
 #: Fields that give the image size a camera matrix belongs to: (width, height) names.
@@ -193,7 +241,9 @@ def load_intrinsics(
     ``image_hw`` (H, W) the matrix must fit that image (:data:`SIZE_FIELDS`, principal point).
 
     Raises:
-      IntrinsicsError: naming the file and the missing or malformed field, or a size mismatch.
+      IntrinsicsError: naming the file and the missing or malformed field (a matrix that is no
+        camera matrix, e.g. a transposed one), non-zero distortion coefficients beside it
+        (:data:`DISTORTION_FIELDS`: the images must be undistorted first), or a size mismatch.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -296,19 +346,63 @@ def restore_networks(
     return networks, int(state.step)
 
 
+def _newest_step(workdir: pathlib.Path) -> int | None:
+    """The step of the newest checkpoint folder of a run (``checkpoints/<step>``), or None."""
+    folder = workdir / "checkpoints"
+    steps = [int(p.name) for p in folder.iterdir() if p.name.isdigit()] if folder.is_dir() else []
+    return max(steps, default=None)
+
+
+def _retrain_hint(workdir: pathlib.Path, step: int | None, what: str) -> str:
+    """How to write a run's ``calibration.json`` / ``models.json`` again (README, train.py): the
+    run's own bin/train command at the step its checkpoint holds only calibrates."""
+    steps = "STEP (the newest folder in checkpoints/)" if step is None else str(step)
+    return (
+        f"delete it and run the command that trained the run again with --workdir {workdir} "
+        f"--config.train.steps={steps} (bin/train --config <its config file> <its flags>): at "
+        f"the step its checkpoint holds, training is not repeated and {what}"
+    )
+
+
 def _calibration(
     config: Any, workdir: pathlib.Path, num_classes: int, step: int
 ) -> tuple[np.ndarray, np.ndarray]:
+    """The refinement's ``(w1, depth_offset)``, ``[num_classes]`` each (depth offset in metres),
+    from ``workdir/calibration.json``, else ``config.refine.w1`` (or 0.5) and no offset.
+
+    Raises:
+      DatasetError: ``calibration.json`` is truncated or not JSON, or ``w1`` / ``depth_offset``
+        are missing, non-numeric, non-finite or not 1 or ``num_classes`` values; the message
+        names the file and says how to calibrate the run again.
+    """
     path = workdir / "calibration.json"
     if path.is_file():
-        saved = json.loads(path.read_text())
+        hint = _retrain_hint(workdir, step, "the calibration is written again")
         try:
-            w1, offset = (
-                np.broadcast_to(np.asarray(saved[k], np.float32), (num_classes,)).copy()
-                for k in ("w1", "depth_offset")
-            )
-        except (KeyError, ValueError) as e:
-            raise ValueError(f"{path}: field {e} missing or not [{num_classes}] values") from None
+            saved = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{path}: truncated or invalid JSON ({e}); {hint}") from None
+        if not isinstance(saved, Mapping):
+            raise DatasetError(f"{path}: expected an object with w1 and depth_offset; {hint}")
+        values = []
+        for key in ("w1", "depth_offset"):
+            try:
+                v = np.asarray(saved[key], np.float32)
+                v = (
+                    np.broadcast_to(v, (num_classes,)).copy()
+                    if v.size in (1, num_classes)
+                    else None
+                )
+            except (KeyError, TypeError, ValueError):
+                v = None
+            if v is None or not np.isfinite(v).all():
+                got = f"is {saved[key]!r}" if key in saved else "is missing"
+                raise DatasetError(
+                    f"{path}: field {key!r} {got}, expected 1 or "
+                    f"{num_classes} finite numbers (config.model.num_classes); {hint}"
+                )
+            values.append(v)
+        w1, offset = values
         log.info(
             "refinement from %s: w1 %s, depth offset (m) %s",
             path,
@@ -348,12 +442,47 @@ def save_model_info(workdir: str | pathlib.Path, models: Mapping[str, Any]) -> p
     return path
 
 
-def load_model_info(workdir: str | pathlib.Path) -> dict[str, Any]:
-    """Read ``workdir/models.json`` (see :func:`save_model_info`)."""
-    path = pathlib.Path(workdir) / MODEL_INFO_FILE
+def load_model_info(workdir: str | pathlib.Path, num_classes: int | None = None) -> dict[str, Any]:
+    """Read ``workdir/models.json`` (see :func:`save_model_info`).
+
+    Args:
+      workdir: the run folder.
+      num_classes: the class count the file must describe (``config.model.num_classes``), or
+        None to take the count of its ``names``.
+    Raises:
+      FileNotFoundError: no ``models.json`` in ``workdir``.
+      DatasetError: truncated or invalid JSON, or a field missing or of the wrong length (names,
+        diameter and symmetric one per class, bbox_min and bbox_max 3 numbers per class); the
+        message names the file and says how bin/train writes it again.
+    """
+    workdir = pathlib.Path(workdir)
+    path = workdir / MODEL_INFO_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {workdir} a training run folder?")
-    return json.loads(path.read_text())
+    hint = _retrain_hint(workdir, _newest_step(workdir), "models.json is written again")
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: truncated or invalid JSON ({e}); {hint}") from None
+    if not isinstance(info, Mapping) or not isinstance(info.get("names"), list):
+        raise DatasetError(f"{path}: expected an object with a list 'names'; {hint}")
+    n = len(info["names"]) if num_classes is None else int(num_classes)
+    for key, shape in (("names", (n,)), ("diameter", (n,)), ("symmetric", (n,)),
+                       ("bbox_min", (n, 3)), ("bbox_max", (n, 3))):  # fmt: skip
+        value = info.get(key)
+        try:
+            ok = np.shape(value) == shape and (key == "names" or np.isfinite(
+                np.asarray(value, np.float64)).all())  # fmt: skip
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise DatasetError(
+                f"{path}: field {key!r} is {'missing' if value is None else np.shape(value)}, "
+                f"expected shape {shape} ({n} classes"
+                + ("" if num_classes is None else ", config.model.num_classes")
+                + f"); {hint}"
+            )
+    return dict(info)
 
 
 # ------------------------------------------------------------------------------- drawing
@@ -478,7 +607,7 @@ class Predictor:
                 "a run that trained both networks (train.stage=both); bin/evaluate scores "
                 "either network alone"
             )
-        self.info = load_model_info(workdir)
+        self.info = load_model_info(workdir, int(config.model.num_classes))
         self.variables = load_run(config, workdir)
         self.fn = make_predict_fn(
             TransPose(**config.model.to_dict()),
@@ -550,7 +679,12 @@ class Predictor:
 
 
 def list_inputs(spec: str) -> list[pathlib.Path]:
-    """An image, a folder of images, or a text file listing one image path per line."""
+    """An image, a folder of images, or a text file listing one image path per line.
+
+    Raises:
+      FileNotFoundError: naming ``--input``: no such path, a folder without images, a list
+        without entries, or listed images that do not exist.
+    """
     path = pathlib.Path(spec)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -561,6 +695,8 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
         raise FileNotFoundError(f"--input {spec}: no such file or folder")
     if path.suffix.lower() == ".txt":
         lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+        if not lines:
+            raise FileNotFoundError(f"--input {spec}: the list names no image (one path a line)")
         files = [
             (path.parent / ln) if not pathlib.Path(ln).is_absolute() else pathlib.Path(ln)
             for ln in lines
@@ -622,14 +758,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _imwrite(path: pathlib.Path, rgb: np.ndarray) -> None:
+    """Write a uint8 RGB image; cv2.imwrite's False (a full disk, no permission) raises.
+
+    Raises:
+      OSError: naming ``path``.
+    """
+    try:
+        ok = cv2.imwrite(str(path), rgb[..., ::-1])
+    except cv2.error as e:
+        raise OSError(f"{path}: cannot write the image ({e})") from None
+    if not ok:
+        raise OSError(f"{path}: cv2.imwrite failed (disk full, no permission, or not a file?)")
+
+
 def _write(out_dir: pathlib.Path, name: str, image, K, dets, depth, info, note) -> None:
+    """Write ``<name>.json``, ``<name>_overlay.png`` and ``<name>_depth.png`` into ``out_dir``.
+
+    Raises:
+      OSError: a file that cannot be written, naming it.
+    """
     record = dict(image=name, K=np.asarray(K).tolist(), detections=dets)
     if note:
         record["note"] = note
     (out_dir / f"{name}.json").write_text(json.dumps(record, indent=1))
-    overlay = draw_overlay(image, dets, K, info)
-    cv2.imwrite(str(out_dir / f"{name}_overlay.png"), overlay[..., ::-1])
-    cv2.imwrite(str(out_dir / f"{name}_depth.png"), colour_depth(depth)[..., ::-1])
+    _imwrite(out_dir / f"{name}_overlay.png", draw_overlay(image, dets, K, info))
+    _imwrite(out_dir / f"{name}_depth.png", colour_depth(depth))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -641,7 +795,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, config = config_lib.parse_args(parser, argv)
     logs.setup_logging(args.verbosity)
     out_dir = pathlib.Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        parser.error(f"--out {args.out}: exists and is not a folder; give an output folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        parser.error(f"--out {args.out}: cannot create the output folder ({e})")
     try:
         predictor = Predictor(config, args.workdir, score_threshold=args.score_threshold)
         inputs = list_inputs(args.input) if args.input else []
@@ -655,7 +814,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log.info("%s: %d detections%s", path.name, len(dets), f" ({note})" if note else "")
             return 0
         return _run_video(args, predictor, out_dir)
-    except (FileNotFoundError, IntrinsicsError, ValueError) as e:
+    except (OSError, IntrinsicsError, ValueError) as e:  # FileNotFoundError is an OSError
         parser.error(str(e))
     return 2
 
@@ -689,6 +848,8 @@ def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.
                 writer = cv2.VideoWriter(
                     str(out_dir / "overlay.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, (w, h)
                 )
+                if not writer.isOpened():
+                    raise OSError(f"{out_dir / 'overlay.mp4'}: cannot be opened for writing")
             writer.write(overlay[..., ::-1])
             frames += 1
             if frames == 1:

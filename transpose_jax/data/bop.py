@@ -20,12 +20,18 @@ from __future__ import annotations
 
 import pathlib
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
 from transpose_jax.data import io
 from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
 from transpose_jax.data.models import load_mesh, make_models
+
+#: Largest deviation of ``cam_R_m2c`` from a rotation (``|R Rᵀ − I|``, ``|det R − 1|``).
+ROTATION_TOLERANCE = 1e-3
+#: The three per-scene files, each an object keyed by image id.
+SCENE_FILES = ("camera", "gt", "gt_info")
 
 
 def read_targets(path: PathLike) -> list[tuple[int, int]]:
@@ -38,11 +44,72 @@ def read_targets(path: PathLike) -> list[tuple[int, int]]:
     if not isinstance(data, list):
         raise DatasetError(f"{path}: expected a list of {{scene_id, im_id}} objects")
     pairs = {
-        (int(io.require(e, "scene_id", file=path, where=f"entry {i}")),
-         int(io.require(e, "im_id", file=path, where=f"entry {i}")))
+        tuple(
+            io.as_int(io.require(e, k, file=path, where=f"entry {i}"), file=path, field=k,
+                      where=f"entry {i}")
+            for k in ("scene_id", "im_id")
+        )
         for i, e in enumerate(data)
     }  # fmt: skip
     return sorted(pairs)
+
+
+def _image_pairs(image_ids: Iterable[Any]) -> set[tuple[int, int]]:
+    """The ``(scene_id, im_id)`` pairs of the ``image_ids`` argument (``config.data.image_ids``).
+
+    Raises:
+      DatasetError: an entry that is not a pair of integers (a flat list ``[0, 1]`` of image ids,
+        a string), naming ``config.data.image_ids`` and the entry.
+    """
+    pairs = set()
+    for n, entry in enumerate(image_ids):
+        pair = None
+        is_pair = isinstance(entry, Sequence | np.ndarray) and not isinstance(entry, str | bytes)
+        if is_pair and len(entry) == 2:
+            try:
+                pair = tuple(
+                    io.as_int(v, file="config.data.image_ids", field=k, where=f"entry {n}")
+                    for v, k in zip(entry, ("scene_id", "im_id"), strict=True)
+                )
+            except DatasetError:
+                pair = None
+        if pair is None:
+            raise DatasetError(
+                f"image_ids (config.data.image_ids): entry {n} is {entry!r}, expected a "
+                "(scene_id, im_id) pair of integers; give pairs such as ((1, 0), (1, 3)), or the "
+                "path of a BOP targets JSON (test_targets_bop19.json)"
+            )
+        pairs.add(pair)
+    return pairs
+
+
+def _check_rotation(R: np.ndarray, *, file: PathLike, where: str) -> None:
+    """``cam_R_m2c`` must be a rotation: ``R Rᵀ = I`` and ``det R = +1`` to 1e-3, which JSON's
+    decimal rounding of a true rotation stays well inside (BOP writes ≥ 8 significant digits)."""
+    orthogonality = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if orthogonality > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+        hint = " (a reflection: det -1)" if abs(det + 1.0) <= ROTATION_TOLERANCE else ""
+        raise DatasetError(
+            f"{file}: {where} field 'cam_R_m2c' is not a rotation matrix{hint}: "
+            f"max |R Rᵀ - I| = {orthogonality:.3g}, det R = {det:.6g} (expected 0 and 1 within "
+            f"{ROTATION_TOLERANCE:g}; 9 numbers, row-major)"
+        )
+
+
+def _check_translation(t_mm: np.ndarray, diameter_mm: float, *, file: PathLike, where: str) -> None:
+    """``cam_t_m2c`` (mm) must put the model's origin farther from the camera than a quarter of
+    the object's diameter: nearer, the camera would sit inside the object. A translation written
+    in metres (1000 times too small) fails this unless the object lies over diameter/4 metres
+    away (25 m for a 100 mm object)."""
+    distance = float(np.linalg.norm(t_mm))
+    if distance < 0.25 * diameter_mm:
+        raise DatasetError(
+            f"{file}: {where} field 'cam_t_m2c' = {np.round(t_mm, 6).tolist()} puts the object "
+            f"{distance:.4g} mm from the camera, less than a quarter of its diameter "
+            f"({diameter_mm:.4g} mm, models_info.json): cam_t_m2c is in mm in BOP (a "
+            "translation in metres reads 1000 times too small)"
+        )
 
 
 def _check_units(
@@ -93,9 +160,14 @@ class BOPDataset:
       masks: decode the ``mask_visib`` PNGs into ``masks``; False leaves them unread (the
         training and evaluation pipeline, which uses the boxes and ``visib_fract``).
     Raises:
-      DatasetError: a missing folder or file, or a malformed models_info.json; per record, a
-        missing/corrupt image, a depth PNG of the wrong dtype or size, a scene JSON missing a
-        field, K not 3×3, an obj_id absent from models_info.json.
+      DatasetError: a missing folder or file, a malformed models_info.json (a key that is not an
+        obj_id), a scene JSON keyed by other than image ids, an image id in one of a scene's
+        three JSON files but not in the others, ``image_ids`` that are not (scene, image) pairs;
+        per record, a missing/corrupt image, a depth PNG of the wrong dtype or size, a scene
+        JSON missing a field or with a non-numeric one (obj_id, visib_fract, depth_scale,
+        diameter), ``cam_K`` not a camera matrix (:func:`io.check_camera_matrix`),
+        ``cam_R_m2c`` not a rotation, ``cam_t_m2c`` nearer than a quarter of the object's
+        diameter (metres, not mm), an obj_id absent from models_info.json.
     """
 
     def __init__(
@@ -127,7 +199,8 @@ class BOPDataset:
         info = io.read_json(self._info_path)
         if not isinstance(info, dict):
             raise DatasetError(f"{self._info_path}: expected an object keyed by obj_id")
-        self._info = {int(k): v for k, v in info.items()}
+        self._info = io.int_keys(info, file=self._info_path, what="obj_id")
+        self._diameters_mm: dict[int, float] = {}
         self.obj_ids = sorted(self._info) if obj_ids is None else [int(o) for o in obj_ids]
         for o in self.obj_ids:
             if o not in self._info:
@@ -168,13 +241,13 @@ class BOPDataset:
             if isinstance(image_ids, str | pathlib.Path):
                 wanted = set(read_targets(image_ids))
             else:
-                wanted = {(int(s), int(i)) for s, i in image_ids}
+                wanted = _image_pairs(image_ids)
         self._scenes: dict[int, dict] = {}
         self._index: list[tuple[int, int]] = []
         for s in scene_ids:
             scene = self._load_scene(split_dir / f"{s:06d}")
             self._scenes[s] = scene
-            ims = sorted(int(k) for k in scene["camera"])
+            ims = sorted(scene["camera"])
             self._index += [(s, i) for i in ims if wanted is None or (s, i) in wanted]
         if wanted is not None:
             missing = sorted(wanted - set(self._index))
@@ -186,13 +259,27 @@ class BOPDataset:
 
     @staticmethod
     def _load_scene(scene_dir: pathlib.Path) -> dict:
+        """The scene's three JSON files keyed by integer image id, which must be the same ids in
+        all three (an image the camera file lacks would otherwise drop out with its objects)."""
         if not scene_dir.is_dir():
             raise DatasetError(f"{scene_dir}: scene folder not found")
-        files = {name: scene_dir / f"scene_{name}.json" for name in ("camera", "gt", "gt_info")}
-        scene = {name: io.read_json(path) for name, path in files.items()}
-        for name, data in scene.items():
+        files = {name: scene_dir / f"scene_{name}.json" for name in SCENE_FILES}
+        scene: dict[str, Any] = {}
+        for name, path in files.items():
+            data = io.read_json(path)
             if not isinstance(data, dict):
-                raise DatasetError(f"{files[name]}: expected an object keyed by image id")
+                raise DatasetError(f"{path}: expected an object keyed by image id")
+            scene[name] = io.int_keys(data, file=path, what="image id")
+        for name in ("gt", "gt_info"):
+            for a, b in ((name, "camera"), ("camera", name)):
+                extra = sorted(set(scene[a]) - set(scene[b]))
+                if extra:
+                    raise DatasetError(
+                        f"{files[a]}: {len(extra)} image id(s) absent from {files[b]}, first "
+                        f"{extra[:5]}: every image needs an entry in each of "
+                        "scene_camera.json, scene_gt.json and scene_gt_info.json (an empty list "
+                        "for an image without objects)"
+                    )
         scene["files"] = files
         scene["dir"] = scene_dir
         return scene
@@ -216,9 +303,7 @@ class BOPDataset:
             meshes, symmetric, diameters = [], [], []
             for o in self.obj_ids:
                 entry = self._info[o]
-                where = f"obj_id {o}"
-                d = io.require(entry, "diameter", file=self._info_path, where=where)
-                diameters.append(float(d) / 1000.0)
+                diameters.append(self._diameter_mm(o) / 1000.0)
                 symmetric.append(
                     o in self._symmetric_ids
                     if self._symmetric_ids is not None
@@ -239,6 +324,19 @@ class BOPDataset:
             )
         return self._models
 
+    def _diameter_mm(self, obj_id: int) -> float:
+        """models_info.json's ``diameter`` of ``obj_id``, mm (finite, > 0)."""
+        if obj_id not in self._diameters_mm:
+            where = f"obj_id {obj_id}"
+            value = io.require(self._info[obj_id], "diameter", file=self._info_path, where=where)
+            d = io.as_float(value, file=self._info_path, field="diameter", where=where)
+            if d <= 0:
+                raise DatasetError(
+                    f"{self._info_path}: {where} field 'diameter' is {d:g}, expected > 0 (mm)"
+                )
+            self._diameters_mm[obj_id] = d
+        return self._diameters_mm[obj_id]
+
     def _image_path(self, scene: dict, im: int) -> pathlib.Path:
         base = scene["dir"] / "rgb" / f"{im:06d}"
         for ext in (".png", ".jpg", ".jpeg", ".tif"):
@@ -252,13 +350,20 @@ class BOPDataset:
         s, im = self._index[i]
         scene = self._scenes[s]
         files = scene["files"]
-        key = str(im)
         where = f"image {im}"
-        cam = io.require(scene["camera"], key, file=files["camera"])
+        cam = scene["camera"][im]  # the three files hold the same ids (_load_scene)
         K = io.require_array(cam, "cam_K", (3, 3), file=files["camera"], where=where)
-        depth_scale = float(io.require(cam, "depth_scale", file=files["camera"], where=where))
-        gts = io.require(scene["gt"], key, file=files["gt"])
-        infos = io.require(scene["gt_info"], key, file=files["gt_info"])
+        K = io.check_camera_matrix(K, file=files["camera"], field="cam_K", where=where)
+        depth_scale = io.as_float(
+            io.require(cam, "depth_scale", file=files["camera"], where=where),
+            file=files["camera"], field="depth_scale", where=where,
+        )  # fmt: skip
+        if depth_scale <= 0:
+            raise DatasetError(
+                f"{files['camera']}: {where} field 'depth_scale' is {depth_scale:g}, expected > 0 "
+                "(mm per depth PNG unit)"
+            )
+        gts, infos = scene["gt"][im], scene["gt_info"][im]
         if not isinstance(gts, list) or not isinstance(infos, list) or len(gts) != len(infos):
             raise DatasetError(
                 f"{files['gt_info']}: {where} has {len(infos)} entries but {files['gt']} has "
@@ -274,21 +379,29 @@ class BOPDataset:
         labels, Rs, ts, boxes, masks, fracs = [], [], [], [], [], []
         for k, (gt, info) in enumerate(zip(gts, infos, strict=True)):
             w = f"{where}, gt {k}"
-            obj_id = int(io.require(gt, "obj_id", file=files["gt"], where=w))
+            obj_id = io.as_int(
+                io.require(gt, "obj_id", file=files["gt"], where=w),
+                file=files["gt"], field="obj_id", where=w,
+            )  # fmt: skip
             if obj_id not in self._info:
                 raise DatasetError(
                     f"{files['gt']}: {w} has obj_id {obj_id}, absent from {self._info_path}"
                 )
             if obj_id not in self._class_of:
                 continue  # not one of the selected classes
-            frac = float(io.require(info, "visib_fract", file=files["gt_info"], where=w))
+            R = io.require_array(gt, "cam_R_m2c", (3, 3), file=files["gt"], where=w)
+            _check_rotation(R, file=files["gt"], where=w)
+            t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w)
+            _check_translation(t, self._diameter_mm(obj_id), file=files["gt"], where=w)
+            frac = io.as_float(
+                io.require(info, "visib_fract", file=files["gt_info"], where=w),
+                file=files["gt_info"], field="visib_fract", where=w,
+            )  # fmt: skip
             bbox_visib = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=w)
             if frac < self.min_visib_fract or frac <= 0 or bbox_visib[2] < 0 or bbox_visib[3] < 0:
                 continue
             field = "bbox_visib" if self.box == "visible" else "bbox_obj"
             x, y, bw, bh = io.require_array(info, field, (4,), file=files["gt_info"], where=w)
-            R = io.require_array(gt, "cam_R_m2c", (3, 3), file=files["gt"], where=w)
-            t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w)
             if self.read_masks:
                 mask_path = scene["dir"] / "mask_visib" / f"{im:06d}_{k:06d}.png"
                 masks.append(io.read_label_png(mask_path, shape=hw, what="mask_visib") > 0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -163,3 +164,116 @@ def require_array(
     """:func:`require` then :func:`as_array`: a required numeric field of exactly ``shape``."""
     value = require(mapping, key, file=file, where=where)
     return as_array(value, shape, file=file, field=key, where=where)
+
+
+def _place(where: str) -> str:
+    return f" {where}" if where else ""
+
+
+def as_int(value: Any, *, file: PathLike, field: str, where: str = "") -> int:
+    """A JSON integer field (an int, an integral float such as ``1.0`` or a decimal string).
+
+    Raises:
+      DatasetError: naming ``file``, the entry ``where`` and ``field``, for anything else
+        (``"apple"``, ``1.5``, ``true``, ``null``).
+    """
+    if isinstance(value, bool):
+        ok = False
+    elif isinstance(value, int | np.integer):
+        return int(value)
+    elif isinstance(value, float | np.floating):
+        ok = bool(np.isfinite(value)) and float(value).is_integer()
+    elif isinstance(value, str):
+        ok = re.fullmatch(r"[+-]?\d+", value.strip()) is not None
+    else:
+        ok = False
+    if not ok:
+        raise DatasetError(
+            f"{file}:{_place(where)} field {field!r} is {value!r}, expected an integer"
+        )
+    return int(float(value)) if isinstance(value, float | np.floating) else int(value)
+
+
+def as_float(value: Any, *, file: PathLike, field: str, where: str = "") -> float:
+    """A finite JSON number (or a numeric string) as ``float``; units are the caller's.
+
+    Raises:
+      DatasetError: naming ``file``, the entry ``where`` and ``field``, for a non-numeric value
+        (``"84mm"``, ``"high"``, ``null``, ``true``) or NaN / infinity.
+    """
+    number = None
+    if not isinstance(value, bool):
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            number = None
+    if number is None or not np.isfinite(number):
+        raise DatasetError(
+            f"{file}:{_place(where)} field {field!r} is {value!r}, expected a finite number"
+        )
+    return number
+
+
+def int_keys(mapping: Mapping[str, Any], *, file: PathLike, what: str) -> dict[int, Any]:
+    """``mapping`` re-keyed by integer id (BOP's JSON objects are keyed by decimal ids, ``"0"``).
+
+    Args:
+      mapping: the parsed JSON object.
+      file: the file it came from (named in errors).
+      what: what a key is (``obj_id``, ``image id``), named in errors.
+    Raises:
+      DatasetError: a key that is not a decimal integer (``"obj_1"``), or two keys naming the
+        same id (``"1"`` and ``"01"``).
+    """
+    out: dict[int, Any] = {}
+    for key, value in mapping.items():
+        text = str(key).strip()
+        if not text.isdigit():
+            raise DatasetError(
+                f'{file}: key {key!r} is not an {what} (BOP keys are decimal integers such as "1")'
+            )
+        if int(text) in out:
+            raise DatasetError(f"{file}: two keys name {what} {int(text)}")
+        out[int(text)] = value
+    return out
+
+
+def check_camera_matrix(
+    K: np.ndarray, *, file: PathLike, field: str, where: str = ""
+) -> np.ndarray:
+    """Check that ``K`` (``[3, 3]``, pixels) is a pinhole camera matrix and return it as float64.
+
+    Required: finite values, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0``; the
+    skew ``s`` may be anything (zero or not). A matrix whose last *column* is ``[0, 0, 1]``
+    instead of its last row is reported as transposed (MATLAB's ``IntrinsicMatrix`` is Kᵀ).
+    Whether the principal point lies inside the image is the caller's check (it needs the size).
+
+    Raises:
+      DatasetError: naming ``file``, the entry ``where`` and ``field``, with the reason.
+    """
+    K = np.asarray(K, dtype=np.float64)
+
+    def bad(reason: str) -> DatasetError:
+        values = np.round(K, 6).tolist() if K.shape == (3, 3) else K.tolist()
+        return DatasetError(
+            f"{file}:{_place(where)} field {field!r} is not a valid camera matrix ({reason}): "
+            f"{values}"
+        )
+
+    if K.shape != (3, 3):
+        raise bad(f"shape {K.shape}, expected (3, 3)")
+    if not np.isfinite(K).all():
+        raise bad("non-finite values")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0], rtol=0.0, atol=1e-6):
+        if np.allclose(K[:, 2], [0.0, 0.0, 1.0], rtol=0.0, atol=1e-6):
+            raise bad(
+                "the last column is [0, 0, 1] instead of the last row: the matrix looks "
+                "transposed (MATLAB's IntrinsicMatrix is K transposed); give "
+                "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
+            )
+        raise bad(f"the bottom row is {K[2].tolist()}, expected [0, 0, 1]")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise bad(f"fx = {K[0, 0]:g} and fy = {K[1, 1]:g} must be > 0 (pixels)")
+    if abs(K[1, 0]) > 1e-6 * K[1, 1]:
+        raise bad(f"K[1][0] = {K[1, 0]:g}, expected 0: [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    return K

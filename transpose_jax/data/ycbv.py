@@ -73,7 +73,8 @@ def read_meta(path: PathLike) -> dict[str, np.ndarray]:
     """Load and validate a ``-meta.mat``: poses [n, 3, 4], cls_indexes [n] (1-based), K, factor.
 
     Raises:
-      DatasetError: missing/malformed file, a missing field, or fields of the wrong shape.
+      DatasetError: missing/malformed file, a missing field, fields of the wrong shape, or an
+        ``intrinsic_matrix`` that is no camera matrix (:func:`io.check_camera_matrix`).
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -96,6 +97,7 @@ def read_meta(path: PathLike) -> dict[str, np.ndarray]:
             f"{n} cls_indexes"
         )
     K = io.as_array(mat["intrinsic_matrix"], (3, 3), file=path, field="intrinsic_matrix")
+    K = io.check_camera_matrix(K, file=path, field="intrinsic_matrix")
     factor = io.as_array(mat["factor_depth"], (1,), file=path, field="factor_depth")[0]
     if factor <= 0:
         raise DatasetError(f"{path}: field 'factor_depth' is {factor}, expected > 0")
