@@ -492,8 +492,13 @@ def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path, caplog):
         assert len(build_dataset(data, "train")) == 6
     assert message in caplog.text
     for kind in ("ycbv", "kitti"):  # no BOP image ids there: refused, not ignored
-        with pytest.raises(ConfigError, match=f"data.image_ids is read for .* not '{kind}'"):
+        with pytest.raises(ConfigError, match=f"data.image_ids=.* is read for .* not '{kind}'"):
             build_dataset({**data.to_dict(), "dataset": kind}, "train")
+    # a reader option of another kind of dataset, set: refused, naming what to use instead
+    bop = {**data.to_dict(), "image_ids": None, "dataset": "bop", "symmetric": "bop"}
+    with pytest.raises(ConfigError, match=r"data.symmetric='bop' is read for data.dataset 'ycbv' "
+                       r"only, not 'bop': BOP datasets take data.symmetric_obj_ids"):  # fmt: skip
+        build_dataset(bop, "train")
     data.image_ids, data.scenes = None, [0]  # ids of which folder's scenes?
     with pytest.raises(
         ConfigError, match=r"config.data.scenes=\[0\] would select .* test, train, val"

@@ -53,6 +53,24 @@ OVERFLOW_POLICIES = ("keep_most_visible", "error")
 # noise as the largest standard deviation of additive zero-mean noise (image in [0, 1]).
 DEFAULT_AUGMENT = dict(brightness=0.25, contrast=0.25, saturation=0.25, hue=0.02, noise=0.02)
 DATASETS = ("bop", "ycbv", "kitti", "synthetic")
+#: Reader options that only some ``data.dataset`` kinds read, with a hint for the others: set to
+#: anything but their default (:data:`DEFAULT_READER_KEYS`) for another kind, they are refused
+#: rather than ignored.
+READER_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
+    "image_ids": (("bop", "synthetic"), ": list the frames to read in data.split_files instead"),
+    "scenes": (("bop", "synthetic"), ": list the frames to read in data.split_files instead"),
+    "obj_ids": (("bop", "synthetic"), ""),
+    "symmetric_obj_ids": (("bop", "synthetic"), ": data.symmetric picks YCB-Video's set"),
+    "symmetric": (("ycbv",), ": BOP datasets take data.symmetric_obj_ids (None: models_info)"),
+    "objects_per_image": (("synthetic",), ""),
+    "images_per_scene": (("synthetic",), ""),
+    "rgb_noise": (("synthetic",), ""),
+    "depth_noise": (("synthetic",), ""),
+    "depth_root": (("kitti",), ""),
+    "depth_source": (("kitti",), ""),
+}
+#: The values of :data:`READER_KEYS` that mean "not set" (besides None).
+DEFAULT_READER_KEYS = {key: None for key in READER_KEYS} | {"symmetric": "ycbv"}
 
 
 def split_scenes(split: str) -> tuple[str, list[int] | None]:
@@ -715,12 +733,13 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str):
         raise ValueError(f"data.dataset={kind!r}: expected one of {DATASETS}")
     root = pathlib.Path(data_cfg["root"])
     split_files = dict(_cfg_get(data_cfg, "split_files", {}))
+    for key, (readers, instead) in READER_KEYS.items():
+        if kind not in readers and _cfg_get(data_cfg, key) not in (None, DEFAULT_READER_KEYS[key]):
+            raise ConfigError(
+                f"data.{key}={data_cfg[key]!r} is read for data.dataset "
+                f"{' and '.join(repr(r) for r in readers)} only, not {kind!r}{instead}"
+            )
     image_ids = _cfg_get(data_cfg, "image_ids")
-    if image_ids is not None and kind not in ("bop", "synthetic"):
-        raise ConfigError(
-            f"data.image_ids is read for data.dataset 'bop' and 'synthetic' only, not {kind!r}: "
-            "list the frames to read in data.split_files instead"
-        )
     if kind in ("bop", "synthetic"):
         if kind == "synthetic":
             from transpose_jax.data import synthetic
