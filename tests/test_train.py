@@ -845,3 +845,87 @@ def test_validation_gives_each_instance_of_a_class_its_own_query():
     np.testing.assert_array_equal(errors["_best"][0, :2], [1, 0])
     np.testing.assert_allclose(errors["add"][0, :2], 0.0, atol=1e-6)
     assert errors["hit"][0].tolist() == [True, True, False]
+
+
+def test_converted_weights_of_another_shape_name_the_flag_and_the_fix(tiny, tmp_path):
+    """Converted weights that do not fit (a ResNet-18 of width 64 into tiny's width-8 depth
+    network, DETR converted for another class count): a ConfigError naming the flag, the
+    tensor, both shapes and what to change, refused before the run folder is made."""
+    from transpose_jax import convert
+
+    config, task = tiny
+    error = train_lib.config_lib.ConfigError
+    wide = {"params": {"conv1": {"kernel": np.zeros((7, 7, 3, 64), np.float32)}}}
+    resnet = {"model": "ResNet", "kwargs": {"depth": 18, "width": 64, "dilation": False}}
+    convert.save_variables(tmp_path / "r18", wide, resnet)
+    run = load_config(REPO / "configs" / "tiny.py",
+                      (*OVERRIDES, f"train.init_depth={tmp_path / 'r18'}"))  # fmt: skip
+    with pytest.raises(error) as info:
+        train_lib.train(run, tmp_path / "run", task=task, datasets=_data())
+    message = str(info.value)
+    assert message.startswith(f"config.train.init_depth='{tmp_path / 'r18'}': "), message
+    assert "params/backbone/conv1/kernel is (7, 7, 3, 64) in those weights, (7, 7, 3, 8)" in message
+    assert "config.depth.backbone_width=8: set --config.depth.backbone_width=64" in message
+    assert not (tmp_path / "run").exists()  # no checkpoints/ or models.json left behind
+
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    head = jax.device_get(state.params)["detector"]["class_embed"]
+    d = head["kernel"].shape[0]
+    detr = {"params": {"class_embed": {"kernel": np.zeros((d, 4), np.float32),
+                                       "bias": np.zeros(4, np.float32)}}}  # fmt: skip
+    meta = {"model": "TransPose", "kwargs": {"num_classes": 3}}
+    convert.save_variables(tmp_path / "detr", detr, meta)
+    with pytest.raises(error, match=r"init_detector=.*detr': params/class_embed/\w+ is") as info:
+        train_lib.load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
+    assert "bin/convert-weights --num-classes 5" in str(info.value)
+    assert f"config.model.num_classes={config.model.num_classes}" in str(info.value)
+
+    (tmp_path / "detr" / convert.VARIABLES_FILE).write_bytes(b"\x93\x01")  # truncated
+    with pytest.raises(error, match=r"init_detector=.*detr': .*variables\.msgpack: not a"):
+        train_lib.load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
+
+
+def test_run_files_are_replaced_whole(tmp_path, monkeypatch):
+    """calibration.json and config.json go through a temporary file and os.replace: a write
+    that dies part way (a kill, a full disk) leaves the previous file, never a truncated one
+    that a rerun would take for a finished calibration."""
+    target = tmp_path / "calibration.json"
+    train_lib.write_text_atomic(target, '{"w1": 0.5}\n')
+    assert target.read_text() == '{"w1": 0.5}\n'
+
+    def dies(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(train_lib.os, "fsync", dies)
+    with pytest.raises(OSError, match="No space left"):
+        train_lib.write_text_atomic(target, '{"w1": [0.1, 0.2, 0.3], "depth_offset": [0.0]}\n')
+    assert target.read_text() == '{"w1": 0.5}\n'
+    assert [p.name for p in tmp_path.iterdir()] == ["calibration.json"]  # no temporary left
+
+
+def test_resuming_past_a_damaged_newest_checkpoint(tiny, tmp_path, caplog):
+    """The newest step's files damaged (zeroed): the rerun warns naming that step's folder,
+    resumes from the older intact step, trains on and saves the damaged step again."""
+    config, task = tiny
+    extra = ("train.steps=10", "train.eval_every=0", "train.calibrate_bn=false")
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra))
+    workdir = tmp_path / "run"
+    assert train_lib.train(config, workdir, task=task, datasets=_data())["step"] == 10
+    for p in (workdir / "checkpoints" / "10" / "state").rglob("*"):
+        if p.is_file() and p.parent.name == "d":
+            p.write_bytes(b"\0" * p.stat().st_size)
+    (workdir / "calibration.json").unlink()
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.checkpoint"):
+        result = train_lib.train(config, workdir, task=task, datasets=_data())
+    assert result["status"] == "done" and result["step"] == 10
+    damaged = workdir / "checkpoints" / "10"
+    assert f"{damaged}: checkpoint step 10 cannot be read" in caplog.text, caplog.text
+    assert "resuming from step 5 instead" in caplog.text
+    assert (workdir / "checkpoints" / "10.damaged").is_dir()
+    ck = Checkpointer(workdir / "checkpoints", keep=3)
+    assert ck.all_steps() == [5, 10]
+    state, meta = ck.restore(train_lib.abstract_state(task, train_lib.make_mesh()))
+    ck.close()
+    assert int(state.step) == 10 and meta["step"] == 10
+    assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0

@@ -34,7 +34,7 @@ import logging
 import os
 import pathlib
 import re
-import tempfile
+import uuid
 from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
@@ -87,7 +87,10 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
+        # torch's message opens with a paragraph on the weights_only default; the cause follows
+        cause = re.search(r"WeightsUnpickler error:\s*(.+?)\s*(?:\n\s*\n|$)", str(e), re.S)
         first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")
+        first = f"WeightsUnpickler error: {cause.group(1)}" if cause else first
         raise ConversionError(
             f"{path}: torch.load(weights_only=True) failed ({type(e).__name__}: {first}). A DETR "
             "training checkpoint also pickles 'args' and optimiser state: re-save only its "
@@ -345,15 +348,15 @@ def save_variables(out_dir: str | pathlib.Path, variables: Any, meta: Mapping[st
 
 def _write_atomic(path: pathlib.Path, data: bytes) -> None:
     """``path.write_bytes(data)`` through a temporary file in the same folder and ``os.replace``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "xb") as f:  # the umask's permissions, as write_bytes
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
 
 

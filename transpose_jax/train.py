@@ -49,10 +49,12 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import pathlib
 import signal
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
@@ -742,7 +744,8 @@ def _check_conversion_settings(path: str, meta: Mapping[str, Any], module: Any, 
         converted, configured = meta["kwargs"][key], getattr(module, key)
         if converted != configured:
             raise config_lib.ConfigError(
-                f"{path}: the weights were converted with {key}={converted!r}, but "
+                f"config.train.init_{name}={path!r}: the weights were converted with "
+                f"{key}={converted!r}, but "
                 f"config.{section}.{key}={configured!r}; set --config.{section}.{key}="
                 f"{converted!r} (or convert them again)"
             )
@@ -819,6 +822,71 @@ def _run_variables(
     return networks[name], step
 
 
+#: ``bin/convert-weights`` flags of the detector settings a DETR checkpoint does not store.
+CONVERT_FLAGS = {
+    "num_classes": "--num-classes",
+    "num_queries": "--num-queries",
+    "rotation": "--rotation",
+    "translation": "--translation",
+}
+
+
+def _pretrained_hint(
+    meta: Mapping[str, Any], module: nn.Module, name: str, path: tuple[str, ...]
+) -> str:
+    """What to change when pretrained weights do not fit the ``name`` network: the settings in
+    which ``meta`` (a ``model.json``) and ``module`` differ, with the config key or
+    ``bin/convert-weights`` flag; else a hint from the tensor's path ``path``."""
+    section = "model" if name == "detector" else "depth"
+    kwargs = meta.get("kwargs") or {}
+    resnet = meta.get("model") == "ResNet"
+    pairs = {"depth": "backbone_depth", "width": "backbone_width"} if resnet else {
+        k: k for k in kwargs}  # fmt: skip
+    hints = []
+    for key, field in pairs.items():
+        if key not in kwargs or not hasattr(module, field) or field in COMPUTE_ONLY_SETTINGS:
+            continue
+        converted, configured = kwargs[key], getattr(module, field)
+        if converted == configured:
+            continue
+        if key in CONVERT_FLAGS:
+            hints.append(
+                f"they were converted with {CONVERT_FLAGS[key]} {converted}, config.{section}."
+                f"{field}={configured!r}: convert them again with bin/convert-weights "
+                f"{CONVERT_FLAGS[key]} {configured} (or set --config.{section}.{field}="
+                f"{converted!r})"
+            )
+        else:
+            what = "ResNet" if resnet else "checkpoint"
+            hints.append(
+                f"the converted {what} has {key}={converted!r}, config.{section}.{field}="
+                f"{configured!r}: set --config.{section}.{field}={converted!r}, or convert a "
+                f"{what} of {field}={configured!r}"
+            )
+    if hints:
+        return "; ".join(hints)
+    if not str(meta.get("model", "")).startswith(("ResNet", "TransPose")):  # a run's network
+        return f"train the source run with this config's config.{section}.* settings"
+    top = path[0] if path else ""
+    if top == "class_embed" and hasattr(module, "num_classes"):
+        return (
+            f"config.{section}.num_classes={module.num_classes}: convert them with "
+            f"bin/convert-weights --num-classes {module.num_classes}"
+        )
+    if top == "query_embed" and hasattr(module, "num_queries"):
+        return (
+            f"config.{section}.num_queries={module.num_queries}: convert them with "
+            f"bin/convert-weights --num-queries {module.num_queries}"
+        )
+    if top == "backbone" and hasattr(module, "backbone_width"):
+        return (
+            f"this config's backbone is config.{section}.backbone_depth="
+            f"{module.backbone_depth}, config.{section}.backbone_width={module.backbone_width}: "
+            "set them to the converted ResNet's, or convert a ResNet of that size"
+        )
+    return f"convert them with the sizes of config.{section}.*"
+
+
 def load_pretrained(
     state: TrainState,
     paths: Mapping[str, str],
@@ -843,9 +911,12 @@ def load_pretrained(
       complete: every tensor of each network named must be loaded (``train.steps=0``, which
         trains nothing: a ResNet's backbone alone would leave random heads).
     Raises:
-      ValueError: a converted tensor has no counterpart, or another shape (the message names it).
-      ConfigError: a run without that network or checkpoint, trained with other network
-        settings or classes; with ``complete``, a network left partly at its initialisation.
+      FileNotFoundError: a folder that is neither a run nor holds converted weights.
+      ConfigError: naming ``config.train.init_<name>``: a converted tensor with no counterpart
+        or another shape (its path, both shapes and the setting or ``bin/convert-weights`` flag
+        to change), unreadable converted files, a run without that network or checkpoint,
+        trained with other network settings or classes; with ``complete``, a network left
+        partly at its initialisation.
     """
     from flax import traverse_util
 
@@ -856,14 +927,18 @@ def load_pretrained(
     for name, path in paths.items():
         if not path:
             continue
+        where = f"config.train.init_{name}={path!r}"
         if name not in params:
-            raise ValueError(f"config.train.init_{name}={path!r}: stage trains no {name} network")
+            raise config_lib.ConfigError(f"{where}: the stage trains no {name} network")
         if any((pathlib.Path(path) / f).exists() for f in ("checkpoints", "config.json")):
             variables, run_step = _run_variables(path, name, task.modules[name], task,
                                                  class_names)  # fmt: skip
             meta = {"model": f"the run's step {run_step}"}
         else:
-            variables, meta = convert.load_variables(path)
+            try:
+                variables, meta = convert.load_variables(path)
+            except convert.ConversionError as e:
+                raise config_lib.ConfigError(f"{where}: {e}") from None
             _check_conversion_settings(path, meta, task.modules[name], name)
         prefix = ("backbone",) if meta.get("model") == "ResNet" else ()
         loaded = 0
@@ -872,17 +947,18 @@ def load_pretrained(
             for key, value in traverse_util.flatten_dict(variables.get(collection, {})).items():
                 full = prefix + key
                 if full not in flat_target:
-                    hint = "convert with matching settings"
+                    hint = _pretrained_hint(meta, task.modules[name], name, full)
                     if full[0] == "query_embed":
                         hint = "DETR weights need --config.model.query_selection=learned"
-                    raise ValueError(
-                        f"{path}: {collection}/{'/'.join(full)} has no counterpart in the {name} "
+                    raise config_lib.ConfigError(
+                        f"{where}: {collection}/{'/'.join(full)} has no counterpart in the {name} "
                         f"network of this config ({hint})"
                     )
                 if np.shape(value) != np.shape(flat_target[full]):
-                    raise ValueError(
-                        f"{path}: {collection}/{'/'.join(full)} is {np.shape(value)}, the {name} "
-                        f"network of this config has {np.shape(flat_target[full])}"
+                    raise config_lib.ConfigError(
+                        f"{where}: {collection}/{'/'.join(full)} is {np.shape(value)} in those "
+                        f"weights, {np.shape(flat_target[full])} in the {name} network of this "
+                        f"config: {_pretrained_hint(meta, task.modules[name], name, full)}"
                     )
                 flat_target[full] = np.asarray(value, np.float32)
                 loaded += 1
@@ -1039,6 +1115,14 @@ def train(
                 "queries would get no loss; lower data.max_objects (images with more objects "
                 "then follow data.overflow, which warns) or raise model.num_queries"
             )
+    inits = {n: str(config.train[f"init_{n}"]) for n in networks}
+    class_names = list(train_ds.models["names"]) if "detector" in networks else None
+    state = None
+    if _latest_step(workdir / "checkpoints") is None:  # fresh: init weights that do not fit
+        state = load_pretrained(  # are refused before the run folder is made
+            init_state(task, mesh), inits, task, mesh, class_names=class_names,
+            complete=steps == 0,
+        )  # fmt: skip
     if primary:  # after the checks: a refused config leaves no run folder behind
         workdir.mkdir(parents=True, exist_ok=True)
     models_np = {}
@@ -1059,15 +1143,9 @@ def train(
     ckpt = Checkpointer(workdir / "checkpoints", keep=int(config.train.keep_checkpoints))
     start = ckpt.latest_step()
     if start is None:
-        state = init_state(task, mesh)
-        state = load_pretrained(
-            state,
-            {n: str(config.train[f"init_{n}"]) for n in networks},
-            task,
-            mesh,
-            class_names=list(train_ds.models["names"]) if "detector" in networks else None,
-            complete=steps == 0,
-        )
+        if state is None:  # the steps seen before the run folder was made are gone
+            state = load_pretrained(init_state(task, mesh), inits, task, mesh,
+                                    class_names=class_names, complete=steps == 0)  # fmt: skip
         scratch = [n for n in networks if not config.train[f"init_{n}"]]
         if config.train.calibrate_bn and scratch:
             first = pipeline.build_loader(train_ds, data_cfg, train=True, batch_size=global_batch,
@@ -1079,7 +1157,8 @@ def train(
         log.info("fresh run: %s, %d steps, batch %d on %d device(s)",
                  "+".join(networks), steps, global_batch, mesh.size)  # fmt: skip
     else:
-        state, meta = ckpt.restore(abstract_state(task, mesh))
+        # a damaged newest step: the newest one that reads, with a warning naming it
+        start, state, meta = ckpt.restore_newest_intact(abstract_state(task, mesh))
         try:
             loader.restore(meta["data"])
         except ValueError as e:
@@ -1100,7 +1179,7 @@ def train(
         _warn_config_changes(meta.get("config", {}), config, start)
         log.info("resumed from %s at step %d of %d", ckpt.directory, start, steps)
     if primary:  # after a successful restore: a refused resume leaves the run's own config
-        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
+        write_text_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
     train_step = make_train_step(config, task=task, mesh=mesh)
     eval_step = make_eval_step(config, task=task, mesh=mesh)
     monitor = Monitor(
@@ -1199,7 +1278,10 @@ def train(
                         per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
                     )  # fmt: skip
                     if primary:
-                        calibration_file.write_text(json.dumps(calibration, indent=1) + "\n")
+                        # atomic: a kill mid-write leaves no truncated file that a rerun
+                        # would take for a finished calibration
+                        write_text_atomic(calibration_file, json.dumps(calibration, indent=1)
+                                          + "\n")  # fmt: skip
                     log.info("refinement calibrated on the validation split (%d objects): w1 %s, "
                              "depth offset %s m", calibration["objects"], calibration["w1"],
                              calibration["depth_offset"])  # fmt: skip
@@ -1217,6 +1299,32 @@ def train(
     if status == "done" and last["train"]:
         log.info("training done at step %d: %s", final_step, _summary(last["train"]))
     return {"status": status, "step": final_step, **last}
+
+
+def _latest_step(directory: pathlib.Path) -> int | None:
+    """The newest complete checkpoint step in ``directory``, read without creating it."""
+    if not directory.is_dir():
+        return None
+    ckpt = Checkpointer(directory, keep=1000, async_save=False, read_only=True)
+    try:
+        return ckpt.latest_step()
+    finally:
+        ckpt.close()
+
+
+def write_text_atomic(path: pathlib.Path, text: str) -> None:
+    """``path.write_text(text)`` through a temporary file in the same folder and ``os.replace``:
+    a process killed mid-write leaves the previous file (or none), never a truncated one."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "x", encoding="utf-8") as f:  # the umask's permissions, as write_text
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _save_after_failure(
