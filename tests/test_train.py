@@ -886,24 +886,6 @@ def test_converted_weights_of_another_shape_name_the_flag_and_the_fix(tiny, tmp_
         train_lib.load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
 
 
-def test_run_files_are_replaced_whole(tmp_path, monkeypatch):
-    """calibration.json and config.json go through a temporary file and os.replace: a write
-    that dies part way (a kill, a full disk) leaves the previous file, never a truncated one
-    that a rerun would take for a finished calibration."""
-    target = tmp_path / "calibration.json"
-    train_lib.write_text_atomic(target, '{"w1": 0.5}\n')
-    assert target.read_text() == '{"w1": 0.5}\n'
-
-    def dies(fd):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(train_lib.os, "fsync", dies)
-    with pytest.raises(OSError, match="No space left"):
-        train_lib.write_text_atomic(target, '{"w1": [0.1, 0.2, 0.3], "depth_offset": [0.0]}\n')
-    assert target.read_text() == '{"w1": 0.5}\n'
-    assert [p.name for p in tmp_path.iterdir()] == ["calibration.json"]  # no temporary left
-
-
 def test_resuming_past_a_damaged_newest_checkpoint(tiny, tmp_path, caplog):
     """The newest step's files damaged (zeroed): the rerun warns naming that step's folder,
     resumes from the older intact step, trains on and saves the damaged step again."""

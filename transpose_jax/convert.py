@@ -31,10 +31,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import pathlib
 import re
-import uuid
 from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
@@ -43,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from transpose_jax.atomic import write_atomic
 from transpose_jax.models.detector import ROTATION_SIZES, TRANSLATIONS, TransPose
 from transpose_jax.models.resnet import SPECS, ResNet
 
@@ -341,23 +340,9 @@ def save_variables(out_dir: str | pathlib.Path, variables: Any, meta: Mapping[st
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     state = jax.tree.map(np.asarray, flax.core.unfreeze(variables))
-    _write_atomic(out_dir / VARIABLES_FILE, flax.serialization.msgpack_serialize(state))
+    write_atomic(out_dir / VARIABLES_FILE, flax.serialization.msgpack_serialize(state))
     text = json.dumps(dict(meta), indent=2, sort_keys=True) + "\n"
-    _write_atomic(out_dir / META_FILE, text.encode())
-
-
-def _write_atomic(path: pathlib.Path, data: bytes) -> None:
-    """``path.write_bytes(data)`` through a temporary file in the same folder and ``os.replace``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as f:  # the umask's permissions, as write_bytes
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_atomic(out_dir / META_FILE, text.encode())
 
 
 def load_variables(out_dir: str | pathlib.Path) -> tuple[dict[str, Any], dict[str, Any]]:

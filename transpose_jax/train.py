@@ -49,12 +49,10 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import pathlib
 import signal
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
@@ -70,6 +68,7 @@ from jax.sharding import PartitionSpec as P
 
 from transpose_jax import config as config_lib
 from transpose_jax import host_memory, logs, optim
+from transpose_jax.atomic import write_atomic
 from transpose_jax.checkpoint import Checkpointer
 from transpose_jax.monitor import Monitor
 
@@ -1179,7 +1178,7 @@ def train(
         _warn_config_changes(meta.get("config", {}), config, start)
         log.info("resumed from %s at step %d of %d", ckpt.directory, start, steps)
     if primary:  # after a successful restore: a refused resume leaves the run's own config
-        write_text_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
+        write_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
     train_step = make_train_step(config, task=task, mesh=mesh)
     eval_step = make_eval_step(config, task=task, mesh=mesh)
     monitor = Monitor(
@@ -1280,7 +1279,7 @@ def train(
                     if primary:
                         # atomic: a kill mid-write leaves no truncated file that a rerun
                         # would take for a finished calibration
-                        write_text_atomic(calibration_file, json.dumps(calibration, indent=1)
+                        write_atomic(calibration_file, json.dumps(calibration, indent=1)
                                           + "\n")  # fmt: skip
                     log.info("refinement calibrated on the validation split (%d objects): w1 %s, "
                              "depth offset %s m", calibration["objects"], calibration["w1"],
@@ -1310,21 +1309,6 @@ def _latest_step(directory: pathlib.Path) -> int | None:
         return ckpt.latest_step()
     finally:
         ckpt.close()
-
-
-def write_text_atomic(path: pathlib.Path, text: str) -> None:
-    """``path.write_text(text)`` through a temporary file in the same folder and ``os.replace``:
-    a process killed mid-write leaves the previous file (or none), never a truncated one."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "x", encoding="utf-8") as f:  # the umask's permissions, as write_text
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _save_after_failure(
