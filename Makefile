@@ -4,6 +4,9 @@ PYTHON ?= python3
 PY := $(VENV)/bin/python
 # Extra packages for the test venv (CI adds torch's CPU build for the PyTorch-parity tests).
 TEST_EXTRAS ?=
+# pytest-xdist processes: the suite is bound by single-threaded XLA compiles, so two processes on
+# 2 cores run it in about 0.7 of the time of one. Whole files per process (module fixtures).
+TEST_WORKERS ?= 2
 DEMO_CONFIG ?= configs/fruit_synthetic.py
 DEMO_WORKDIR ?= runs/fruit_synthetic
 
@@ -28,7 +31,7 @@ lint: $(VENV)/.stamp-test
 	$(VENV)/bin/ruff format --check .
 
 test: lint
-	$(VENV)/bin/pytest -q -ra
+	$(VENV)/bin/pytest -q -ra -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(VENV)/.stamp-test
 	$(PY) benchmarks/run.py

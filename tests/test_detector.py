@@ -285,11 +285,12 @@ def test_roi_rotation_input_reads_the_box_features(level, head, shapes):
     for k in ("logits", "boxes", "t"):
         np.testing.assert_array_equal(other[k], out[k])
 
-    def rotation_sum(params):
+    def rotation_sum(roi_params):  # the gradient of the RoI head alone: a smaller compile
+        params = {**variables["params"], "rotation_roi": roi_params}
         return model.apply({**variables, "params": params}, image)["R"][..., 0, 0].sum()
 
-    grads = jax.jit(jax.grad(rotation_sum))(variables["params"])
-    assert float(jnp.abs(grads["rotation_roi"]["conv_0"]["kernel"]).max()) > 0
+    grads = jax.jit(jax.grad(rotation_sum))(roi)
+    assert float(jnp.abs(grads["conv_0"]["kernel"]).max()) > 0
 
 
 def test_roi_coords_predicts_a_coordinate_map_the_rotation_reads():

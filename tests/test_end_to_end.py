@@ -121,11 +121,13 @@ def test_images_without_depth_in_range_are_left_out_of_table_i(run, tmp_path, ca
 @pytest.mark.parametrize("stage", ["detector", "depth"])
 def test_a_run_of_one_network_evaluates(run, tmp_path, stage):
     """train.stage=detector: Tables II/III of t2 alone; depth (as configs/kitti_depth.py): Table I
-    alone. Two steps from the demo's toy data; the scores need not be good, only present."""
-    config, _ = run
+    alone. The run holds that network of the demo's toy run (``train.steps=0`` assembles it, as
+    the README joins runs, without compiling a train step of its own); the scores need not be
+    good, only present."""
+    config, workdir = run
     config = config.copy_and_resolve_references()
     with config.unlocked():
-        config.train.update(stage=stage, steps=2, eval_every=0, checkpoint_every=2, plot_every=2)
+        config.train.update(stage=stage, steps=0, eval_every=0, **{f"init_{stage}": str(workdir)})
     train.train(config, tmp_path / "run")
     assert not (tmp_path / "run" / "calibration.json").exists()
     results = evaluate.evaluate(config, tmp_path / "run", split="test", max_images=2)

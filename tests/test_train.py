@@ -234,7 +234,7 @@ def test_overfits_a_fixed_batch(tiny):
     step = train_lib.make_train_step(config, task=task, mesh=mesh)
     state = train_lib.init_state(task, mesh)
     losses = []
-    for _ in range(500):
+    for _ in range(400):  # the loss is down tenfold after ~300 steps
         state, metrics = step(state, batch, models)
         losses.append(float(metrics["loss"]))
     first, last = losses[0], float(np.mean(losses[-10:]))
@@ -631,7 +631,7 @@ def test_resuming_with_more_steps_warns_that_the_schedule_restarts(caplog):
     saved = json.loads(load_config(REPO / "configs" / "tiny.py", ("train.steps=1000",)).to_json())
     with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
         train_lib._warn_config_changes(saved, config, 1000)
-    (message,) = [r.getMessage() for r in caplog.records]
+    (message,) = [r.getMessage() for r in caplog.records if r.name == "transpose_jax.train"]
     lr = re.search(r"lr (\S+) from here where the saved schedule had (\S+);", message)
     assert "config.train.steps=2000 (the checkpoint's run: 1000)" in message
     assert float(lr[2]) == 0.0 and float(lr[1]) == pytest.approx(config.optimizer.lr / 2, rel=0.01)
