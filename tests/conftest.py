@@ -2,7 +2,10 @@
 
 The suite is compile-bound, so XLA's CPU backend compiles at LLVM's lowest optimisation level
 here (before any test imports JAX): two detector tests took 58 s instead of 103 s. XLA's own
-graph passes (fusion included) still run; only the machine code is less optimised.
+graph passes (fusion included) still run; only the machine code is less optimised. Fusions are
+emitted by XLA's elemental IR emitters rather than its MLIR fusion emitters: the tiny config's
+train step then compiles in 8-11 s instead of 15-18 s, and runs as fast (0.078 against 0.082 s,
+the same loss).
 """
 
 from __future__ import annotations
@@ -12,9 +15,10 @@ import pathlib
 
 import pytest
 
-FAST_COMPILE = "--xla_backend_optimization_level=0"
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+for _flag in FAST_COMPILE:
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 SHARED_DATA = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

@@ -212,6 +212,16 @@ def _pose(r: dict, k: int, c: int):
     return (c + 1, Rotation.from_matrix(r["R"][k]).as_rotvec(), r["t"][k] * 1000)
 
 
+@pytest.mark.parametrize(
+    "options,count",
+    [({}, 4), ({"min_visib_fract": 0.95}, 3), ({"obj_ids": [2]}, 2), ({"min_visib_fract": 1.1}, 0)],
+)
+def test_target_count_is_the_records_object_count(bop_root, options, count):
+    """The count the training refuses an empty split by, read from the scene JSON alone."""
+    ds = BOPDataset(bop_root, "test", masks=False, **options)
+    assert ds.target_count() == sum(len(ds[i]["labels"]) for i in range(len(ds))) == count
+
+
 def test_selection_options(bop_root, tmp_path):
     assert BOPDataset(bop_root, "test", scenes=[2]).image_ids == [(2, 0)]
     assert BOPDataset(bop_root, "test", image_ids=[(1, 2), (2, 0)]).image_ids == [(1, 2), (2, 0)]

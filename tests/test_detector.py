@@ -266,16 +266,23 @@ def test_bad_input_raises(options, image_shape, kwargs, match):
         ),
     ],
 )
-def test_roi_rotation_input_reads_the_box_features(level, head, shapes):
-    """rotation_input="roi": the rotation FFN reads the query and its box's C3 (C2, C1) features
-    (an S x S grid, blocks of two convolutions, a projection to d_model); the rotation depends on
-    those parameters and gets a gradient through them, the other outputs do not depend on them."""
+def test_roi_head_layout_follows_its_level_and_size(level, head, shapes):
+    """rotation_input="roi": the RoI head reads C3 (C2, C1) features of the box on an S x S grid,
+    in blocks of two convolutions, then projects to d_model beside the query's features."""
     model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": level, **head})
+    image = jax.ShapeDtypeStruct((2, 64, 64, 3), jnp.float32)
+    params = jax.eval_shape(model.init, jax.random.key(0), image)["params"]
+    assert {k: v["kernel"].shape for k, v in params["rotation_roi"].items()} == shapes
+    assert params["rotation_embed"]["layers_0"]["kernel"].shape == (64, 32)
+
+
+def test_roi_rotation_input_reads_the_box_features():
+    """The rotation depends on the RoI head's parameters and gets a gradient through them; the
+    other outputs do not depend on them (one level: the layouts above share this code path)."""
+    model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": "C2"})
     image = jnp.asarray(np.random.default_rng(2).normal(size=(2, 64, 64, 3)), jnp.float32)
     variables = jax.jit(model.init)(jax.random.key(0), image)
     roi = variables["params"]["rotation_roi"]
-    assert {k: v["kernel"].shape for k, v in roi.items()} == shapes
-    assert variables["params"]["rotation_embed"]["layers_0"]["kernel"].shape == (64, 32)
     apply = jax.jit(model.apply)
     out = apply(variables, image)
     changed = jax.tree.map(lambda x: x, variables)

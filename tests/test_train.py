@@ -616,6 +616,27 @@ def test_class_count_and_object_count_against_the_model(tiny, tmp_path):
 
 
 @pytest.mark.parametrize("split", ["train", "val"])
+def test_a_split_without_a_target_object_is_refused(tiny, tmp_path, split):
+    """A split whose every object is filtered out (data.obj_ids, data.min_visib_fract) would
+    train the detector to find nothing: refused before the run folder is made."""
+    config, task = tiny
+
+    class NoTargets(BoxesDataset):
+        def target_count(self) -> int:  # as BOPDataset counts them from its annotations
+            return 0
+
+    index = ["train", "val"].index(split)
+    message = (
+        rf"the {split} split \(config.data.splits\[{index}\]=.*\) has 8 images but no target "
+        r"object: .*config.data.obj_ids=None .*config.data.min_visib_fract=0.0"
+    )
+    datasets = {**_data(), split: NoTargets()}
+    with pytest.raises(train_lib.config_lib.ConfigError, match=message):
+        train_lib.train(config, tmp_path / "run", task=task, datasets=datasets)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("split", ["train", "val"])
 def test_a_split_smaller_than_a_batch_is_refused(tiny, tmp_path, split):
     config, task = tiny
     small = BoxesDataset(n=1, seed=1)

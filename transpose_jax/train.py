@@ -1009,6 +1009,27 @@ class _Pending:
     ids: list[str]
 
 
+def _check_targets(ds: Any, name: str, data_cfg: Mapping[str, Any]) -> None:
+    """Refuse a split the detector would learn (or be scored) on without one target object.
+
+    Datasets that can count their targets from their annotation files alone (``target_count``:
+    the BOP layout, which the synthetic fruit use) are checked; the others are read as they are.
+    """
+    if not hasattr(ds, "target_count"):
+        return
+    count = int(ds.target_count())
+    index = 0 if name == "train" else 1
+    where = f"config.data.splits[{index}]={data_cfg['splits'][index]!r}"
+    if count == 0:
+        raise config_lib.ConfigError(
+            f"the {name} split ({where}) has {len(ds)} images but no target object: none is "
+            f"of config.data.obj_ids={data_cfg.get('obj_ids')!r} and at least "
+            f"config.data.min_visib_fract={data_cfg.get('min_visib_fract')} visible; the "
+            "detector would learn to find nothing"
+        )
+    log.info("%s split: %d images, %d target objects", name, len(ds), count)
+
+
 def train(
     config: ml_collections.ConfigDict,
     workdir: str | pathlib.Path,
@@ -1031,7 +1052,8 @@ def train(
       NonFiniteLossError: a step's loss or gradients went non-finite (nothing was saved after
         the last good checkpoint).
       ConfigError: an interval ``train.*_every`` < 1 (``eval_every`` < 0), a batch size that does
-        not split over the devices, a validation split smaller than one batch.
+        not split over the devices, a validation split smaller than one batch, a training or
+        validation split without a target object (BOP layout).
     """
     from transpose_jax.data import pipeline
 
@@ -1107,6 +1129,7 @@ def train(
     if "detector" in networks:
         for name, ds in datasets.items():
             pipeline.check_classes(ds.models, int(config.model.num_classes), name)
+            _check_targets(ds, name, data_cfg)
         if int(data_cfg["max_objects"]) > int(config.model.num_queries):
             raise config_lib.ConfigError(
                 f"config.data.max_objects={data_cfg['max_objects']} exceeds "

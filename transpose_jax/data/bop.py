@@ -19,7 +19,7 @@ Everything comes out in metres, as the records of DESIGN.md (see :class:`BOPData
 from __future__ import annotations
 
 import pathlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -344,6 +344,55 @@ class BOPDataset:
                 return base.with_suffix(ext)
         raise DatasetError(f"{base}.png: image file not found (also tried .jpg, .jpeg, .tif)")
 
+    def _target(
+        self, gt: Any, info: Any, files: Mapping[str, pathlib.Path], where: str
+    ) -> tuple[int, float] | None:
+        """``(obj_id, visib_fract)`` of a scene_gt / scene_gt_info entry that is a target (see the
+        class docstring), else None."""
+        obj_id = io.as_int(
+            io.require(gt, "obj_id", file=files["gt"], where=where),
+            file=files["gt"], field="obj_id", where=where,
+        )  # fmt: skip
+        if obj_id not in self._info:
+            raise DatasetError(
+                f"{files['gt']}: {where} has obj_id {obj_id}, absent from {self._info_path}"
+            )
+        if obj_id not in self._class_of:
+            return None  # not one of the selected classes
+        frac = io.as_float(
+            io.require(info, "visib_fract", file=files["gt_info"], where=where),
+            file=files["gt_info"], field="visib_fract", where=where,
+        )  # fmt: skip
+        bbox = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=where)
+        if frac < self.min_visib_fract or frac <= 0 or bbox[2] < 0 or bbox[3] < 0:
+            return None
+        return obj_id, frac
+
+    def target_count(self) -> int:
+        """Target objects over every record, from the scene JSON files alone (no image read).
+
+        Raises:
+          DatasetError: as reading the records would, for a malformed obj_id, visib_fract or
+            bbox_visib.
+        """
+        count = 0
+        for s, im in self._index:
+            files = self._scenes[s]["files"]
+            for k, (gt, info) in enumerate(zip(*self._annotations(s, im), strict=True)):
+                count += self._target(gt, info, files, f"image {im}, gt {k}") is not None
+        return count
+
+    def _annotations(self, s: int, im: int) -> tuple[list, list]:
+        """Image ``im`` of scene ``s``: its scene_gt and scene_gt_info lists, checked alike."""
+        scene = self._scenes[s]
+        gts, infos = scene["gt"][im], scene["gt_info"][im]
+        if not isinstance(gts, list) or not isinstance(infos, list) or len(gts) != len(infos):
+            raise DatasetError(
+                f"{scene['files']['gt_info']}: image {im} has {len(infos)} entries but "
+                f"{scene['files']['gt']} has {len(gts)}; they must be lists of the same length"
+            )
+        return gts, infos
+
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
             raise IndexError(f"record {i} out of range for {len(self)} records")
@@ -363,12 +412,7 @@ class BOPDataset:
                 f"{files['camera']}: {where} field 'depth_scale' is {depth_scale:g}, expected > 0 "
                 "(mm per depth PNG unit)"
             )
-        gts, infos = scene["gt"][im], scene["gt_info"][im]
-        if not isinstance(gts, list) or not isinstance(infos, list) or len(gts) != len(infos):
-            raise DatasetError(
-                f"{files['gt_info']}: {where} has {len(infos)} entries but {files['gt']} has "
-                f"{len(gts)}; they must be lists of the same length"
-            )
+        gts, infos = self._annotations(s, im)
 
         image = io.read_rgb(self._image_path(scene, im))
         hw = image.shape[:2]
@@ -379,27 +423,14 @@ class BOPDataset:
         labels, Rs, ts, boxes, masks, fracs = [], [], [], [], [], []
         for k, (gt, info) in enumerate(zip(gts, infos, strict=True)):
             w = f"{where}, gt {k}"
-            obj_id = io.as_int(
-                io.require(gt, "obj_id", file=files["gt"], where=w),
-                file=files["gt"], field="obj_id", where=w,
-            )  # fmt: skip
-            if obj_id not in self._info:
-                raise DatasetError(
-                    f"{files['gt']}: {w} has obj_id {obj_id}, absent from {self._info_path}"
-                )
-            if obj_id not in self._class_of:
-                continue  # not one of the selected classes
+            target = self._target(gt, info, files, w)
+            if target is None:
+                continue
+            obj_id, frac = target
             R = io.require_array(gt, "cam_R_m2c", (3, 3), file=files["gt"], where=w)
             _check_rotation(R, file=files["gt"], where=w)
             t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w)
             _check_translation(t, self._diameter_mm(obj_id), file=files["gt"], where=w)
-            frac = io.as_float(
-                io.require(info, "visib_fract", file=files["gt_info"], where=w),
-                file=files["gt_info"], field="visib_fract", where=w,
-            )  # fmt: skip
-            bbox_visib = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=w)
-            if frac < self.min_visib_fract or frac <= 0 or bbox_visib[2] < 0 or bbox_visib[3] < 0:
-                continue
             field = "bbox_visib" if self.box == "visible" else "bbox_obj"
             x, y, bw, bh = io.require_array(info, field, (4,), file=files["gt_info"], where=w)
             if self.read_masks:
