@@ -28,7 +28,7 @@ def get_config():
     # depth-only step; validation abs_rel 0.078 vs 0.077 after 800 steps), so the detector gets
     # 3,000 steps in the time 2,000 took: test ADD 37.3 -> 38.3, ADD-S 75.3 -> 76.5, depth abs_rel
     # 0.06 -> 0.07. With 1,200 training images those 3,000 steps memorise the set (train class
-    # loss 0.01, validation loss up after step 2,000), hence 2,400 images (and 3,400 steps, now 2,600)
+    # loss 0.01, validation loss up after step 2,000), hence 2,400 images (and 3,400 steps, now 2,000)
     # (BENCHMARKS.md "make demo runs").
     c.depth.update(
         backbone_depth=18, backbone_width=16, fpn_dim=32, compressed_channels=16, max_depth=2.0
@@ -61,8 +61,9 @@ def get_config():
     # 2,000-step demo: offsets 2.8-4.1 cm for the round fruit, -0.4 cm for the banana; on that
     # checkpoint test ADD 37.3 -> 37.7, ADD-S 75.3 -> 76.1 against one pooled weight and offset).
     c.refine.update(per_class=True)
-    # 2,600 steps: 3,400 took 21.2 min on a 2-core AMD EPYC (2.4-2.9 steps/s; 19.5 min on the
-    # Xeon), over the 20-minute budget, while the validation ADD of that run had levelled off from
-    # step 2,500 (40.9, then 40.7 at 3,000 and 3,400; BENCHMARKS.md "make demo runs").
-    c.train.update(stage="both", steps=2600, log_every=10, eval_every=500, checkpoint_every=250)
+    # 2,000 steps: the machine's slow hours train at ~2 steps/s, where 2,600 steps made the demo
+    # 25 min; 2,000 train in 16-18 min there, for test ADD 42.16 (40.73-43.40) and ADD-S 84.48
+    # against 42.85 and 85.64 after 2,600 (3,400 had taken 21.2 min at 2.4-2.9 steps/s;
+    # BENCHMARKS.md "make demo runs").
+    c.train.update(stage="both", steps=2000, log_every=10, eval_every=500, checkpoint_every=250)
     return c
