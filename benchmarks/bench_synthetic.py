@@ -8,7 +8,10 @@ Rows, per image size (160×120 and 640×480):
   cast against it (same scenes) — what ``render`` is compared with;
 - ``frame``: a whole image — sampling, ray casting, shading, textures, noise, PNG/JSON writing;
 - ``generate ×1`` / ``generate ×2``: end-to-end :func:`synthetic.generate` with 1 and 2 worker
-  processes, including the per-run setup (meshes, models/*.ply, worker start-up).
+  processes, including the per-run setup (meshes, resting poses, models/*.ply, worker start-up).
+
+Then, per fruit mesh, the resting poses (``meshes.stable_poses``, vectorised) against
+trimesh.poses.compute_stable_poses, the loop over the hull's faces it replaces (same output).
 
 The in-process rows also report CPU time (``time.process_time``): on a machine shared with other
 jobs, wall time overstates the cost and 1 / CPU time is what one idle core would achieve.
@@ -26,7 +29,7 @@ import numpy as np
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from transpose_jax.data import render, synthetic
+from transpose_jax.data import meshes, render, synthetic
 
 SIZES = ((120, 160), (480, 640))
 
@@ -136,6 +139,22 @@ def _time_generate(size, count, workers, root: pathlib.Path) -> float:
     return count / (time.perf_counter() - start)
 
 
+def _time_stable_poses(quick: bool) -> list[tuple[str, int, float, float]]:
+    """(mesh, hull faces, ours s, trimesh s) per fruit model (the banana alone when quick)."""
+    rows = []
+    for model in meshes.load_preset("fruit"):
+        if quick and model.name != "banana":
+            continue
+        start = time.perf_counter()
+        meshes.stable_poses(model.mesh)
+        ours = time.perf_counter() - start
+        start = time.perf_counter()
+        trimesh.poses.compute_stable_poses(model.mesh, seed=0)
+        theirs = time.perf_counter() - start
+        rows.append((model.name, len(model.mesh.convex_hull.faces), ours, theirs))
+    return rows
+
+
 def main(quick: bool = False) -> dict[str, float]:
     """Measure and print the table; returns the figures keyed ``<row>_<W>x<H>``."""
     results: dict[str, float] = {}
@@ -175,6 +194,11 @@ def main(quick: bool = False) -> dict[str, float]:
     for label, name in rows:
         a, b = results[f"{name}_160x120"], results[f"{name}_640x480"]
         print(f"{label:38s} {a:10.2f} {b:10.2f}")
+    print(f"\n{'resting poses':14s} {'hull faces':>10s} {'ours (s)':>9s} {'trimesh (s)':>11s} "
+          f"{'trimesh / ours':>14s}")  # fmt: skip
+    for name, faces, ours, theirs in _time_stable_poses(quick):
+        results[f"stable_poses_s_{name}"], results[f"trimesh_stable_poses_s_{name}"] = ours, theirs
+        print(f"{name:14s} {faces:10d} {ours:9.2f} {theirs:11.2f} {theirs / ours:14.1f}")
     return results
 
 

@@ -399,6 +399,25 @@ def test_cues_change_only_the_colours(dataset, tmp_path):
     assert json.loads((dataset / synthetic.MANIFEST).read_text())["params"]["cues"] == "none"
 
 
+@pytest.mark.parametrize("name", ["avocado", "box"])
+def test_stable_poses_are_trimeshs_bitwise(name):
+    """The vectorised toppling gives trimesh.poses.compute_stable_poses' rotations and
+    probabilities to the last bit, in its order: on the avocado, a surface of revolution whose
+    resting poses come in pairs of equal probability (an ulp apart would swap them), and on a box,
+    whose two triangles per side merge into one pose."""
+    if name == "avocado":
+        mesh = meshes.avocado_mesh()
+    else:
+        mesh = trimesh.creation.box((0.05, 0.08, 0.12))
+    rotations, probs = meshes.stable_poses(mesh)
+    transforms, expected = trimesh.poses.compute_stable_poses(mesh, seed=0)
+    expected = np.asarray(expected, np.float64)
+    assert np.array_equal(rotations, np.asarray(transforms)[:, :3, :3])
+    assert np.array_equal(probs, expected / expected.sum())
+    if name == "box":
+        assert len(probs) == 6
+
+
 def test_stable_poses_rest_on_a_hull_face():
     """Every resting pose of the banana puts a face of its hull on the table (z = min) with the
     centre of mass above that face's support polygon; the probabilities sum to 1, most probable

@@ -20,8 +20,10 @@ def setup_logging(verbosity: str = "info") -> logging.Logger:
     """
     if verbosity not in LEVELS:
         raise ValueError(f"--verbosity: {verbosity!r} is not one of {', '.join(LEVELS)}")
+    # force: absl's first log call (orbax logs one on import) gives the root logger a plain handler
+    # of its own, which would keep this format (and the timestamps) out of bin/train's log.
     logging.basicConfig(
-        format="%(asctime)s %(levelname).1s %(name)s: %(message)s", datefmt="%H:%M:%S"
+        format="%(asctime)s %(levelname).1s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True
     )
     logger = logging.getLogger("transpose_jax")
     logger.setLevel(LEVELS[verbosity])

@@ -541,9 +541,15 @@ def _on_axis(mark: Mark, axis: int) -> bool:
 def stable_poses(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
     """The orientations in which a rigid model comes to rest when dropped onto a plane.
 
-    Quasi-static toppling on the convex hull (trimesh.poses.compute_stable_poses, uniform density,
-    centre of mass exact): a hull face is a resting pose when the centre of mass projects inside
-    it, and its probability is the share of random drop orientations that topple into it.
+    Quasi-static toppling on the convex hull (Goldberg et al. 1999, "Part pose statistics", as
+    trimesh.poses.compute_stable_poses with its defaults: uniform density, the centre of mass
+    exact). A drop lands on the hull face hit by the centre-of-mass ray, so face f is first with
+    probability Ω_f / 4π (Ω_f: the solid angle f subtends at the centre of mass, L'Huilier's
+    formula); a face whose support does not contain the projected centre of mass topples over the
+    edge the projection lies beyond, onto that neighbour, until it reaches a stable face. Faces
+    whose normals agree to 3 decimals form one pose. The same poses and probabilities as trimesh's
+    (bitwise, tests/test_synthetic.py) in 0.1–0.4 s per fruit, where trimesh's Python loop over
+    the faces takes 1.5–5 s.
 
     Args:
       mesh: watertight trimesh.Trimesh (m).
@@ -551,11 +557,116 @@ def stable_poses(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
       rotations float64[n, 3, 3], model → table frame (the table's normal is +z, the model above
       it), most probable first; probabilities float64[n], summing to 1.
     """
-    transforms, probs = trimesh.poses.compute_stable_poses(mesh, seed=0)
-    probs = np.asarray(probs, np.float64)
-    if not len(probs) or probs.sum() <= 0:
+    hull = mesh.convex_hull
+    com = np.asarray(mesh.center_mass, np.float64)
+    tri = hull.triangles
+    normals = hull.face_normals
+    target = _topple_targets(hull, com)
+    prob = _first_contact_probability(tri, com).tolist()
+    # Move each face's probability down its toppling chain, breadth first from the faces nothing
+    # topples onto, in trimesh's order (so the sums round alike).
+    succ = target.tolist()
+    indegree = np.bincount(target[target >= 0], minlength=len(succ))
+    nodes = np.flatnonzero(indegree == 0).tolist()
+    rounds = 0
+    while nodes and rounds <= len(mesh.faces):
+        moved = []
+        for n in nodes:
+            t = succ[n]
+            if t < 0:
+                continue
+            prob[t] += prob[n]
+            prob[n] = 0.0
+            moved.append(t)
+        nodes, rounds = moved, rounds + 1
+    by_normal: dict[tuple, list] = {}
+    for f in (i for i, p in enumerate(prob) if p > 0.0):
+        key = tuple(np.around(normals[f], decimals=3))
+        if key in by_normal:
+            by_normal[key][1] += prob[f]
+        else:
+            by_normal[key] = [normals[f], prob[f]]
+    if not by_normal:
         raise ValueError("stable_poses: the mesh has no resting pose (not watertight?)")
-    return np.asarray(transforms, np.float64)[:, :3, :3], probs / probs.sum()
+    rotations = np.array([_table_frame(n) for n, _ in by_normal.values()])
+    probs = np.array([p for _, p in by_normal.values()])
+    order = np.argsort(-probs)
+    return rotations[order], probs[order] / probs[order].sum()
+
+
+def _first_contact_probability(tri: np.ndarray, com: np.ndarray) -> np.ndarray:
+    """Ω / 4π of each triangle [F, 3, 3] seen from ``com`` [3]: L'Huilier's formula,
+    tan(Ω/4) = √(tan(s/2)·tan((s−a)/2)·tan((s−b)/2)·tan((s−c)/2)), a, b, c the arcs between the
+    unit directions to the corners, s their half sum. float64[F]."""
+    d = tri - com
+    d = d / np.sqrt(_dot(d, d))[..., None]
+    a, b, c = (np.arccos(np.clip(_dot(d[:, i], d[:, j]), -1.0, 1.0))
+               for i, j in ((0, 1), (1, 2), (2, 0)))  # fmt: skip
+    s = (a + b + c) / 2.0
+    with np.errstate(invalid="ignore"):  # a degenerate face: NaN, which never rests
+        t = np.tan(s / 2) * np.tan((s - a) / 2) * np.tan((s - b) / 2) * np.tan((s - c) / 2)
+        return 1.0 / np.pi * np.arctan(np.sqrt(t))
+
+
+def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Dot products over the last axis (of size 3), summed left to right."""
+    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+
+
+def _topple_targets(hull: trimesh.Trimesh, com: np.ndarray) -> np.ndarray:
+    """The neighbour face each hull face topples onto, −1 for a stable face. int64[F].
+
+    A face is stable when the centre of mass, projected onto its plane, lies inside it
+    (barycentric coordinates ≥ 0). Otherwise it topples across the edge whose wedge — the two
+    half-planes through the face's centroid, the edge's ends and the face normal — holds the
+    projection: the first such neighbour in face-adjacency order, the last neighbour if none.
+    """
+    tri, normals, centroids = hull.triangles, hull.face_normals, hull.triangles_center
+    dist = trimesh.util.diagonal_dot(normals, com - tri[:, 0])
+    proj = com - dist[:, None] * normals
+    unstable = np.any(trimesh.triangles.points_to_barycentric(tri, proj) < 0, axis=1)
+    pairs, edges = hull.face_adjacency, hull.face_adjacency_edges
+    # both directions of every adjacency, each face's neighbours in adjacency-row order
+    face = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    other = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    row = np.concatenate([np.arange(len(pairs))] * 2)
+    keep = unstable[face]
+    face, other, row = face[keep], other[keep], row[keep]
+    order = np.lexsort((row, face))
+    face, other, row = face[order], other[order], row[order]
+    v1, v2 = hull.vertices[edges[row, 0]], hull.vertices[edges[row, 1]]
+    c, n, p = centroids[face], normals[face], proj[face]
+    flip = _dot(np.cross(v1 - c, v2 - c), n) < 0
+    v1, v2 = np.where(flip[:, None], v2, v1), np.where(flip[:, None], v1, v2)
+    inside = (_orient(c, v1, v1 + n, p) >= 0) & (_orient(c, v2 + n, v2, p) >= 0)
+    target = np.full(len(tri), -1, np.int64)
+    if not len(face):
+        return target
+    starts = np.flatnonzero(np.r_[True, face[1:] != face[:-1]])
+    for lo, hi in zip(starts, np.r_[starts[1:], len(face)], strict=True):
+        hit = np.flatnonzero(inside[lo:hi])
+        target[face[lo]] = other[lo + hit[0]] if len(hit) else other[hi - 1]
+    return target
+
+
+def _orient(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Orientation of points d [N, 3] against the planes through a, b, c [N, 3]: > 0 above,
+    < 0 below, 0 on (the 3 × 3 determinant of a − d, b − d, c − d, expanded along its first row
+    in the order of trimesh.poses' test, so ties resolve alike)."""
+    ad, bd, cd = a - d, b - d, c - d
+    return (ad[:, 0] * (bd[:, 1] * cd[:, 2] - bd[:, 2] * cd[:, 1])
+            + bd[:, 0] * (cd[:, 1] * ad[:, 2] - cd[:, 2] * ad[:, 1])
+            + cd[:, 0] * (ad[:, 1] * bd[:, 2] - ad[:, 2] * bd[:, 1]))  # fmt: skip
+
+
+def _table_frame(normal: np.ndarray) -> np.ndarray:
+    """The rotation that turns a hull face with outward ``normal`` [3] down onto the table: its
+    rows are the table frame's axes in the model frame, z = −normal. float64[3, 3]."""
+    z = -1.0 * normal
+    x = np.array([-z[1], z[0], 0.0])
+    x = np.array([1.0, 0.0, 0.0]) if np.linalg.norm(x) == 0.0 else x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.array([x, y / np.linalg.norm(y), z])
 
 
 # ----------------------------------------------------------------------------- geometry checks
