@@ -61,9 +61,8 @@ def get_config():
     # 2,000-step demo: offsets 2.8-4.1 cm for the round fruit, -0.4 cm for the banana; on that
     # checkpoint test ADD 37.3 -> 37.7, ADD-S 75.3 -> 76.1 against one pooled weight and offset).
     c.refine.update(per_class=True)
-    # 2,000 steps: the machine's slow hours train at ~2 steps/s, where 2,600 steps made the demo
-    # 25 min; 2,000 train in 16-18 min there, for test ADD 42.16 (40.73-43.40) and ADD-S 84.48
-    # against 42.85 and 85.64 after 2,600 (3,400 had taken 21.2 min at 2.4-2.9 steps/s;
-    # BENCHMARKS.md "make demo runs").
-    c.train.update(stage="both", steps=2000, log_every=10, eval_every=500, checkpoint_every=250)
+    # 1,800 steps, validated every 600: test ADD 42.05 (40.55-43.41), ADD-S 84.60, against 42.16
+    # (40.73-43.40) and 84.48 after 2,000 and 42.85, 85.64 after 2,600, for 10 % and 31 % fewer
+    # steps; the machine's slow hours train at ~1.9 steps/s (BENCHMARKS.md "make demo runs").
+    c.train.update(stage="both", steps=1800, log_every=10, eval_every=600, checkpoint_every=300)
     return c
