@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from transpose_jax import geometry, predict
+from transpose_jax.config import default_config
 from transpose_jax.data.io import DatasetError
 
 K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]], np.float32)
@@ -270,26 +271,48 @@ def test_zero_distortion_coefficients_are_accepted(tmp_path):
 
 
 def test_damaged_calibration_names_the_file_and_the_rerun(tmp_path):
+    config = default_config()
     path = tmp_path / "calibration.json"
     path.write_text('{"w1": [0.5, 0.5')  # a write cut short
     rerun = r"delete it and run the command .*--config\.train\.steps=4 "
     with pytest.raises(
         DatasetError, match=r"calibration\.json: truncated or invalid JSON .*" + rerun
     ) as e:
-        predict._calibration(None, tmp_path, 2, 4)
+        predict._calibration(config, tmp_path, 2, 4)
     assert str(path) in str(e.value)
     path.write_text(json.dumps({"w1": [0.5, 0.5], "depth_offset": [0.0, 0.1, 0.2]}))
     with pytest.raises(
         DatasetError, match=r"field 'depth_offset' is \[0\.0, 0\.1, 0\.2\], expected 1 or 2 finite"
     ):
-        predict._calibration(None, tmp_path, 2, 4)
+        predict._calibration(config, tmp_path, 2, 4)
     path.write_text(json.dumps({"w1": [0.5, 0.5]}))
     with pytest.raises(DatasetError, match=r"field 'depth_offset' is missing"):
-        predict._calibration(None, tmp_path, 2, 4)
+        predict._calibration(config, tmp_path, 2, 4)
     path.write_text(json.dumps({"w1": 0.5, "depth_offset": [0.0, 0.1]}))  # one w1 for all
-    w1, offset = predict._calibration(None, tmp_path, 2, 4)
+    w1, offset = predict._calibration(config, tmp_path, 2, 4)
     np.testing.assert_allclose(w1, [0.5, 0.5])
     np.testing.assert_allclose(offset, [0.0, 0.1])
+
+
+def test_calibration_fitted_for_another_fusion_is_refused(tmp_path):
+    """Weights fitted for one refine.fusion mean something else in the other: the file's
+    ``fusion`` field (absent in files made before the option: eq. 14's ``translation``) must be
+    the config's, and the message names both and the two ways out."""
+    config = default_config()
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({"fusion": "depth", "w1": [0.4, 0.6], "depth_offset": 0.0}))
+    with pytest.raises(
+        DatasetError,
+        match=r"field 'fusion' is 'depth', but config\.refine\.fusion is 'translation'.*"
+        r"--config\.refine\.fusion=depth.*delete it and run the command",
+    ):
+        predict._calibration(config, tmp_path, 2, 4)
+    config.refine.fusion = "depth"
+    w1, _ = predict._calibration(config, tmp_path, 2, 4)
+    np.testing.assert_allclose(w1, [0.4, 0.6])
+    path.write_text(json.dumps({"w1": [0.4, 0.6], "depth_offset": 0.0}))  # an older file
+    with pytest.raises(DatasetError, match=r"field 'fusion' is 'translation'"):
+        predict._calibration(config, tmp_path, 2, 4)
 
 
 def test_damaged_model_info_names_the_file(tmp_path):

@@ -141,6 +141,27 @@ def test_fusion_weights_obey_their_constraints():
     np.testing.assert_allclose(clipped, t1, rtol=1e-6)
 
 
+def test_depth_fusion_fuses_the_depth_on_the_patch_centres_ray():
+    """fusion="depth": z = w1·z1 + (1 − w1)·z2 and t on t1's pixel ray at that z (x, y not
+    mixed with t2's); rows without t1 stay exactly t2; the fusion name is checked."""
+    ray = np.array([[0.1, -0.05, 1.0], [-0.2, 0.1, 1.0], [0.0, 0.0, 1.0], [0.3, 0.2, 1.0]])
+    t1 = (ray * np.array([[0.5], [0.8], [1.2], [0.6]])).astype(np.float32)
+    t2 = (t1 + RNG.normal(scale=0.05, size=(4, 3))).astype(np.float32)
+    t1[3] = np.nan  # no depth here
+    w = np.array([0.0, 0.3, 1.0, 0.5], np.float32)
+    t = np.asarray(refine.fuse_translation(t1, t2, w, fusion="depth"))
+    z = w[:3] * t1[:3, 2] + (1 - w[:3]) * t2[:3, 2]
+    np.testing.assert_allclose(t[:3, 2], z, rtol=1e-6)
+    np.testing.assert_allclose(t[:3], ray[:3] * z[:, None], rtol=1e-5)  # on the ray
+    np.testing.assert_array_equal(t[3], t2[3])
+    # against eq. 14 on the whole vector: the same depth only where w1 is 0 or 1
+    whole = np.asarray(refine.fuse_translation(t1, t2, w))
+    np.testing.assert_allclose(whole[2], t[2], rtol=1e-6)
+    assert np.abs(whole[1, :2] - t[1, :2]).max() > 1e-4
+    with pytest.raises(ValueError, match=r"fusion must be one of \('translation', 'depth'\)"):
+        refine.fuse_translation(t1, t2, w, fusion="xyz")
+
+
 def test_jit_and_vmap_over_images_and_queries():
     depths = np.stack([_ramp(), _ramp()[::-1].copy() * 2.0])
     Ks = np.stack([K, K * np.array([[1.1], [1.1], [1.0]], np.float32)])
@@ -203,6 +224,10 @@ def test_calibration_formulas_by_hand():
     # least squares: Σ e2·(t2 − t1) / Σ ‖t2 − t1‖² = (9e-4 + 9e-4) / (1e-3 + 1e-3) = 0.9
     assert refine.calibrate_weights(t1, t2, gt) == pytest.approx(0.9)
     assert refine.calibrate_weights(t1, t1, gt) == pytest.approx(0.5)  # t1 = t2: undetermined
+    # fusion="depth": the z errors alone, t1's 0 against t2's 3 and 0 cm: w1 = 9e-4 / 9e-4 = 1
+    assert refine.calibrate_weights(t1, t2, gt, fusion="depth") == pytest.approx(1.0)
+    with pytest.raises(ValueError, match=r"fusion must be one of"):
+        refine.calibrate_weights(t1, t2, gt, fusion="xyz")
 
 
 def test_calibration_per_class_and_validity():

@@ -932,3 +932,28 @@ def test_resuming_past_a_damaged_newest_checkpoint(tiny, tmp_path, caplog):
     ck.close()
     assert int(state.step) == 10 and meta["step"] == 10
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
+
+
+def test_calibration_fits_the_weight_for_the_configs_fusion():
+    """calibrate_refinement fits w1 for the fusion it will serve and records it: with t1 exact
+    in depth and off across the image, and t2 the other way round, eq. 14 on the whole vector
+    mixes them, while the depth fusion takes t1's depth whole (w1 = 1)."""
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(40, 3)) * 0.05 + [0.0, 0.0, 0.6]
+    t1 = gt + np.c_[rng.normal(size=(40, 2)) * 0.02, np.zeros(40)]
+    t2 = gt + np.c_[np.zeros((40, 2)), rng.normal(size=40) * 0.02]
+    per_item = {"t1": t1[None], "t1_valid": np.ones((1, 40), bool), "t2": t2[None],
+                "t_gt": gt[None], "labels": np.zeros((1, 40), np.int32),
+                "valid": np.ones((1, 40), bool), "hit": np.ones((1, 40), bool)}  # fmt: skip
+
+    def calibrate(fusion):
+        return train_lib.calibrate_refinement(
+            lambda *_: ({}, per_item), None, iter([{}]), {}, train_lib.make_mesh(),
+            num_classes=1, per_class=False, w1=-1.0, fusion=fusion,
+        )  # fmt: skip
+
+    whole, depth = calibrate("translation"), calibrate("depth")
+    assert (whole["fusion"], depth["fusion"]) == ("translation", "depth")
+    assert 0.2 < whole["w1"] < 0.8
+    assert depth["w1"] == pytest.approx(1.0)
+    assert depth["depth_offset"] == pytest.approx(whole["depth_offset"])

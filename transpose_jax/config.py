@@ -157,6 +157,9 @@ def default_config() -> ml_collections.ConfigDict:
         window=5,  # depth window (pixels of the depth map) for the robust centre depth; 1 = paper
         w1=-1.0,  # weight of the depth translation t1; < 0 = calibrate on the validation split
         per_class=False,  # calibrate one weight per class
+        # translation: eq. 14 on the whole vector; depth: the depths alone, the point on the
+        # patch centre's ray at the fused depth (refine.FUSIONS)
+        fusion="translation",
     )
     c.eval = dict(
         score_threshold=0.0,  # detections scoring below it count as misses (0: any query counts)
@@ -358,6 +361,7 @@ CHOICES: dict[str, tuple[str, str, bool]] = {
     "data.poses": ("transpose_jax.data.synthetic", "POSES", False),
     "data.cues": ("transpose_jax.data.meshes", "CUES", False),
     "data.resize_mode": ("transpose_jax.data.pipeline", "RESIZE_MODES", False),
+    "refine.fusion": ("transpose_jax.refine", "FUSIONS", False),
     "data.overflow": ("transpose_jax.data.pipeline", "OVERFLOW_POLICIES", False),
     "data.box": ("transpose_jax.data.io", "BOX_SOURCES", False),
     "data.symmetric": ("transpose_jax.data.ycbv", "SYMMETRIC_SETS", False),

@@ -289,6 +289,7 @@ def evaluate(
         TransPose(**config.model.to_dict()) if has_detector else None,
         DepthNetwork(**config.depth.to_dict()) if has_depth else None,
         window=int(config.refine.window),
+        fusion=str(config.refine.fusion),
     )
     batch_size = int(config.eval.batch_size)
     # Every ground-truth object is scored: no cap at the training's data.max_objects, and no

@@ -49,6 +49,7 @@ def make_predict_fn(
     *,
     window: int = 5,
     top_k: int | None = None,
+    fusion: str = "translation",
 ) -> Callable[..., dict[str, jax.Array]]:
     """The full pipeline as one jitted function ``predict(variables, image, K, mask=None)``.
 
@@ -61,6 +62,7 @@ def make_predict_fn(
       window: side (depth-map pixels) of the window whose median valid depth gives t_z1; 1 is the
         paper's single centre pixel (eq. 10).
       top_k: keep the best ``top_k`` queries per image (default: all, sorted by score).
+      fusion: how t1 and t2 are fused (``refine.FUSIONS``, ``config.refine.fusion``).
     Returns:
       ``predict(variables, image [B,H,W,3] normalised, K [B,3,3], mask [B,H,W] | None)`` with
       ``variables = dict(detector=..., depth=..., w1=[C], depth_offset=[C])`` (flax variables of
@@ -91,7 +93,7 @@ def make_predict_fn(
             offset = jnp.asarray(variables["depth_offset"], jnp.float32)[labels]
             t, t1, ok = jax.vmap(
                 lambda bx, d, k, t2_i, w_i, o_i: refine.refine_translation(
-                    bx, d, k, (h, w), t2_i, w_i, window=window, depth_offset=o_i
+                    bx, d, k, (h, w), t2_i, w_i, window=window, depth_offset=o_i, fusion=fusion
                 )
             )(xyxy, depth, K, t2, w1, offset)
         k = scores.shape[1] if top_k is None else min(top_k, scores.shape[1])
@@ -384,6 +386,15 @@ def _calibration(
             raise DatasetError(f"{path}: truncated or invalid JSON ({e}); {hint}") from None
         if not isinstance(saved, Mapping):
             raise DatasetError(f"{path}: expected an object with w1 and depth_offset; {hint}")
+        fitted = saved.get("fusion", "translation")  # files before the option: eq. 14
+        if fitted != config.refine.fusion:
+            raise DatasetError(
+                f"{path}: field 'fusion' is {fitted!r}, but config.refine.fusion is "
+                f"{config.refine.fusion!r}: the weights were fitted for the other fusion. Use "
+                f"--config.refine.fusion={fitted}, or, to fit them for "
+                f"{config.refine.fusion!r}, {hint} (with --config.refine.fusion="
+                f"{config.refine.fusion})"
+            )
         values = []
         for key in ("w1", "depth_offset"):
             try:
@@ -613,6 +624,7 @@ class Predictor:
             TransPose(**config.model.to_dict()),
             DepthNetwork(**config.depth.to_dict()),
             window=int(config.refine.window),
+            fusion=str(config.refine.fusion),
         )
 
     def prepare(self, image: np.ndarray, K: np.ndarray) -> dict[str, Any]:

@@ -5,8 +5,10 @@ For each detection, the patch ψ = [B_x, B_y, H, W] (bottom-left corner, origina
 its centre pixel C_d (eq. 10) gives ``t_z1``, and the pinhole model with K turns the patch centre
 in the original image into ``t_x1``, ``t_y1`` (eq. 11–12). The refined translation fuses this
 ``t1`` with the detector's regressed ``t2``: ``t = w1 t1 + w2 t2``, ``w1 + w2 = 1``, ``w ≥ 0``
-(eq. 14). Where the depth is invalid or the patch centre falls outside the image there is no
-``t1`` and ``t`` falls back to ``t2``; the validity flag lets the caller count those.
+(eq. 14); ``fusion="depth"`` fuses the depths alone and keeps t1's pixel ray
+(:func:`fuse_translation`). Where the depth is invalid or the patch centre falls outside the
+image there is no ``t1`` and ``t`` falls back to ``t2``; the validity flag lets the caller count
+those.
 
 Pixel convention (DESIGN.md): pixel centres at integer coordinates, the top-left pixel's centre at
 (0, 0). Eq. 9 multiplies ψ by ``W_d / W_o`` and ``H_d / H_o``, which is exact in pixel-*edge*
@@ -32,6 +34,7 @@ from transpose_jax import boxes as box_ops
 from transpose_jax import geometry
 
 __all__ = [
+    "FUSIONS",
     "calibrate_depth_offset",
     "calibrate_weights",
     "centre_depth",
@@ -185,10 +188,27 @@ def _check_weight(w1: jnp.ndarray) -> jnp.ndarray:
     return w1
 
 
+#: How t1 and t2 are fused (``config.refine.fusion``): ``translation`` is eq. 14 on the whole
+#: vector; ``depth`` fuses the depths alone, ``z = w1 z1 + (1 − w1) z2``, and takes the point of
+#: the patch centre's pixel ray (which t1 lies on) at that depth.
+FUSIONS = ("translation", "depth")
+
+
 def fuse_translation(
-    t1: ArrayLike, t2: ArrayLike, w1: ArrayLike, valid: ArrayLike | None = None
+    t1: ArrayLike,
+    t2: ArrayLike,
+    w1: ArrayLike,
+    valid: ArrayLike | None = None,
+    *,
+    fusion: str = "translation",
 ) -> jnp.ndarray:
     """Eq. 14: ``t = w1 t1 + w2 t2`` with ``w2 = 1 − w1``, falling back to ``t2`` without t1.
+
+    With ``fusion="depth"`` the weight fuses the depths only: ``z = w1 t_z1 + w2 t_z2`` and
+    ``t = t1 · z / t_z1``, the point at depth z on the pixel ray through the patch centre (t1 is
+    the back-projection of that pixel, eq. 11–12). The patch centre places an object across the
+    image better than the regressed t2 does (BENCHMARKS.md, the refinement's fusion), which a
+    weight on the whole vector trades away to win depth.
 
     Args:
       t1: ``[..., 3]`` depth translation (NaN where it does not exist).
@@ -196,9 +216,14 @@ def fuse_translation(
       w1: weight of t1 in [0, 1]: a scalar, or ``[...]`` (e.g. per-class weights gathered by
         label). Concrete values outside [0, 1] raise; traced ones are clipped.
       valid: optional bool ``[...]``; rows where it is False, or where t1 is not finite, are t2.
+      fusion: one of :data:`FUSIONS`.
     Returns:
-      ``[..., 3]`` fused translation.
+      ``[..., 3]`` fused translation (m).
     """
+    if fusion not in FUSIONS:
+        raise ValueError(
+            f"refine.fuse_translation: fusion must be one of {FUSIONS}, got {fusion!r}"
+        )
     t1, t2 = jnp.asarray(t1, jnp.float32), jnp.asarray(t2, jnp.float32)
     if t1.shape[-1:] != (3,) or t2.shape[-1:] != (3,):
         raise ValueError(
@@ -206,11 +231,19 @@ def fuse_translation(
         )
     w1 = _check_weight(jnp.asarray(w1, jnp.float32))
     ok = jnp.all(jnp.isfinite(t1), axis=-1)
+    if fusion == "depth":
+        ok = ok & (t1[..., 2] > 0)
     if valid is not None:
         ok = ok & jnp.asarray(valid, bool)
     t1_safe = jnp.where(ok[..., None], t1, t2)
     w = w1[..., None]
-    return jnp.where(ok[..., None], w * t1_safe + (1.0 - w) * t2, t2)  # exactly t2 on fallback
+    if fusion == "depth":
+        z1 = jnp.where(ok, t1_safe[..., 2], 1.0)
+        z = w1 * z1 + (1.0 - w1) * t2[..., 2]
+        fused = t1_safe * (z / z1)[..., None]
+    else:
+        fused = w * t1_safe + (1.0 - w) * t2
+    return jnp.where(ok[..., None], fused, t2)  # exactly t2 on fallback
 
 
 def refine_translation(
@@ -223,15 +256,17 @@ def refine_translation(
     *,
     window: int = 1,
     depth_offset: ArrayLike = 0.0,
+    fusion: str = "translation",
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The whole refinement of one image's detections: ``(t [..., 3], t1 [..., 3], valid [...])``.
 
-    :func:`translation_from_depth` then :func:`fuse_translation`; ``~valid`` rows are ``t2``.
+    :func:`translation_from_depth` then :func:`fuse_translation` (``fusion``); ``~valid`` rows
+    are ``t2``.
     """
     t1, valid = translation_from_depth(
         box_xyxy, depth, K, image_hw, window=window, depth_offset=depth_offset, return_valid=True
     )
-    return fuse_translation(t1, t2, w1, valid), t1, valid
+    return fuse_translation(t1, t2, w1, valid, fusion=fusion), t1, valid
 
 
 def _weight(e1: np.ndarray, e2: np.ndarray, method: str) -> float | None:
@@ -258,6 +293,7 @@ def calibrate_weights(
     labels: ArrayLike | None = None,
     num_classes: int | None = None,
     method: Literal["least_squares", "inverse_error"] = "least_squares",
+    fusion: str = "translation",
 ) -> float | np.ndarray:
     """The fusion weight w1 of eq. 14 from validation errors (host-side, once after training).
 
@@ -272,6 +308,8 @@ def calibrate_weights(
       (``= (1/ē1) / (1/ē1 + 1/ē2)``).
 
     Degenerate cases (``t1 = t2`` everywhere, both errors zero) give 0.5. ``w2 = 1 − w1``.
+    With ``fusion="depth"`` (:func:`fuse_translation`) the weight fuses the depths, and is fitted
+    to the depth errors alone (the z components of e1, e2).
 
     Args:
       t1, t2, t_gt: ``[N, 3]`` metres (the matched predictions and ground truth).
@@ -279,6 +317,7 @@ def calibrate_weights(
       labels, num_classes: give both for one weight per class ``[C]``; a class without a valid
         sample takes the pooled weight.
       method: as above.
+      fusion: one of :data:`FUSIONS`, as the weight will be used.
     Returns:
       The pooled weight as a float, or float32 ``[C]`` per class. Without any valid sample the
       pooled weight is 0.0 (t2 alone).
@@ -287,6 +326,10 @@ def calibrate_weights(
         raise ValueError(
             f"refine.calibrate_weights: method must be 'least_squares' or 'inverse_error', "
             f"got {method!r}"
+        )
+    if fusion not in FUSIONS:
+        raise ValueError(
+            f"refine.calibrate_weights: fusion must be one of {FUSIONS}, got {fusion!r}"
         )
     t1, t2, t_gt = (np.asarray(a, np.float64) for a in (t1, t2, t_gt))
     if not (t1.shape == t2.shape == t_gt.shape) or t1.ndim != 2 or t1.shape[1] != 3:
@@ -298,6 +341,8 @@ def calibrate_weights(
     if valid is not None:
         ok &= np.asarray(valid, bool).reshape(-1)
     e1, e2 = t1 - t_gt, t2 - t_gt
+    if fusion == "depth":
+        e1, e2 = e1[:, 2:], e2[:, 2:]
     pooled = _weight(e1[ok], e2[ok], method)
     pooled = 0.0 if pooled is None else pooled
     if labels is None and num_classes is None:

@@ -578,14 +578,16 @@ def calibrate_refinement(
     num_classes: int,
     per_class: bool,
     w1: float,
+    fusion: str = "translation",
 ) -> dict[str, Any]:
     """The refinement's calibration on validation batches (TransPose eq. 11–14, ``refine.py``).
 
     For every detected ground-truth object (:func:`_pose_errors` pick): the surface-to-centre
     ``depth_offset`` (``refine.calibrate_depth_offset``, median of ``t_z − t_z1``), then, with t1
     shifted by it, the fusion weight ``w1`` of ``t = w1·t1 + (1 − w1)·t2``
-    (``refine.calibrate_weights``, least squares) unless ``w1 >= 0`` fixes it. One value, or one
-    per class with ``per_class``; the format ``predict.load_run`` reads from ``calibration.json``.
+    (``refine.calibrate_weights``, least squares, for the ``fusion`` it will serve) unless
+    ``w1 >= 0`` fixes it. One value, or one per class with ``per_class``; the format
+    ``predict.load_run`` reads from ``calibration.json``, which records the ``fusion``.
     """
     from transpose_jax import refine
 
@@ -604,8 +606,13 @@ def calibrate_refinement(
     off = np.asarray(offset)[labels] if per_class else float(offset)
     with np.errstate(invalid="ignore", divide="ignore"):
         t1 = t1 * ((t1[:, 2] + off) / t1[:, 2])[:, None]  # t1 is linear in its depth
-    weight = refine.calibrate_weights(t1, t2, t_gt, valid=ok, **by_class) if w1 < 0 else float(w1)
+    weight = (
+        refine.calibrate_weights(t1, t2, t_gt, valid=ok, fusion=fusion, **by_class)
+        if w1 < 0
+        else float(w1)
+    )
     return {
+        "fusion": fusion,
         "w1": np.asarray(weight).tolist(),
         "depth_offset": np.asarray(offset).tolist(),
         "objects": int(sel.sum()),
@@ -1298,6 +1305,7 @@ def train(
                         eval_step, state, every_val, models,
                         mesh, num_classes=int(config.model.num_classes),
                         per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
+                        fusion=str(config.refine.fusion),
                     )  # fmt: skip
                     if primary:
                         # atomic: a kill mid-write leaves no truncated file that a rerun
