@@ -60,7 +60,11 @@ def get_config():
     # One fusion weight and surface-to-centre depth offset per fruit (validation split of the
     # 2,000-step demo: offsets 2.8-4.1 cm for the round fruit, -0.4 cm for the banana; on that
     # checkpoint test ADD 37.3 -> 37.7, ADD-S 75.3 -> 76.1 against one pooled weight and offset).
-    c.refine.update(per_class=True)
+    # The depths alone are fused (fusion="depth"), and t is the point of the patch centre's ray at
+    # that depth: the regressed t2's lateral error is dropped. Test ADD 42.05 -> 42.55, ADD-S
+    # 84.60 -> 85.42 against the paper's eq. 14 on this checkpoint; +0.55 / +0.35 ADD on the
+    # 2,000- and 2,600-step ones (BENCHMARKS.md "make demo runs").
+    c.refine.update(per_class=True, fusion="depth")
     # 1,800 steps, validated every 600: test ADD 42.05 (40.55-43.41), ADD-S 84.60, against 42.16
     # (40.73-43.40) and 84.48 after 2,000 and 42.85, 85.64 after 2,600, for 10 % and 31 % fewer
     # steps; the machine's slow hours train at ~1.9 steps/s (BENCHMARKS.md "make demo runs").

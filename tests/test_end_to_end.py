@@ -59,8 +59,10 @@ def test_training_writes_its_artefacts(run):
         assert (workdir / name).is_file(), name
     rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert rows and all("loss" in r for r in rows if r.get("split", "train") == "train")
-    w1 = json.loads((workdir / "calibration.json").read_text())["w1"]
-    assert all(0.0 <= w <= 1.0 for w in (w1 if isinstance(w1, list) else [w1]))
+    calibration = json.loads((workdir / "calibration.json").read_text())
+    # The demo fuses the depths along the patch centre's ray, one weight per fruit.
+    assert calibration["fusion"] == "depth"
+    assert len(calibration["w1"]) == 5 and all(0.0 <= w <= 1.0 for w in calibration["w1"])
     assert any((workdir / "plots").glob("*.png"))
 
 
