@@ -14,7 +14,8 @@ C3 and 47.5 with neither change). Twice the schedule for the detector, in a run 
 (``--config.train.stage=detector --config.train.steps=32000``, 100 min beside CI runs), with a
 depth network of a 32,000-step depth run joined by ``--config.train.steps=0`` (README): refined
 test ADD 67.4, ADD-S 91.8; the detector resumed to 64,000 steps and joined the same way: ADD
-71.3, ADD-S 92.3.
+71.3, ADD-S 92.3. (All with eq. 14's fusion; the config now inherits the demo's
+``refine.fusion="depth"``: +0.20 ADD, +0.22 ADD-S on a 9,000-step detector, BENCHMARKS.md.)
 Converted DETR weights (``--config.train.init_detector=DIR``, README
 "Convert PyTorch weights") need DETR's own query and norm settings:
 ``--config.model.query_selection=learned --config.model.pre_norm=False``.

@@ -65,8 +65,8 @@ def get_config():
     # 84.60 -> 85.42 against the paper's eq. 14 on this checkpoint; +0.55 / +0.35 ADD on the
     # 2,000- and 2,600-step ones (BENCHMARKS.md "make demo runs").
     c.refine.update(per_class=True, fusion="depth")
-    # 1,800 steps, validated every 600: test ADD 42.05 (40.55-43.41), ADD-S 84.60, against 42.16
-    # (40.73-43.40) and 84.48 after 2,000 and 42.85, 85.64 after 2,600, for 10 % and 31 % fewer
-    # steps; the machine's slow hours train at ~1.9 steps/s (BENCHMARKS.md "make demo runs").
+    # 1,800 steps, validated every 600: test ADD 42.05 (40.55-43.41), ADD-S 84.60 (eq. 14's fusion;
+    # 42.55, 85.42 fusing the depths), against 42.16 (40.73-43.40) and 84.48 after 2,000 and 42.85,
+    # 85.64 after 2,600, for 10 % and 31 % fewer steps; the machine's slow hours train at ~1.9 steps/s (BENCHMARKS.md "make demo runs").
     c.train.update(stage="both", steps=1800, log_every=10, eval_every=600, checkpoint_every=300)
     return c
