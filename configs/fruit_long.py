@@ -1,4 +1,4 @@
-"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (76 min on 2 CPU cores)
+"""bin/train --config configs/fruit_long.py --workdir runs/fruit_long  (76 min on 2 CPU cores; ~2 h in slow hours)
 
 The demo's synthetic fruit and model (``fruit_synthetic.py``: 120x160, ResNet-18 at half width
 with a dilated last stage, a 2 + 2 layer pre-norm transformer, queries selected from the encoder's
