@@ -70,8 +70,12 @@ def test_schedules():
     np.testing.assert_allclose([step(0), step(49), step(50), step(99)], [1e-2, 1e-2, 1e-3, 1e-3])
     with pytest.raises(ValueError, match="schedule: 'linear' is not one of"):
         optim.learning_rate_schedule({**CFG, "schedule": "linear"}, 10)
-    with pytest.raises(ValueError, match="warmup_steps must be in"):
-        optim.learning_rate_schedule({**CFG, "warmup_steps": 10}, 10)
+    with pytest.raises(ValueError, match="warmup_steps must be >= 0, got -1"):
+        optim.learning_rate_schedule({**CFG, "warmup_steps": -1}, 10)
+    # A warmup at least as long as the run is the ramp alone (a run stopped before its warmup
+    # ended calibrates with train.steps set to the step it saved).
+    ramp = optim.learning_rate_schedule({**CFG, "warmup_steps": 10}, 5)
+    np.testing.assert_allclose([ramp(0), ramp(5)], [0.0, 5e-3], atol=1e-9)
     # A run of no step (networks assembled from other runs): lr 0, whatever the warmup.
     none = optim.learning_rate_schedule({**CFG, "warmup_steps": 10}, 0)
     np.testing.assert_array_equal([none(0), none(5)], [0.0, 0.0])

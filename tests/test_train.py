@@ -265,10 +265,12 @@ def test_nan_in_a_batch_stops_and_keeps_last_checkpoint(tiny, tmp_path):
 def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, caplog):
     """An unreadable training image mid-run: the last finished step is saved before the error
     propagates, and the rerun resumes there (or, with ``train.steps`` at that step, calibrates the
-    refinement there). An error in the calibration after the last step: the final state is
-    already saved, and the rerun only calibrates."""
+    refinement there, even when the warmup is longer than that). An error in the calibration
+    after the last step: the final state is already saved, and the rerun only calibrates."""
     config, task = tiny
-    extra = ("train.calibrate_bn=false", "train.checkpoint_every=100")
+    # warmup_steps: in the config (and so in the stopped run's config.json and the rerun's
+    # schedule) past the stop; the shared task trains without it, saving a compile.
+    extra = ("train.calibrate_bn=false", "train.checkpoint_every=100", "optimizer.warmup_steps=15")
     config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra))
     workdir = tmp_path / "run"
     broken = BrokenDataset(index=5, on_read=3)  # third epoch: steps 9..12, 4 per epoch
@@ -288,6 +290,7 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
     at_stop = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra,
                           f"train.steps={saved[0]}"))  # fmt: skip
     rows_before = (workdir / "metrics.jsonl").read_text()
+    train_lib.build_task(at_stop)  # bin/train's task: its schedule builds, the warmup unfinished
     result = train_lib.train(at_stop, workdir, task=task, datasets=_data())
     assert result["status"] == "done" and result["step"] == saved[0]
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0

@@ -103,7 +103,9 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
       cfg: ``config.optimizer`` as a dict (keys ``lr``, ``warmup_steps``, ``schedule``,
         ``decay_factor``, ``decay_at``).
       total_steps: ``config.train.steps``; 0 (a run that only assembles networks trained
-        elsewhere, ``train.init_*``) gets a learning rate of 0 whatever the warmup.
+        elsewhere, ``train.init_*``) gets a learning rate of 0 whatever the warmup. A warmup of
+        ``total_steps`` or more is the ramp alone, which the run ends before it peaks (so a
+        stopped run calibrates at any step it saved, README).
     """
     lr, warmup = float(cfg["lr"]), int(cfg["warmup_steps"])
     kind = cfg["schedule"]
@@ -115,10 +117,10 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
         raise ConfigError(f"config.train.steps must be >= 0, got {total_steps}")
     if total_steps == 0:  # a run that takes no step (networks assembled from other runs)
         return optax.constant_schedule(0.0)
-    if not 0 <= warmup < total_steps:
-        raise ConfigError(
-            f"config.optimizer.warmup_steps must be in [0, train.steps={total_steps}), got {warmup}"
-        )
+    if warmup < 0:
+        raise ConfigError(f"config.optimizer.warmup_steps must be >= 0, got {warmup}")
+    if warmup >= total_steps:  # the ramp outlasts the run (bin/train warns when it trains)
+        return optax.linear_schedule(0.0, lr, warmup)
     decay_steps = total_steps - warmup
     if kind == "cosine":
         main = optax.cosine_decay_schedule(lr, decay_steps)

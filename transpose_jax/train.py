@@ -1207,6 +1207,11 @@ def train(
                 )
         _warn_config_changes(meta.get("config", {}), config, start)
         log.info("resumed from %s at step %d of %d", ckpt.directory, start, steps)
+    warmup = int(config.optimizer.warmup_steps)
+    if start < steps <= warmup:
+        log.warning("config.optimizer.warmup_steps=%d >= config.train.steps=%d: the learning "
+                    "rate ramps for the whole run and ends at %.0f %% of config.optimizer.lr",
+                    warmup, steps, 100.0 * steps / warmup)  # fmt: skip
     if primary:  # after a successful restore: a refused resume leaves the run's own config
         write_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
     train_step = make_train_step(config, task=task, mesh=mesh)
