@@ -169,3 +169,42 @@ def test_no_readable_step_names_every_folder(tmp_path):
         ck.restore_newest_intact(_state(0))
     assert ck.all_steps() == [1, 2]  # nothing set aside when nothing restores
     ck.close()
+
+
+def test_a_damaged_step_prints_its_error_alone(tmp_path):
+    """orbax leaves a failed task or unawaited read per array of a step that fails to read,
+    each printed with its traceback when collected (30,000 lines from ``bin/evaluate`` on a
+    small run); the reader prints nothing but the error naming the folder."""
+    directory = tmp_path / "ck"
+    many = {f"a{i}": jnp.full((8, 8), float(i)) for i in range(64)}  # 64 arrays, 64 reads
+    ck = Checkpointer(directory, keep=3, async_save=False)
+    for s in (1, 2):
+        ck.save(s, {**many, "step": jnp.asarray(s)}, {"step": s})
+    ck.close()
+    for p in (directory / "2" / "state").rglob("*"):
+        if p.is_file() and p.parent.name == "d":
+            p.write_bytes(b"\0" * p.stat().st_size)
+    code = textwrap.dedent(
+        f"""
+        import gc, jax.numpy as jnp
+        from transpose_jax.checkpoint import Checkpointer, CheckpointDamaged
+        abstract = {{**{{f"a{{i}}": jnp.zeros((8, 8)) for i in range(64)}}, "step": jnp.asarray(0)}}
+        ck = Checkpointer({str(directory)!r}, keep=3, read_only=True)
+        try:
+            ck.restore(abstract)
+        except CheckpointDamaged as e:
+            print("ERROR", e)
+        step, _, _ = ck.restore_newest_intact(abstract)
+        print("RESUMED", step)
+        gc.collect()
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
+                          timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"ERROR {directory / '2'}: checkpoint step 2 cannot be read" in proc.stdout
+    assert "See full TensorStore details" not in proc.stdout  # not its multi-line spec
+    assert "RESUMED 1" in proc.stdout
+    assert "Traceback" not in proc.stderr and "never retrieved" not in proc.stderr, proc.stderr[
+        -3000:
+    ]

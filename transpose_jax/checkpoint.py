@@ -16,8 +16,12 @@ older step that restores.
 
 from __future__ import annotations
 
+import gc
 import logging
 import pathlib
+import sys
+import types
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -161,6 +165,7 @@ class Checkpointer:
         """One step's ``(state, meta)``; :class:`CheckpointMismatch` or
         :class:`CheckpointDamaged` (naming the step folder) when it cannot be read."""
         self._check_shapes(step, abstract)
+        _silence_orbax_leftovers()
         try:
             out = self._manager.restore(
                 step,
@@ -172,7 +177,9 @@ class Checkpointer:
         except Exception as e:  # orbax raises ValueError, KeyError, OSError, plain Exception
             # the shapes and tree agree with the saved metadata (or it cannot be read): the
             # step's files are what fails
-            lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+            gc.collect()  # orbax's leftovers of this read collected (and dropped) now
+            text = str(e).split("See full TensorStore details")[0]  # not its multi-line spec
+            lines = [line.strip() for line in text.splitlines() if line.strip()]
             detail = "; ".join(lines[:2])
             if len(detail) > 300:
                 detail = detail[:300] + " ..."
@@ -237,6 +244,55 @@ class Checkpointer:
         """Finish the save in flight and release the manager."""
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+def _from_orbax(exc: BaseException | None) -> bool:
+    """Whether ``exc`` is a leftover of a failed orbax read: raised in orbax's or TensorStore's
+    code, or the ``RuntimeError`` of orbax's closed event loop."""
+    if exc is None:
+        return False
+    if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+        return True
+    tb: types.TracebackType | None = exc.__traceback__
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename
+        if "/orbax/" in name or "tensorstore" in name:
+            return True
+        tb = tb.tb_next
+    return False
+
+
+class _DropOrbaxLeftovers(logging.Filter):
+    """asyncio's "... exception was never retrieved" records of orbax's reads."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not _from_orbax(record.exc_info[1] if record.exc_info else None)
+
+
+_silenced = False
+
+
+def _silence_orbax_leftovers() -> None:
+    """When a step fails to read, orbax leaves one failed task or unawaited read per array
+    behind; asyncio and the interpreter print each one's traceback when it is collected, during
+    the read and later: tens of thousands of lines that bury the one error naming the folder.
+    Installed once per process before the first read, this drops those; every other unraisable
+    exception, log record and warning goes through as before."""
+    global _silenced
+    if _silenced:
+        return
+    _silenced = True
+    previous = sys.unraisablehook
+
+    def hook(unraisable: Any) -> None:
+        if not _from_orbax(unraisable.exc_value):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(_DropOrbaxLeftovers())
+    warnings.filterwarnings(
+        "ignore", r"coroutine '_read_array_index_and_device_put' was never awaited", RuntimeWarning
+    )
 
 
 def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
