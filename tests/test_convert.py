@@ -282,3 +282,15 @@ def test_load_variables_names_a_damaged_file(tmp_path):
     (tmp_path / "w" / convert.META_FILE).write_text("[1, 2]")
     with pytest.raises(convert.ConversionError, match=r"model\.json: expected an object"):
         convert.load_variables(tmp_path / "w")
+
+
+def test_a_missing_checkpoint_is_named_before_torch_is_needed(tmp_path, monkeypatch):
+    """Without torch installed, a mistyped path still reads "not found", not "install torch"."""
+    from transpose_jax import convert
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` raises ImportError
+    with pytest.raises(convert.ConversionError, match=r"checkpoint not found: .*none\.pth"):
+        convert.load_torch_state_dict(tmp_path / "none.pth")
+    (tmp_path / "w.pth").write_bytes(b"x")
+    with pytest.raises(convert.ConversionError, match=r"convert needs torch"):
+        convert.load_torch_state_dict(tmp_path / "w.pth")

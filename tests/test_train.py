@@ -505,8 +505,9 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
 
 
 def test_run_folders_that_cannot_serve_as_init_are_named(tiny, tmp_path, caplog):
-    """A run without a checkpoint, without that network, with other network settings or other
-    classes; a converted backbone for a zero-step run (its heads would stay random)."""
+    """A mistyped folder; a run without a checkpoint, without that network, with other network
+    settings or other classes; a converted backbone for a zero-step run (its heads would stay
+    random)."""
     from transpose_jax import convert
 
     config, task = tiny
@@ -518,6 +519,8 @@ def test_run_folders_that_cannot_serve_as_init_are_named(tiny, tmp_path, caplog)
         with pytest.raises(error, match=match):
             train_lib.load_pretrained(state, {network: str(path)}, task, mesh, **kw)
 
+    with pytest.raises(FileNotFoundError, match=r"init_detector=.*long_dett': no such folder"):
+        train_lib.load_pretrained(state, {"detector": str(tmp_path / "long_dett")}, task, mesh)
     (tmp_path / "c" / "checkpoints").mkdir(parents=True)  # bin/train creates it at once
     (tmp_path / "c" / "config.json").write_text(config.to_json_best_effort())
     refused(tmp_path / "c", r"init_depth=.*c': that run has no checkpoint yet", "depth")

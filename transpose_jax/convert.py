@@ -76,13 +76,13 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     Raises:
       ConversionError: missing file, a pickle that is not plain tensors, or no state dict inside.
     """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConversionError(f"checkpoint not found: {path}")
     try:
         import torch
     except ImportError as e:  # pragma: no cover - depends on the install
         raise ConversionError("convert needs torch: pip install 'transpose_jax[convert]'") from e
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise ConversionError(f"checkpoint not found: {path}")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:

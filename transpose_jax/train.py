@@ -936,6 +936,11 @@ def load_pretrained(
         where = f"config.train.init_{name}={path!r}"
         if name not in params:
             raise config_lib.ConfigError(f"{where}: the stage trains no {name} network")
+        if not pathlib.Path(path).is_dir():
+            raise FileNotFoundError(
+                f"{where}: no such folder (a training run's --workdir, or the output folder of "
+                "bin/convert-weights)"
+            )
         if any((pathlib.Path(path) / f).exists() for f in ("checkpoints", "config.json")):
             variables, run_step = _run_variables(path, name, task.modules[name], task,
                                                  class_names)  # fmt: skip
