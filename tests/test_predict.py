@@ -118,6 +118,8 @@ def test_load_intrinsics_ros_yaml_and_bop_entry(tmp_path):
         ({"cam_K": "abc"}, "field 'cam_K' is not numeric"),
         ({"K": [[0, 0, 0], [0, 1, 0], [0, 0, 1]]}, "not a valid camera matrix"),
         ({"focal": 3}, "no camera matrix found"),
+        # a dataset's classes.json passed by mistake: numbered, but no camera entries
+        ({"1": "apple", "2": "avocado"}, "not a camera file: its numbered entries have no 'cam_K'"),
     ],
 )
 def test_load_intrinsics_errors_name_the_field(tmp_path, content, match):

@@ -264,6 +264,12 @@ def load_intrinsics(
     if K is not None:
         return _check_size(K, data, path, image_hw)
     if isinstance(data, Mapping) and data and all(str(k).isdigit() for k in data):
+        if not any(isinstance(v, Mapping) and "cam_K" in v for v in data.values()):
+            raise IntrinsicsError(
+                f"{path}: not a camera file: its numbered entries have no 'cam_K' (expected a "
+                "BOP scene_camera.json or camera.json, a ROS camera_info YAML, or a JSON with K, "
+                "camera_matrix or fx/fy/cx/cy)"
+            )
         if image_id is None and len(data) > 1:
             raise IntrinsicsError(
                 f"{path}: a scene_camera.json with {len(data)} entries; name the image by its "
