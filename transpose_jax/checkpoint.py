@@ -11,7 +11,8 @@ raises :class:`CheckpointDamaged` naming its folder. Resuming
 (:meth:`Checkpointer.restore_newest_intact`) falls back on the newest older step that restores,
 with a warning, and renames the damaged folder ``<step>.damaged``; an explicit
 :meth:`Checkpointer.restore` (evaluation, prediction, another run's init) refuses, naming the
-older step that restores.
+older step that restores. That error is all a failed read prints: the traceback orbax leaves
+behind for each array it could not read is dropped (:func:`_silence_orbax_leftovers`).
 """
 
 from __future__ import annotations
