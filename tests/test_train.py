@@ -20,80 +20,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_runs import OVERRIDES, REPO, BoxesDataset, boxes_data, stage_run
 
 from transpose_jax import losses
 from transpose_jax import train as train_lib
 from transpose_jax.checkpoint import Checkpointer
 from transpose_jax.config import load_config
 from transpose_jax.data import pipeline
-
-REPO = pathlib.Path(__file__).resolve().parents[1]
-OVERRIDES = (
-    "optimizer.schedule=constant",
-    "train.steps=20",
-    "train.checkpoint_every=5",
-    "train.log_every=5",
-    "train.eval_every=10",
-    "train.eval_batches=2",
-    "train.plot_every=10",
-)
-
-
-class BoxesDataset:
-    """``n`` 64×64 images with 1–3 coloured rectangles, poses and depth; seeded per record."""
-
-    num_classes = 5
-
-    def __init__(self, n: int = 8, seed: int = 0):
-        self.n, self.seed = n, seed
-        rng = np.random.default_rng(123)
-        self.models = dict(
-            names=[f"class{i}" for i in range(self.num_classes)],
-            points=(rng.normal(size=(self.num_classes, 64, 3)) * 0.03).astype(np.float32),
-            symmetric=np.arange(self.num_classes) % 2 == 0,
-            diameter=np.full(self.num_classes, 0.12, np.float32),
-        )
-        self.class_names = self.models["names"]
-
-    def __len__(self) -> int:
-        return self.n
-
-    def __getitem__(self, i: int) -> dict:
-        rng = np.random.default_rng([self.seed, i])
-        n = int(rng.integers(1, 4))
-        image = np.full((64, 64, 3), 40, np.uint8)
-        labels = rng.integers(0, self.num_classes, n)
-        boxes, masks = [], np.zeros((n, 64, 64), bool)
-        for j in range(n):
-            x1, y1 = rng.integers(0, 44, 2)
-            w, h = rng.integers(10, 20, 2)
-            image[y1 : y1 + h, x1 : x1 + w] = (60 + 40 * labels[j], 200 - 30 * labels[j], 120)
-            masks[:, y1 : y1 + h, x1 : x1 + w] = False  # the later rectangle covers the earlier
-            masks[j, y1 : y1 + h, x1 : x1 + w] = True
-            boxes.append([x1, y1, x1 + w - 1, y1 + h - 1])
-        q = rng.normal(size=(n, 4))
-        q /= np.linalg.norm(q, axis=-1, keepdims=True)
-        w_, x, y, z = q.T
-        R = np.stack([
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w_ * z), 2 * (x * z + w_ * y)], -1),
-            np.stack([2 * (x * y + w_ * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w_ * x)], -1),
-            np.stack([2 * (x * z - w_ * y), 2 * (y * z + w_ * x), 1 - 2 * (x * x + y * y)], -1),
-        ], 1)  # fmt: skip
-        t = np.stack([rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n),
-                      rng.uniform(0.5, 1.0, n)], -1)  # fmt: skip
-        depth = np.where(rng.random((64, 64)) < 0.8, rng.uniform(0.5, 2.0, (64, 64)), 0.0)
-        return dict(
-            id=f"boxes/{i:06d}",
-            image=image,
-            depth=depth.astype(np.float32),
-            K=np.array([[60.0, 0, 32], [0, 60.0, 32], [0, 0, 1]]),
-            labels=labels,
-            R=R,
-            t=t,
-            boxes=np.asarray(boxes, np.float64),
-            masks=masks,
-            visib_fract=np.ones(n),
-        )
 
 
 class SigintDataset(BoxesDataset):
@@ -142,10 +75,6 @@ class BrokenDataset(BoxesDataset):
         return super().__getitem__(i)
 
 
-def _data(train=None, val=None) -> dict:
-    return {"train": train or BoxesDataset(), "val": val or BoxesDataset(n=4, seed=1)}
-
-
 @pytest.fixture(scope="module")
 def tiny():
     config = load_config(REPO / "configs" / "tiny.py", OVERRIDES)
@@ -181,18 +110,18 @@ def _final_state(workdir: pathlib.Path, task, step: int):
 def test_interrupt_then_resume_equals_straight_run(tiny, two_devices, tmp_path):
     config, task = tiny  # two_devices: started here to compile alongside this test
     straight = train_lib.train(config, tmp_path / "a", task=task,
-                               datasets=_data())  # fmt: skip
+                               datasets=boxes_data())  # fmt: skip
     assert straight["status"] == "done" and straight["step"] == 20
 
     interrupted = train_lib.train(config, tmp_path / "b", task=task,
-                                  datasets=_data(SigintDataset(at=21)))  # fmt: skip
+                                  datasets=boxes_data(SigintDataset(at=21)))  # fmt: skip
     assert interrupted["status"] == "interrupted"
     stop = interrupted["step"]
     assert 0 < stop < 20
     assert Checkpointer(tmp_path / "b" / "checkpoints", keep=3).latest_step() == stop
 
     resumed = train_lib.train(config, tmp_path / "b", task=task,
-                              datasets=_data())  # fmt: skip
+                              datasets=boxes_data())  # fmt: skip
     assert resumed["status"] == "done" and resumed["step"] == 20
 
     a, meta_a = _final_state(tmp_path / "a", task, 20)
@@ -249,7 +178,7 @@ def test_nan_in_a_batch_stops_and_keeps_last_checkpoint(tiny, tmp_path):
     config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.calibrate_bn=false"))
     ds = NaNDataset(index=5, on_read=3, field="t")  # third epoch: steps 9..12, 4 per epoch
     with pytest.raises(train_lib.NonFiniteLossError) as info:
-        train_lib.train(config, tmp_path / "nan", task=task, datasets=_data(ds))
+        train_lib.train(config, tmp_path / "nan", task=task, datasets=boxes_data(ds))
     message = str(info.value)
     match = re.search(r"step (\d+): non-finite grad_norm \(every loss term is finite", message)
     assert match, message
@@ -275,7 +204,7 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
     workdir = tmp_path / "run"
     broken = BrokenDataset(index=5, on_read=3)  # third epoch: steps 9..12, 4 per epoch
     with pytest.raises(OSError, match="boxes/000005: unreadable"):
-        train_lib.train(config, workdir, task=task, datasets=_data(broken))
+        train_lib.train(config, workdir, task=task, datasets=boxes_data(broken))
     ck = Checkpointer(workdir / "checkpoints", keep=3)
     saved = ck.all_steps()
     ck.close()
@@ -291,7 +220,7 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
                           f"train.steps={saved[0]}"))  # fmt: skip
     rows_before = (workdir / "metrics.jsonl").read_text()
     train_lib.build_task(at_stop)  # bin/train's task: its schedule builds, the warmup unfinished
-    result = train_lib.train(at_stop, workdir, task=task, datasets=_data())
+    result = train_lib.train(at_stop, workdir, task=task, datasets=boxes_data())
     assert result["status"] == "done" and result["step"] == saved[0]
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
     assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained
@@ -300,13 +229,13 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
     # Validation reads each val image at steps 10 and 20; the third read is the calibration's.
     val = BrokenDataset(index=0, on_read=3, n=4, seed=1)
     with pytest.raises(OSError, match="boxes/000000: unreadable"):
-        train_lib.train(config, workdir, task=task, datasets=_data(val=val))
+        train_lib.train(config, workdir, task=task, datasets=boxes_data(val=val))
     assert not (workdir / "calibration.json").exists()
     ck = Checkpointer(workdir / "checkpoints", keep=3)
     assert ck.latest_step() == 20
     ck.close()
     rows_before = (workdir / "metrics.jsonl").read_text()
-    result = train_lib.train(config, workdir, task=task, datasets=_data())
+    result = train_lib.train(config, workdir, task=task, datasets=boxes_data())
     assert result["status"] == "done" and result["step"] == 20
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
     assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained again
@@ -405,7 +334,7 @@ def test_sigterm_requests_a_save_like_ctrl_c():
 def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
     config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, f"train.{key}={value}"))
     with pytest.raises(train_lib.config_lib.ConfigError, match=f"config.train.{key}={value}"):
-        train_lib.train(config, tmp_path / "run", task=tiny[1], datasets=_data())
+        train_lib.train(config, tmp_path / "run", task=tiny[1], datasets=boxes_data())
     assert not (tmp_path / "run").exists()
 
 
@@ -429,37 +358,8 @@ def test_weights_for_a_network_the_stage_does_not_train_are_refused(tmp_path):
     config = load_config(REPO / "configs" / "tiny.py", overrides)
     message = "train.init_depth='weights/resnet18': config.train.stage='detector' trains no depth"
     with pytest.raises(train_lib.config_lib.ConfigError, match=re.escape(message)):
-        train_lib.train(config, tmp_path / "run", datasets=_data())
+        train_lib.train(config, tmp_path / "run", datasets=boxes_data())
     assert not (tmp_path / "run").exists()
-
-
-def _saved_run(workdir: pathlib.Path, config, state, names=None) -> pathlib.Path:
-    """A run folder as bin/train leaves it: ``config.json``, ``models.json`` (the class names of
-    BoxesDataset, or ``names``) and one checkpoint of ``state``."""
-    from transpose_jax import predict
-
-    workdir.mkdir(parents=True)
-    (workdir / "config.json").write_text(config.to_json_best_effort())
-    models = BoxesDataset().models
-    predict.save_model_info(workdir, {**models, "names": names or models["names"]})
-    ck = Checkpointer(workdir / "checkpoints", keep=1, async_save=False)
-    ck.save(int(state.step), state, {"step": int(state.step)})
-    ck.close()
-    return workdir
-
-
-def _stage_run(workdir: pathlib.Path, stage: str, shift: float, names=None):
-    """A ``stage`` run whose parameters are a fresh init shifted by ``shift`` (batch stats by
-    ``|shift|``), at step 40: ``(folder, host state)``."""
-    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, f"train.stage={stage}"))
-    task = train_lib.build_task(config)
-    fresh = jax.device_get(train_lib.init_state(task, train_lib.make_mesh()))
-    state = fresh.replace(
-        params=jax.tree.map(lambda x: x + shift, fresh.params),
-        batch_stats=jax.tree.map(lambda x: x + abs(shift), fresh.batch_stats),
-        step=np.int32(40),
-    )
-    return _saved_run(workdir, config, state, names), state
 
 
 def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
@@ -470,12 +370,12 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
     from transpose_jax import predict
 
     _, task = tiny
-    det, det_state = _stage_run(tmp_path / "det", "detector", 0.01)
-    dep, dep_state = _stage_run(tmp_path / "dep", "depth", -0.02)
+    det, det_state = stage_run(tmp_path / "det", "detector", 0.01)
+    dep, dep_state = stage_run(tmp_path / "dep", "depth", -0.02)
     assemble = (*OVERRIDES, "train.steps=0", f"train.init_detector={det}",
                 f"train.init_depth={dep}")  # fmt: skip
     config0 = load_config(REPO / "configs" / "tiny.py", assemble)
-    result = train_lib.train(config0, tmp_path / "ab", task=task, datasets=_data())
+    result = train_lib.train(config0, tmp_path / "ab", task=task, datasets=boxes_data())
     assert result["status"] == "done" and result["step"] == 0
     calibration = json.loads((tmp_path / "ab" / "calibration.json").read_text())
     assert calibration["objects"] > 0
@@ -488,80 +388,20 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
     np.testing.assert_allclose(np.asarray(loaded["w1"]), calibration["w1"], rtol=1e-6)
     # Running the command again finds the run done: nothing trained, nothing calibrated again.
     before = (tmp_path / "ab" / "calibration.json").stat().st_mtime_ns
-    assert train_lib.train(config0, tmp_path / "ab", task=task, datasets=_data())["step"] == 0
+    assert train_lib.train(config0, tmp_path / "ab", task=task, datasets=boxes_data())["step"] == 0
     assert (tmp_path / "ab" / "calibration.json").stat().st_mtime_ns == before
     other = load_config(REPO / "configs" / "tiny.py", (*assemble[:-1], f"train.init_depth={det}"))
     with pytest.raises(
         train_lib.config_lib.ConfigError,
         match=r"already holds networks assembled from config.train.init_depth=",
     ):
-        train_lib.train(other, tmp_path / "ab", task=task, datasets=_data())
+        train_lib.train(other, tmp_path / "ab", task=task, datasets=boxes_data())
     # A run's own folder as its init is refused before anything is written.
     own = load_config(REPO / "configs" / "tiny.py",
                       (*OVERRIDES, f"train.init_depth={tmp_path / 'new'}"))  # fmt: skip
     with pytest.raises(train_lib.config_lib.ConfigError, match=r"is this run's own --workdir"):
-        train_lib.train(own, tmp_path / "new", task=task, datasets=_data())
+        train_lib.train(own, tmp_path / "new", task=task, datasets=boxes_data())
     assert not (tmp_path / "new").exists()
-
-
-def test_run_folders_that_cannot_serve_as_init_are_named(tiny, tmp_path, caplog):
-    """A mistyped folder; a run without a checkpoint, without that network, with other network
-    settings or other classes; a converted backbone for a zero-step run (its heads would stay
-    random)."""
-    from transpose_jax import convert
-
-    config, task = tiny
-    mesh = train_lib.make_mesh()
-    state = train_lib.init_state(task, mesh)
-    error = train_lib.config_lib.ConfigError
-
-    def refused(path, match, network="detector", **kw):
-        with pytest.raises(error, match=match):
-            train_lib.load_pretrained(state, {network: str(path)}, task, mesh, **kw)
-
-    with pytest.raises(FileNotFoundError, match=r"init_detector=.*long_dett': no such folder"):
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "long_dett")}, task, mesh)
-    (tmp_path / "c" / "checkpoints").mkdir(parents=True)  # bin/train creates it at once
-    (tmp_path / "c" / "config.json").write_text(config.to_json_best_effort())
-    refused(tmp_path / "c", r"init_depth=.*c': that run has no checkpoint yet", "depth")
-    depth_only = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=depth"))
-    (tmp_path / "d" / "checkpoints").mkdir(parents=True)
-    (tmp_path / "d" / "config.json").write_text(depth_only.to_json_best_effort())
-    ck = Checkpointer(tmp_path / "d" / "checkpoints", keep=1, async_save=False)
-    ck.save(1, {"x": np.zeros(1)}, {})
-    ck.close()
-    refused(
-        tmp_path / "d",
-        r"d': that run trained no detector network \(its config.train.stage='depth'\)",
-    )
-    other = load_config(REPO / "configs" / "tiny.py",
-                        (*OVERRIDES, "model.rotation_frame=allocentric"))  # fmt: skip
-    (tmp_path / "e").mkdir()
-    (tmp_path / "e" / "config.json").write_text(other.to_json_best_effort())
-    (tmp_path / "d" / "checkpoints").rename(tmp_path / "e" / "checkpoints")
-    refused(
-        tmp_path / "e", r"config.model.rotation_frame='allocentric' where this config has 'camera'"
-    )
-    names = ["c0", "c1", "c2", "c3", "c4"]
-    fruit, _ = _stage_run(tmp_path / "f", "detector", 0.0, names=names)
-    refused(fruit, r"trained on the classes \['c0', .*this config's data has \['class0'",
-            class_names=BoxesDataset().models["names"])  # fmt: skip
-    bigger = load_config(
-        REPO / "configs" / "tiny.py",
-        (*OVERRIDES, "train.stage=detector", "data.image_size=(64, 96)"),
-    )
-    (tmp_path / "g").mkdir()
-    (tmp_path / "g" / "config.json").write_text(bigger.to_json_best_effort())
-    (fruit / "checkpoints").rename(tmp_path / "g" / "checkpoints")
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "g")}, task, mesh)
-    assert "that run trained at data.image_size=(64, 96), this config has (64, 64)" in caplog.text
-    params, stats = jax.device_get((state.params, state.batch_stats))
-    backbone = {"params": params["depth"]["backbone"], "batch_stats": stats["depth"]["backbone"]}
-    convert.save_variables(tmp_path / "r18", backbone, {"model": "ResNet", "kwargs": {}})
-    refused(tmp_path / "r18", r"init_depth=.*r18' fills \d+ of the depth network's \d+ tensors, "
-            r"and config.train.steps=0 trains none", "depth", complete=True)  # fmt: skip
-    train_lib.load_pretrained(state, {"depth": str(tmp_path / "r18")}, task, mesh)  # to train
 
 
 def test_zero_steps_need_every_network_given(tmp_path):
@@ -569,7 +409,7 @@ def test_zero_steps_need_every_network_given(tmp_path):
     config = load_config(REPO / "configs" / "tiny.py", overrides)
     message = "config.train.steps=0 trains nothing: it assembles the networks of"
     with pytest.raises(train_lib.config_lib.ConfigError, match=message) as info:
-        train_lib.train(config, tmp_path / "run", datasets=_data())
+        train_lib.train(config, tmp_path / "run", datasets=boxes_data())
     assert "config.train.init_depth is empty" in str(info.value)
     assert not (tmp_path / "run").exists()
 
@@ -614,11 +454,11 @@ def test_class_count_and_object_count_against_the_model(tiny, tmp_path):
 
     with pytest.raises(train_lib.config_lib.ConfigError,
                        match=r"'train'.* 3 classes .*config.model.num_classes=5"):  # fmt: skip
-        train_lib.train(config, tmp_path / "a", task=task, datasets=_data(ThreeClasses()))
+        train_lib.train(config, tmp_path / "a", task=task, datasets=boxes_data(ThreeClasses()))
     config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "data.max_objects=7"))
     message = r"config.data.max_objects=7 exceeds config.model.num_queries=6"
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
-        train_lib.train(config, tmp_path / "b", task=task, datasets=_data())
+        train_lib.train(config, tmp_path / "b", task=task, datasets=boxes_data())
 
 
 @pytest.mark.parametrize("split", ["train", "val"])
@@ -636,7 +476,7 @@ def test_a_split_without_a_target_object_is_refused(tiny, tmp_path, split):
         rf"the {split} split \(config.data.splits\[{index}\]=.*\) has 8 images but no target "
         r"object: .*config.data.obj_ids=None .*config.data.min_visib_fract=0.0"
     )
-    datasets = {**_data(), split: NoTargets()}
+    datasets = {**boxes_data(), split: NoTargets()}
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
         train_lib.train(config, tmp_path / "run", task=task, datasets=datasets)
     assert not (tmp_path / "run").exists()
@@ -649,7 +489,8 @@ def test_a_split_smaller_than_a_batch_is_refused(tiny, tmp_path, split):
     index = ["train", "val"].index(split)
     message = rf"config.data.splits\[{index}\].* 1 images.*batch_size=2"
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
-        train_lib.train(config, tmp_path / "run", task=task, datasets={**_data(), split: small})
+        datasets = {**boxes_data(), split: small}
+        train_lib.train(config, tmp_path / "run", task=task, datasets=datasets)
     assert not (tmp_path / "run").exists()
 
 
@@ -676,7 +517,7 @@ def test_resuming_with_other_data_settings_names_them(tiny, tmp_path):
     ckpt.save(3, state, {"step": 3, "data": saved, "config": {}})
     message = r"cannot resume .*run/checkpoints: .*batch_size=4.*config.data.batch_size"
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
-        train_lib.train(config, tmp_path / "run", task=task, datasets=_data())
+        train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
 
 
 def test_nan_pixel_reaches_the_step_metrics(tiny):
@@ -785,66 +626,6 @@ def test_tensorboard_without_a_writer_names_the_flag():
         tensorboard_writer("unused")
 
 
-def test_load_pretrained_backbone_and_errors(tiny, tmp_path):
-    """A converted ResNet (bin/convert-weights output) fills the detector's backbone only."""
-    from transpose_jax import convert
-
-    _, task = tiny
-    mesh = train_lib.make_mesh()
-    state = train_lib.init_state(task, mesh)
-    params, stats = jax.device_get((state.params, state.batch_stats))
-    backbone = {
-        "params": jax.tree.map(lambda x: x + 1.0, params["detector"]["backbone"]),
-        "batch_stats": jax.tree.map(lambda x: x * 2.0, stats["detector"]["backbone"]),
-    }
-    convert.save_variables(tmp_path / "r18", backbone, {"model": "ResNet", "kwargs": {}})
-    loaded = train_lib.load_pretrained(state, {"detector": str(tmp_path / "r18"), "depth": ""},
-                                       task, mesh)  # fmt: skip
-    new_params, new_stats = jax.device_get((loaded.params, loaded.batch_stats))
-    for a, b in zip(jax.tree.leaves(new_params["detector"]["backbone"]),
-                    jax.tree.leaves(backbone["params"]), strict=True):  # fmt: skip
-        np.testing.assert_array_equal(a, b)
-    for a, b in zip(jax.tree.leaves(new_stats["detector"]["backbone"]),
-                    jax.tree.leaves(backbone["batch_stats"]), strict=True):  # fmt: skip
-        np.testing.assert_array_equal(a, b)
-    for net in ("depth", "detector"):
-        rest = {k: v for k, v in new_params[net].items() if net == "depth" or k != "backbone"}
-        want = {k: v for k, v in params[net].items() if net == "depth" or k != "backbone"}
-        for a, b in zip(jax.tree.leaves(rest), jax.tree.leaves(want), strict=True):
-            np.testing.assert_array_equal(a, b)
-
-    backbone["params"]["conv1"]["kernel"] = np.zeros((3, 3, 3, 8), np.float32)
-    convert.save_variables(tmp_path / "bad", backbone, {"model": "ResNet", "kwargs": {}})
-    with pytest.raises(ValueError, match=r"params/backbone/conv1/kernel is \(3, 3, 3, 8\)"):
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "bad")}, task, mesh)
-    # DETR-DC5 weights (same shapes) into an undilated detector, or the reverse: named, refused;
-    # an ImageNet ResNet fills a backbone with or without DC5.
-    dilated = not task.modules["detector"].dilation
-    convert.save_variables(tmp_path / "dc5", backbone,
-                           {"model": "TransPose", "kwargs": {"dilation": dilated}})  # fmt: skip
-    with pytest.raises(ValueError, match=f"dilation={dilated}, but config.model.dilation="):
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "dc5")}, task, mesh)
-    good, _ = convert.load_variables(tmp_path / "r18")
-    convert.save_variables(tmp_path / "r18_dc5", good,
-                           {"model": "ResNet", "kwargs": {"dilation": dilated}})  # fmt: skip
-    train_lib.load_pretrained(state, {"detector": str(tmp_path / "r18_dc5")}, task, mesh)
-
-
-def test_detr_weights_into_encoder_queries_name_the_setting(tmp_path):
-    """DETR's ``query_embed`` has no counterpart with encoder query selection: the error says so."""
-    from transpose_jax import convert
-
-    options = ["train.stage=detector", "model.query_selection=encoder", "model.dilation=True"]
-    config = load_config(REPO / "configs" / "tiny.py", [*OVERRIDES, *options])
-    task = train_lib.build_task(config)
-    mesh = train_lib.make_mesh()
-    state = train_lib.init_state(task, mesh)
-    detr = {"params": {"query_embed": {"embedding": np.zeros((6, 32), np.float32)}}}
-    convert.save_variables(tmp_path / "detr", detr, {"model": "TransPose", "kwargs": {}})
-    with pytest.raises(ValueError, match=r"need --config\.model\.query_selection=learned"):
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
-
-
 def test_validation_gives_each_instance_of_a_class_its_own_query():
     # Two apples (class 0) in one image; query 0 sits on the second, query 1 on the first, query 2
     # predicts class 1. Validation must pair them as bin/evaluate does, each apple its own query.
@@ -874,13 +655,13 @@ def test_validation_gives_each_instance_of_a_class_its_own_query():
     assert errors["hit"][0].tolist() == [True, True, False]
 
 
-def test_converted_weights_of_another_shape_name_the_flag_and_the_fix(tiny, tmp_path):
-    """Converted weights that do not fit (a ResNet-18 of width 64 into tiny's width-8 depth
-    network, DETR converted for another class count): a ConfigError naming the flag, the
-    tensor, both shapes and what to change, refused before the run folder is made."""
+def test_converted_weights_of_another_shape_are_refused_before_the_run_folder(tiny, tmp_path):
+    """A ResNet-18 of width 64 into tiny's width-8 depth network: ``train`` raises a ConfigError
+    naming the flag, the tensor, both shapes and what to change, before the run folder is made
+    (test_pretrained has the other refusals)."""
     from transpose_jax import convert
 
-    config, task = tiny
+    _, task = tiny
     error = train_lib.config_lib.ConfigError
     wide = {"params": {"conv1": {"kernel": np.zeros((7, 7, 3, 64), np.float32)}}}
     resnet = {"model": "ResNet", "kwargs": {"depth": 18, "width": 64, "dilation": False}}
@@ -888,29 +669,12 @@ def test_converted_weights_of_another_shape_name_the_flag_and_the_fix(tiny, tmp_
     run = load_config(REPO / "configs" / "tiny.py",
                       (*OVERRIDES, f"train.init_depth={tmp_path / 'r18'}"))  # fmt: skip
     with pytest.raises(error) as info:
-        train_lib.train(run, tmp_path / "run", task=task, datasets=_data())
+        train_lib.train(run, tmp_path / "run", task=task, datasets=boxes_data())
     message = str(info.value)
     assert message.startswith(f"config.train.init_depth='{tmp_path / 'r18'}': "), message
     assert "params/backbone/conv1/kernel is (7, 7, 3, 64) in those weights, (7, 7, 3, 8)" in message
     assert "config.depth.backbone_width=8: set --config.depth.backbone_width=64" in message
     assert not (tmp_path / "run").exists()  # no checkpoints/ or models.json left behind
-
-    mesh = train_lib.make_mesh()
-    state = train_lib.init_state(task, mesh)
-    head = jax.device_get(state.params)["detector"]["class_embed"]
-    d = head["kernel"].shape[0]
-    detr = {"params": {"class_embed": {"kernel": np.zeros((d, 4), np.float32),
-                                       "bias": np.zeros(4, np.float32)}}}  # fmt: skip
-    meta = {"model": "TransPose", "kwargs": {"num_classes": 3}}
-    convert.save_variables(tmp_path / "detr", detr, meta)
-    with pytest.raises(error, match=r"init_detector=.*detr': params/class_embed/\w+ is") as info:
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
-    assert "bin/convert-weights --num-classes 5" in str(info.value)
-    assert f"config.model.num_classes={config.model.num_classes}" in str(info.value)
-
-    (tmp_path / "detr" / convert.VARIABLES_FILE).write_bytes(b"\x93\x01")  # truncated
-    with pytest.raises(error, match=r"init_detector=.*detr': .*variables\.msgpack: not a"):
-        train_lib.load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
 
 
 def test_resuming_past_a_damaged_newest_checkpoint(tiny, tmp_path, caplog):
@@ -920,13 +684,13 @@ def test_resuming_past_a_damaged_newest_checkpoint(tiny, tmp_path, caplog):
     extra = ("train.steps=10", "train.eval_every=0", "train.calibrate_bn=false")
     config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra))
     workdir = tmp_path / "run"
-    assert train_lib.train(config, workdir, task=task, datasets=_data())["step"] == 10
+    assert train_lib.train(config, workdir, task=task, datasets=boxes_data())["step"] == 10
     for p in (workdir / "checkpoints" / "10" / "state").rglob("*"):
         if p.is_file() and p.parent.name == "d":
             p.write_bytes(b"\0" * p.stat().st_size)
     (workdir / "calibration.json").unlink()
     with caplog.at_level(logging.WARNING, logger="transpose_jax.checkpoint"):
-        result = train_lib.train(config, workdir, task=task, datasets=_data())
+        result = train_lib.train(config, workdir, task=task, datasets=boxes_data())
     assert result["status"] == "done" and result["step"] == 10
     damaged = workdir / "checkpoints" / "10"
     assert f"{damaged}: checkpoint step 10 cannot be read" in caplog.text, caplog.text

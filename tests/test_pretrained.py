@@ -1,0 +1,170 @@
+"""Starting networks from converted weights or from other runs (``pretrained.load_pretrained``).
+
+Each refusal names ``config.train.init_<network>`` and what to change; what loads lands in the
+right tensors and nowhere else. The task is configs/tiny.py's, as in test_train.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import jax
+import numpy as np
+import pytest
+from tiny_runs import OVERRIDES, REPO, BoxesDataset, stage_run
+
+from transpose_jax import train as train_lib
+from transpose_jax.checkpoint import Checkpointer
+from transpose_jax.config import ConfigError, load_config
+from transpose_jax.pretrained import load_pretrained
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    config = load_config(REPO / "configs" / "tiny.py", OVERRIDES)
+    return config, train_lib.build_task(config)
+
+
+def test_run_folders_that_cannot_serve_as_init_are_named(tiny, tmp_path, caplog):
+    """A mistyped folder; a run without a checkpoint, without that network, with other network
+    settings or other classes; a converted backbone for a zero-step run (its heads would stay
+    random)."""
+    from transpose_jax import convert
+
+    config, task = tiny
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    error = ConfigError
+
+    def refused(path, match, network="detector", **kw):
+        with pytest.raises(error, match=match):
+            load_pretrained(state, {network: str(path)}, task, mesh, **kw)
+
+    with pytest.raises(FileNotFoundError, match=r"init_detector=.*long_dett': no such folder"):
+        load_pretrained(state, {"detector": str(tmp_path / "long_dett")}, task, mesh)
+    (tmp_path / "c" / "checkpoints").mkdir(parents=True)  # bin/train creates it at once
+    (tmp_path / "c" / "config.json").write_text(config.to_json_best_effort())
+    refused(tmp_path / "c", r"init_depth=.*c': that run has no checkpoint yet", "depth")
+    depth_only = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=depth"))
+    (tmp_path / "d" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "d" / "config.json").write_text(depth_only.to_json_best_effort())
+    ck = Checkpointer(tmp_path / "d" / "checkpoints", keep=1, async_save=False)
+    ck.save(1, {"x": np.zeros(1)}, {})
+    ck.close()
+    refused(
+        tmp_path / "d",
+        r"d': that run trained no detector network \(its config.train.stage='depth'\)",
+    )
+    other = load_config(REPO / "configs" / "tiny.py",
+                        (*OVERRIDES, "model.rotation_frame=allocentric"))  # fmt: skip
+    (tmp_path / "e").mkdir()
+    (tmp_path / "e" / "config.json").write_text(other.to_json_best_effort())
+    (tmp_path / "d" / "checkpoints").rename(tmp_path / "e" / "checkpoints")
+    refused(
+        tmp_path / "e", r"config.model.rotation_frame='allocentric' where this config has 'camera'"
+    )
+    names = ["c0", "c1", "c2", "c3", "c4"]
+    fruit, _ = stage_run(tmp_path / "f", "detector", 0.0, names=names)
+    refused(fruit, r"trained on the classes \['c0', .*this config's data has \['class0'",
+            class_names=BoxesDataset().models["names"])  # fmt: skip
+    bigger = load_config(
+        REPO / "configs" / "tiny.py",
+        (*OVERRIDES, "train.stage=detector", "data.image_size=(64, 96)"),
+    )
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "config.json").write_text(bigger.to_json_best_effort())
+    (fruit / "checkpoints").rename(tmp_path / "g" / "checkpoints")
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.pretrained"):
+        load_pretrained(state, {"detector": str(tmp_path / "g")}, task, mesh)
+    assert "that run trained at data.image_size=(64, 96), this config has (64, 64)" in caplog.text
+    params, stats = jax.device_get((state.params, state.batch_stats))
+    backbone = {"params": params["depth"]["backbone"], "batch_stats": stats["depth"]["backbone"]}
+    convert.save_variables(tmp_path / "r18", backbone, {"model": "ResNet", "kwargs": {}})
+    refused(tmp_path / "r18", r"init_depth=.*r18' fills \d+ of the depth network's \d+ tensors, "
+            r"and config.train.steps=0 trains none", "depth", complete=True)  # fmt: skip
+    load_pretrained(state, {"depth": str(tmp_path / "r18")}, task, mesh)  # to train
+
+
+def test_load_pretrained_backbone_and_errors(tiny, tmp_path):
+    """A converted ResNet (bin/convert-weights output) fills the detector's backbone only."""
+    from transpose_jax import convert
+
+    _, task = tiny
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    params, stats = jax.device_get((state.params, state.batch_stats))
+    backbone = {
+        "params": jax.tree.map(lambda x: x + 1.0, params["detector"]["backbone"]),
+        "batch_stats": jax.tree.map(lambda x: x * 2.0, stats["detector"]["backbone"]),
+    }
+    convert.save_variables(tmp_path / "r18", backbone, {"model": "ResNet", "kwargs": {}})
+    loaded = load_pretrained(state, {"detector": str(tmp_path / "r18"), "depth": ""},
+                                       task, mesh)  # fmt: skip
+    new_params, new_stats = jax.device_get((loaded.params, loaded.batch_stats))
+    for a, b in zip(jax.tree.leaves(new_params["detector"]["backbone"]),
+                    jax.tree.leaves(backbone["params"]), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(new_stats["detector"]["backbone"]),
+                    jax.tree.leaves(backbone["batch_stats"]), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    for net in ("depth", "detector"):
+        rest = {k: v for k, v in new_params[net].items() if net == "depth" or k != "backbone"}
+        want = {k: v for k, v in params[net].items() if net == "depth" or k != "backbone"}
+        for a, b in zip(jax.tree.leaves(rest), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+    backbone["params"]["conv1"]["kernel"] = np.zeros((3, 3, 3, 8), np.float32)
+    convert.save_variables(tmp_path / "bad", backbone, {"model": "ResNet", "kwargs": {}})
+    with pytest.raises(ValueError, match=r"params/backbone/conv1/kernel is \(3, 3, 3, 8\)"):
+        load_pretrained(state, {"detector": str(tmp_path / "bad")}, task, mesh)
+    # DETR-DC5 weights (same shapes) into an undilated detector, or the reverse: named, refused;
+    # an ImageNet ResNet fills a backbone with or without DC5.
+    dilated = not task.modules["detector"].dilation
+    convert.save_variables(tmp_path / "dc5", backbone,
+                           {"model": "TransPose", "kwargs": {"dilation": dilated}})  # fmt: skip
+    with pytest.raises(ValueError, match=f"dilation={dilated}, but config.model.dilation="):
+        load_pretrained(state, {"detector": str(tmp_path / "dc5")}, task, mesh)
+    good, _ = convert.load_variables(tmp_path / "r18")
+    convert.save_variables(tmp_path / "r18_dc5", good,
+                           {"model": "ResNet", "kwargs": {"dilation": dilated}})  # fmt: skip
+    load_pretrained(state, {"detector": str(tmp_path / "r18_dc5")}, task, mesh)
+
+
+def test_detr_weights_into_encoder_queries_name_the_setting(tmp_path):
+    """DETR's ``query_embed`` has no counterpart with encoder query selection: the error says so."""
+    from transpose_jax import convert
+
+    options = ["train.stage=detector", "model.query_selection=encoder", "model.dilation=True"]
+    config = load_config(REPO / "configs" / "tiny.py", [*OVERRIDES, *options])
+    task = train_lib.build_task(config)
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    detr = {"params": {"query_embed": {"embedding": np.zeros((6, 32), np.float32)}}}
+    convert.save_variables(tmp_path / "detr", detr, {"model": "TransPose", "kwargs": {}})
+    with pytest.raises(ValueError, match=r"need --config\.model\.query_selection=learned"):
+        load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
+
+
+def test_converted_detr_of_another_class_count_names_the_flag(tiny, tmp_path):
+    """DETR converted for another class count: the tensor, both shapes, the bin/convert-weights
+    flag and the config key; a truncated converted file is named too."""
+    from transpose_jax import convert
+
+    config, task = tiny
+    error = ConfigError
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    head = jax.device_get(state.params)["detector"]["class_embed"]
+    d = head["kernel"].shape[0]
+    detr = {"params": {"class_embed": {"kernel": np.zeros((d, 4), np.float32),
+                                       "bias": np.zeros(4, np.float32)}}}  # fmt: skip
+    meta = {"model": "TransPose", "kwargs": {"num_classes": 3}}
+    convert.save_variables(tmp_path / "detr", detr, meta)
+    with pytest.raises(error, match=r"init_detector=.*detr': params/class_embed/\w+ is") as info:
+        load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
+    assert "bin/convert-weights --num-classes 5" in str(info.value)
+    assert f"config.model.num_classes={config.model.num_classes}" in str(info.value)
+
+    (tmp_path / "detr" / convert.VARIABLES_FILE).write_bytes(b"\x93\x01")  # truncated
+    with pytest.raises(error, match=r"init_detector=.*detr': .*variables\.msgpack: not a"):
+        load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
