@@ -249,10 +249,13 @@ class Checkpointer:
 
 def _from_orbax(exc: BaseException | None) -> bool:
     """Whether ``exc`` is a leftover of a failed orbax read: raised in orbax's or TensorStore's
-    code, or the ``RuntimeError`` of orbax's closed event loop."""
+    code, a TensorStore error (its message carries the ``tensorstore_spec``; raised in C++, it
+    may have no Python frame of either), or the ``RuntimeError`` of orbax's closed event loop."""
     if exc is None:
         return False
     if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+        return True
+    if "tensorstore_spec" in str(exc):
         return True
     tb: types.TracebackType | None = exc.__traceback__
     while tb is not None:
@@ -277,8 +280,11 @@ def _silence_orbax_leftovers() -> None:
     """When a step fails to read, orbax leaves one failed task or unawaited read per array
     behind; asyncio and the interpreter print each one's traceback when it is collected, during
     the read and later: tens of thousands of lines that bury the one error naming the folder.
-    Installed once per process before the first read, this drops those; every other unraisable
-    exception, log record and warning goes through as before."""
+    Installed once per process before the first read, this drops those from the unraisable hook,
+    asyncio's log and the never-awaited warning; every other unraisable exception, log record and
+    warning goes through as before. Left: now and then (about one read in twenty here) a read
+    that finishes after orbax closed its event loop has TensorStore's C++ callback print one
+    "RuntimeError: Event loop is closed" traceback to stderr itself, past every Python hook."""
     global _silenced
     if _silenced:
         return
@@ -292,7 +298,10 @@ def _silence_orbax_leftovers() -> None:
     sys.unraisablehook = hook
     logging.getLogger("asyncio").addFilter(_DropOrbaxLeftovers())
     warnings.filterwarnings(
-        "ignore", r"coroutine '_read_array_index_and_device_put' was never awaited", RuntimeWarning
+        "ignore",
+        r"coroutine '(_read_array_index_and_device_put|Store\._get_array_metadatas)' was never "
+        "awaited",
+        RuntimeWarning,
     )
 
 
