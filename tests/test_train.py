@@ -211,10 +211,10 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
     assert len(saved) == 1 and 8 <= saved[0] <= 11, saved  # no periodic save before step 100
 
     # Evaluating the stopped run says how to calibrate it at its step, and that command does it.
-    from transpose_jax import predict
+    from transpose_jax import run_files
 
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.predict"):
-        predict.load_run(config, workdir)
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.run_files"):
+        run_files.load_run(config, workdir)
     assert f"--config.train.steps={saved[0]}" in caplog.text, caplog.text
     at_stop = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra,
                           f"train.steps={saved[0]}"))  # fmt: skip
@@ -295,7 +295,7 @@ def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):
     """Inference computes no loss: a run whose saved config weighs a term of the user's own loads
     without it. A config of other networks is refused naming the checkpoint and the fix; a
     wrong workdir is refused before anything is written."""
-    from transpose_jax import predict
+    from transpose_jax import run_files
     from transpose_jax.checkpoint import CheckpointMismatch
     from transpose_jax.config import load_run_config
 
@@ -309,15 +309,15 @@ def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):
     ckpt.close()
     saved = load_run_config(workdir)
     assert saved.loss.weights.centre == 2.0
-    variables = predict.load_run(saved, workdir)
+    variables = run_files.load_run(saved, workdir)
     assert {"detector", "depth", "w1", "depth_offset"} <= set(variables)
 
     other = load_config(REPO / "configs" / "tiny.py", ("model.d_model=16",))
     with pytest.raises(CheckpointMismatch, match=r"step 0: the saved state does not fit") as info:
-        predict.load_run(other, workdir)
+        run_files.load_run(other, workdir)
     assert "leave out --config" in str(info.value) and str(workdir) in str(info.value)
     with pytest.raises(FileNotFoundError, match="is --workdir a training run"):
-        predict.load_run(saved, tmp_path / "typo")
+        run_files.load_run(saved, tmp_path / "typo")
     assert not (tmp_path / "typo").exists()
 
 
@@ -365,9 +365,9 @@ def test_weights_for_a_network_the_stage_does_not_train_are_refused(tmp_path):
 def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
     """``train.steps=0`` with ``init_detector`` / ``init_depth`` naming a detector run and a
     depth run, as the README joins them: each network with its parameters and frozen statistics,
-    saved at step 0 with the refinement calibrated; ``predict.load_run`` reads the result, and
+    saved at step 0 with the refinement calibrated; ``run_files.load_run`` reads the result, and
     the same command again finds it done. Assembling other runs into it is refused."""
-    from transpose_jax import predict
+    from transpose_jax import run_files
 
     _, task = tiny
     det, det_state = stage_run(tmp_path / "det", "detector", 0.01)
@@ -379,7 +379,7 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
     assert result["status"] == "done" and result["step"] == 0
     calibration = json.loads((tmp_path / "ab" / "calibration.json").read_text())
     assert calibration["objects"] > 0
-    loaded = predict.load_run(config0, tmp_path / "ab")
+    loaded = run_files.load_run(config0, tmp_path / "ab")
     for network, want in (("detector", det_state), ("depth", dep_state)):
         for got, ref in ((loaded[network]["params"], want.params[network]),
                          (loaded[network]["batch_stats"], want.batch_stats[network])):  # fmt: skip

@@ -92,12 +92,12 @@ def boxes_data(train=None, val=None) -> dict:
 def saved_run(workdir: pathlib.Path, config, state, names=None) -> pathlib.Path:
     """A run folder as bin/train leaves it: ``config.json``, ``models.json`` (the class names of
     BoxesDataset, or ``names``) and one checkpoint of ``state``."""
-    from transpose_jax import predict
+    from transpose_jax import run_files
 
     workdir.mkdir(parents=True)
     (workdir / "config.json").write_text(config.to_json_best_effort())
     models = BoxesDataset().models
-    predict.save_model_info(workdir, {**models, "names": names or models["names"]})
+    run_files.save_model_info(workdir, {**models, "names": names or models["names"]})
     ck = Checkpointer(workdir / "checkpoints", keep=1, async_save=False)
     ck.save(int(state.step), state, {"step": int(state.step)})
     ck.close()

@@ -10,8 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from transpose_jax import geometry, predict
+from transpose_jax import geometry
 from transpose_jax.data.pipeline import IMAGENET_MEAN, IMAGENET_STD
+from transpose_jax.overlay import colour_depth, draw_overlay
 
 
 def _pyplot():
@@ -147,7 +148,7 @@ def overlay_grid(path, samples, models, *, cols: int = 4):
                     **{"class": models["names"][int(c)]},
                 )
             )
-        tiles.append(predict.draw_overlay(_rgb(s), dets, np.asarray(s["K"], np.float64), info))
+        tiles.append(draw_overlay(_rgb(s), dets, np.asarray(s["K"], np.float64), info))
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
     grid = np.concatenate(
@@ -169,8 +170,8 @@ def depth_rows(path, samples, rows: int = 4) -> pathlib.Path:
         top = float(gt[gt > 0].max()) if (gt > 0).any() else None
         for ax, img, title in (
             (axes[r, 0], _rgb(s), "RGB"),
-            (axes[r, 1], predict.colour_depth(gt, top), "GT depth"),
-            (axes[r, 2], predict.colour_depth(s["pred_depth"], top), "predicted depth"),
+            (axes[r, 1], colour_depth(gt, top), "GT depth"),
+            (axes[r, 2], colour_depth(s["pred_depth"], top), "predicted depth"),
         ):
             ax.imshow(img)
             ax.set_title(title, fontsize=9)

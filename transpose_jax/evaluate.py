@@ -35,6 +35,7 @@ import jax
 import numpy as np
 
 from transpose_jax import metrics, predict
+from transpose_jax.run_files import load_run
 
 log = logging.getLogger(__name__)
 
@@ -272,7 +273,7 @@ def evaluate(
                  data_cfg["min_visib_fract"], config.data.min_visib_fract)  # fmt: skip
     split = split or data_cfg["splits"][2]
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split}"
-    variables = predict.load_run(config, workdir)  # first: a wrong --workdir fails at once
+    variables = load_run(config, workdir)  # first: a wrong --workdir fails at once
     dataset = pipeline.build_dataset(data_cfg, split)
     stage = str(config.train.stage)
     has_detector, has_depth = stage in ("detector", "both"), stage in ("depth", "both")

@@ -30,6 +30,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from transpose_jax import config as config_lib
+from transpose_jax import run_files
 from transpose_jax.checkpoint import Checkpointer
 
 if TYPE_CHECKING:
@@ -75,7 +76,6 @@ def _run_variables(
     (a network loads only into the function it was trained as: ``model.rotation_frame``, say,
     changes what the same tensors mean) or, for a detector, for other classes than
     ``class_names`` (in order). Another ``data.image_size`` is warned about."""
-    from transpose_jax import predict
     from transpose_jax.train import build_modules
 
     where = f"config.train.init_{name}={path!r}"
@@ -113,9 +113,9 @@ def _run_variables(
                 + f"; set them to the run's values (its {pathlib.Path(path) / 'config.json'})"
             )
     if name == "detector" and class_names is not None:
-        saved = pathlib.Path(path) / predict.MODEL_INFO_FILE
+        saved = pathlib.Path(path) / run_files.MODEL_INFO_FILE
         if saved.is_file():
-            names = list(predict.load_model_info(path)["names"])
+            names = list(run_files.load_model_info(path)["names"])
             if names != list(class_names):
                 raise config_lib.ConfigError(
                     f"{where}: that run's detector was trained on the classes {names} "
@@ -128,7 +128,7 @@ def _run_variables(
         log.warning("%s: that run trained at data.image_size=%s, this config has %s", where,
                     trained_size, tuple(task.image_size))  # fmt: skip
     try:
-        networks, step = predict.restore_networks(run_config, path)
+        networks, step = run_files.restore_networks(run_config, path)
     except (FileNotFoundError, ValueError) as e:  # CheckpointMismatch is a ValueError
         raise config_lib.ConfigError(f"{where}: {e}") from None
     return networks[name], step

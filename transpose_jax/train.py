@@ -23,10 +23,10 @@ Stages (``config.train.stage``):
   calibrated on the validation split.
 
 ``config.train.init_<network>`` starts a network from converted weights (``bin/convert-weights``)
-or from another training run's folder (:mod:`transpose_jax.pretrained`). With ``train.steps=0`` nothing trains: the networks of two
-runs (a ``detector`` and a ``depth`` stage, trained apart as in the paper) are assembled into a
-``both`` run, saved at step 0 with its refinement calibrated, which ``bin/evaluate`` and
-``bin/predict`` read like any other.
+or from another training run's folder (:mod:`transpose_jax.pretrained`). With ``train.steps=0``
+nothing trains: the networks of two runs (a ``detector`` and a ``depth`` stage, trained apart as
+in the paper) are assembled into a ``both`` run, saved at step 0 with its refinement calibrated,
+which ``bin/evaluate`` and ``bin/predict`` read like any other.
 
 A fresh network without pretrained weights (``config.train.init_<network>``) gets its frozen
 batch-norm statistics from one training batch (``config.train.calibrate_bn``). Every
@@ -72,6 +72,7 @@ from transpose_jax.atomic import write_atomic
 from transpose_jax.checkpoint import Checkpointer
 from transpose_jax.monitor import Monitor
 from transpose_jax.pretrained import load_pretrained
+from transpose_jax.run_files import save_model_info
 
 log = logging.getLogger(__name__)
 
@@ -199,7 +200,7 @@ def build_task(
       terms: your own loss terms, ``fn(outputs, targets, indices, models) -> TermValues`` by name
         (:mod:`transpose_jax.losses`); each needs a weight in ``config.loss.weights``.
       for_training: False for a task that only restores and runs a run's networks
-        (``predict.load_run``): the loss weights' names are then not checked, so a run trained
+        (``run_files.load_run``): the loss weights' names are then not checked, so a run trained
         with your own terms evaluates without them.
     Raises:
       ConfigError: (``for_training``) a ``config.loss.weights`` name that is neither built in nor
@@ -588,7 +589,7 @@ def calibrate_refinement(
     shifted by it, the fusion weight ``w1`` of ``t = w1·t1 + (1 − w1)·t2``
     (``refine.calibrate_weights``, least squares, for the ``fusion`` it will serve) unless
     ``w1 >= 0`` fixes it. One value, or one per class with ``per_class``; the format
-    ``predict.load_run`` reads from ``calibration.json``, which records the ``fusion``.
+    ``run_files.load_run`` reads from ``calibration.json``, which records the ``fusion``.
     """
     from transpose_jax import refine
 
@@ -911,10 +912,8 @@ def train(
             train_ds.models, int(data_cfg["num_points"]), int(data_cfg["seed"])
         )
         if primary:
-            from transpose_jax import predict
-
-            predict.save_model_info(workdir, {**train_ds.models, **models_np,
-                                              "names": train_ds.models["names"]})  # fmt: skip
+            info = {**train_ds.models, **models_np, "names": train_ds.models["names"]}
+            save_model_info(workdir, info)
     models = device_models(models_np, mesh)
     loader = pipeline.build_loader(
         train_ds, data_cfg, train=True, batch_size=global_batch // jax.process_count()

@@ -1,0 +1,140 @@
+"""Intrinsics files: every accepted format, and each refusal naming the file and the field."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from transpose_jax import intrinsics
+from transpose_jax.data.io import DatasetError
+
+K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]], np.float32)
+
+
+@pytest.mark.parametrize(
+    "content, suffix",
+    [
+        ({"K": K.tolist()}, ".json"),
+        ({"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0}, ".json"),
+        ({"fx": 100.0, "fy": 100.0, "cx": 31.5, "cy": 23.5}, ".json"),
+        ({"7": {"cam_K": K.reshape(-1).tolist()}}, ".json"),
+    ],
+)
+def test_load_intrinsics_formats(tmp_path, content, suffix):
+    path = tmp_path / f"cam{suffix}"
+    path.write_text(json.dumps(content))
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path), K, rtol=1e-6)
+
+
+def test_load_intrinsics_ros_yaml_and_bop_entry(tmp_path):
+    path = tmp_path / "camera_info.yaml"
+    path.write_text("camera_matrix:\n  rows: 3\n  cols: 3\n  data: " + str(K.reshape(-1).tolist()))
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path), K, rtol=1e-6)
+    scene = tmp_path / "scene_camera.json"
+    scene.write_text(json.dumps({"0": {"cam_K": [1, 0, 0, 0, 1, 0, 0, 0, 1]},
+                                 "3": {"cam_K": K.reshape(-1).tolist()}}))  # fmt: skip
+    np.testing.assert_allclose(intrinsics.load_intrinsics(scene, 3), K, rtol=1e-6)
+    with pytest.raises(intrinsics.IntrinsicsError, match="2 entries"):
+        intrinsics.load_intrinsics(scene)
+    with pytest.raises(intrinsics.IntrinsicsError, match="no entry for image id 5"):
+        intrinsics.load_intrinsics(scene, 5)
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        ({"K": [1, 2, 3]}, "field 'K' has 3 values"),
+        ({"cam_K": "abc"}, "field 'cam_K' is not numeric"),
+        ({"K": [[0, 0, 0], [0, 1, 0], [0, 0, 1]]}, "not a valid camera matrix"),
+        ({"focal": 3}, "no camera matrix found"),
+        # a dataset's classes.json passed by mistake: numbered, but no camera entries
+        ({"1": "apple", "2": "avocado"}, "not a camera file: its numbered entries have no 'cam_K'"),
+    ],
+)
+def test_load_intrinsics_errors_name_the_field(tmp_path, content, match):
+    path = tmp_path / "cam.json"
+    path.write_text(json.dumps(content))
+    with pytest.raises(intrinsics.IntrinsicsError, match=match) as e:
+        intrinsics.load_intrinsics(path)
+    assert str(path) in str(e.value)
+
+
+def test_load_intrinsics_missing_and_unparsable(tmp_path):
+    with pytest.raises(intrinsics.IntrinsicsError, match="not found"):
+        intrinsics.load_intrinsics(tmp_path / "none.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(intrinsics.IntrinsicsError, match="cannot parse"):
+        intrinsics.load_intrinsics(bad)
+
+
+def test_load_intrinsics_checks_the_image_size_the_file_declares(tmp_path, caplog):
+    bop = tmp_path / "camera.json"  # BOP camera.json: the matrix's image size beside it
+    bop.write_text(json.dumps({"fx": 100.0, "fy": 100.0, "cx": 31.5, "cy": 23.5,
+                               "width": 64, "height": 48}))  # fmt: skip
+    np.testing.assert_allclose(intrinsics.load_intrinsics(bop, image_hw=(48, 64)), K, rtol=1e-6)
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"for 64x48 images .*the image is 128x96"):
+        intrinsics.load_intrinsics(bop, image_hw=(96, 128))
+    ros = tmp_path / "camera_info.yaml"
+    ros.write_text("image_width: 64\nimage_height: 48\ncamera_matrix:\n  data: "
+                   + str(K.reshape(-1).tolist()))  # fmt: skip
+    with pytest.raises(intrinsics.IntrinsicsError, match="fields image_width, image_height"):
+        intrinsics.load_intrinsics(ros, image_hw=(24, 32))
+    plain = tmp_path / "K.json"  # no size given: only the principal point can tell
+    plain.write_text(json.dumps({"K": K.tolist()}))
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.intrinsics"):
+        np.testing.assert_allclose(intrinsics.load_intrinsics(plain, image_hw=(20, 30)), K)
+    assert "principal point (31.5, 23.5) lies outside the 30x20 image" in caplog.text
+
+
+# ---- bad input ----------------------------------------------------------------------------
+
+
+def _intrinsics(tmp_path, content, name="cam.json"):
+    path = tmp_path / name
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    return path
+
+
+def test_transposed_camera_matrix_is_refused(tmp_path):
+    """MATLAB's IntrinsicMatrix (K transposed) used to pass: cx = cy = 0 lies "inside" the image,
+    and the poses came out computed with it."""
+    path = _intrinsics(tmp_path, {"K": K.T.tolist()})
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"field 'K' is not a valid camera matrix "
+                       r"\(the last column is \[0, 0, 1\].*looks transposed") as e:  # fmt: skip
+        intrinsics.load_intrinsics(path, image_hw=(48, 64))
+    assert str(path) in str(e.value)
+    assert isinstance(e.value, DatasetError)  # one line from every entry point (USER_ERRORS)
+    skewed = K.astype(np.float64).copy()
+    skewed[0, 1] = 0.5  # a skew is allowed
+    path = _intrinsics(tmp_path, {"K": skewed.tolist()})
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path), skewed)
+
+
+@pytest.mark.parametrize(
+    "content, suffix, field",
+    [
+        ({"K": K.tolist(), "D": [0.1, -0.05, 0, 0, 0]}, ".json", "D"),
+        ({"fx": 100.0, "fy": 100.0, "cx": 31.5, "cy": 23.5, "k1": -0.2}, ".json", "k1"),
+        ({"camera_matrix": {"data": K.ravel().tolist()},
+          "distortion_coefficients": {"rows": 1, "cols": 5, "data": [0.1, 0, 0, 0, 0]}},
+         ".yaml", "distortion_coefficients"),
+        ({"3": {"cam_K": K.ravel().tolist(), "dist_coeffs": [0.1, 0, 0, 0]}}, ".json",
+         r"3\.dist_coeffs"),
+    ],
+)  # fmt: skip
+def test_distortion_coefficients_are_not_dropped(tmp_path, content, suffix, field):
+    """Non-zero distortion beside K was ignored; poses of a distorted image would be wrong."""
+    path = _intrinsics(tmp_path, content, f"cam{suffix}")  # JSON is valid YAML
+    with pytest.raises(intrinsics.IntrinsicsError, match=rf"field {field} holds non-zero lens "
+                       r"distortion .*Undistort the images first") as e:  # fmt: skip
+        intrinsics.load_intrinsics(path, 3)
+    assert str(path) in str(e.value)
+
+
+def test_zero_distortion_coefficients_are_accepted(tmp_path):
+    path = tmp_path / "camera_info.yaml"  # a ROS camera_info of a rectified stream
+    zeros = "\ndistortion_coefficients:\n  data: [0.0, 0.0, 0.0, 0.0, 0.0]\n"
+    path.write_text("camera_matrix:\n  data: " + str(K.reshape(-1).tolist()) + zeros)
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path), K, rtol=1e-6)

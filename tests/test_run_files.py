@@ -1,0 +1,79 @@
+"""A run folder's calibration.json and models.json: damaged ones are named with the rerun."""
+
+import json
+
+import numpy as np
+import pytest
+
+from transpose_jax import run_files
+from transpose_jax.config import default_config
+from transpose_jax.data.io import DatasetError
+
+
+def test_damaged_calibration_names_the_file_and_the_rerun(tmp_path):
+    config = default_config()
+    path = tmp_path / "calibration.json"
+    path.write_text('{"w1": [0.5, 0.5')  # a write cut short
+    rerun = r"delete it and run the command .*--config\.train\.steps=4 "
+    with pytest.raises(
+        DatasetError, match=r"calibration\.json: truncated or invalid JSON .*" + rerun
+    ) as e:
+        run_files._calibration(config, tmp_path, 2, 4)
+    assert str(path) in str(e.value)
+    path.write_text(json.dumps({"w1": [0.5, 0.5], "depth_offset": [0.0, 0.1, 0.2]}))
+    with pytest.raises(
+        DatasetError, match=r"field 'depth_offset' is \[0\.0, 0\.1, 0\.2\], expected 1 or 2 finite"
+    ):
+        run_files._calibration(config, tmp_path, 2, 4)
+    path.write_text(json.dumps({"w1": [0.5, 0.5]}))
+    with pytest.raises(DatasetError, match=r"field 'depth_offset' is missing"):
+        run_files._calibration(config, tmp_path, 2, 4)
+    path.write_text(json.dumps({"w1": 0.5, "depth_offset": [0.0, 0.1]}))  # one w1 for all
+    w1, offset = run_files._calibration(config, tmp_path, 2, 4)
+    np.testing.assert_allclose(w1, [0.5, 0.5])
+    np.testing.assert_allclose(offset, [0.0, 0.1])
+
+
+def test_calibration_fitted_for_another_fusion_is_refused(tmp_path):
+    """Weights fitted for one refine.fusion mean something else in the other: the file's
+    ``fusion`` field (absent in files made before the option: eq. 14's ``translation``) must be
+    the config's, and the message names both and the two ways out."""
+    config = default_config()
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({"fusion": "depth", "w1": [0.4, 0.6], "depth_offset": 0.0}))
+    with pytest.raises(
+        DatasetError,
+        match=r"field 'fusion' is 'depth', but config\.refine\.fusion is 'translation'.*"
+        r"--config\.refine\.fusion=depth.*delete it and run the command",
+    ):
+        run_files._calibration(config, tmp_path, 2, 4)
+    config.refine.fusion = "depth"
+    w1, _ = run_files._calibration(config, tmp_path, 2, 4)
+    np.testing.assert_allclose(w1, [0.4, 0.6])
+    path.write_text(json.dumps({"w1": [0.4, 0.6], "depth_offset": 0.0}))  # an older file
+    with pytest.raises(DatasetError, match=r"field 'fusion' is 'translation'"):
+        run_files._calibration(config, tmp_path, 2, 4)
+
+
+def test_damaged_model_info_names_the_file(tmp_path):
+    models = dict(names=["a", "b"], diameter=[0.1, 0.2], symmetric=[False, True],
+                  points=np.zeros((2, 4, 3)))  # fmt: skip
+    path = run_files.save_model_info(tmp_path, models)
+    assert run_files.load_model_info(tmp_path, 2)["names"] == ["a", "b"]
+    (tmp_path / "checkpoints" / "7").mkdir(parents=True)
+    text = path.read_text()
+    path.write_text(text[: len(text) // 2])
+    with pytest.raises(DatasetError, match=r"models\.json: truncated or invalid JSON .*"
+                       r"--config\.train\.steps=7 .*models\.json is written again"):  # fmt: skip
+        run_files.load_model_info(tmp_path)
+    path.write_text(text)
+    with pytest.raises(DatasetError, match=r"field 'names' is \(2,\), expected shape \(3,\) "
+                       r"\(3 classes, config\.model\.num_classes\)"):  # fmt: skip
+        run_files.load_model_info(tmp_path, 3)
+    info = json.loads(text)
+    info["bbox_max"] = info["bbox_max"][:1]
+    path.write_text(json.dumps(info))
+    with pytest.raises(
+        DatasetError, match=r"field 'bbox_max' is \(1, 3\), expected shape \(2, 3\)"
+    ):
+        run_files.load_model_info(tmp_path)

@@ -1,0 +1,184 @@
+"""Camera intrinsics files: the ``[3, 3]`` matrix K of ``bin/predict --intrinsics FILE``.
+
+JSON or YAML: a top-level ``K`` / ``cam_K``, ``fx, fy, cx, cy``, a ROS ``camera_info`` or OpenCV
+YAML, or a BOP ``scene_camera.json`` / ``camera.json``. The pipeline is a pinhole camera (the
+back-projection of eq. 11–13 uses K alone), so non-zero lens distortion beside K is refused, and
+a matrix declared for another image size does not pass.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import pathlib
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from transpose_jax.data import io
+from transpose_jax.data.io import DatasetError
+
+log = logging.getLogger(__name__)
+
+
+class IntrinsicsError(DatasetError):
+    """An intrinsics file that cannot be read; the message names the file and the field."""
+
+
+#: Fields of an intrinsics file that hold lens distortion: OpenCV / ROS arrays and single terms.
+DISTORTION_FIELDS = ("distortion_coefficients", "dist_coeffs", "dist_coeff", "distortion", "dist",
+                     "D", "k1", "k2", "k3", "k4", "p1", "p2")  # fmt: skip
+
+
+def _matrix(value: Any, path: pathlib.Path, field: str) -> np.ndarray:
+    """``value`` as a ``[3, 3]`` camera matrix (9 numbers row-major, or 3x3), in pixels.
+
+    Raises:
+      IntrinsicsError: non-numeric, not 9 values, or no camera matrix
+        (:func:`transpose_jax.data.io.check_camera_matrix`: finite, bottom row [0, 0, 1] (else
+        a hint that it is transposed), fx, fy > 0).
+    """
+    try:
+        K = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        raise IntrinsicsError(f"{path}: field {field!r} is not numeric") from None
+    if K.size != 9:
+        raise IntrinsicsError(f"{path}: field {field!r} has {K.size} values, expected 9 (3x3)")
+    try:
+        return io.check_camera_matrix(K.reshape(3, 3), file=path, field=field)
+    except DatasetError as e:
+        raise IntrinsicsError(str(e)) from None
+
+
+def _check_distortion(d: Mapping[str, Any], path: pathlib.Path, where: str) -> None:
+    """Refuse non-zero lens distortion beside the camera matrix: the pipeline projects with K
+    alone (a pinhole camera), so the poses of a distorted image would be wrong.
+
+    Raises:
+      IntrinsicsError: naming the file and the field, saying to undistort the images first.
+    """
+    for key in DISTORTION_FIELDS:
+        if key not in d:
+            continue
+        value = d[key]
+        if isinstance(value, Mapping):  # ROS / OpenCV YAML: {rows, cols, data}
+            value = value.get("data", [])
+        if value is None:
+            continue
+        try:
+            coeffs = np.asarray(value, np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise IntrinsicsError(
+                f"{path}: field {where}{key} (lens distortion) is not numeric: {value!r}"
+            ) from None
+        if not np.all(np.isfinite(coeffs)) or np.any(np.abs(coeffs) > 1e-12):
+            raise IntrinsicsError(
+                f"{path}: field {where}{key} holds non-zero lens distortion coefficients "
+                f"{coeffs.tolist()}: bin/predict projects with K alone (a pinhole camera), so "
+                "the poses of distorted images would be wrong. Undistort the images first "
+                "(cv2.undistort with this K and these coefficients, or a rectified ROS "
+                "image_rect stream) and give the undistorted images' K with the distortion "
+                "field removed or zero"
+            )
+
+
+def _from_mapping(d: Any, path: pathlib.Path, where: str = "") -> np.ndarray | None:
+    if not isinstance(d, Mapping):
+        return None
+    K = None
+    for key in ("K", "cam_K", "intrinsic_matrix", "camera_matrix"):
+        if key in d:
+            value = d[key]
+            if isinstance(value, Mapping):  # ROS camera_info / OpenCV YAML: {rows, cols, data}
+                if "data" not in value:
+                    raise IntrinsicsError(f"{path}: field {where}{key} has no 'data'")
+                value = value["data"]
+            K = _matrix(value, path, where + key)
+            break
+    if K is None and all(k in d for k in ("fx", "fy", "cx", "cy")):
+        K = _matrix([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]], path, where + "fx")
+    if K is not None:
+        _check_distortion(d, path, where)
+    return K
+
+
+#: Fields that give the image size a camera matrix belongs to: (width, height) names.
+SIZE_FIELDS = (("width", "height"), ("image_width", "image_height"))
+
+
+def _check_size(
+    K: np.ndarray, d: Any, path: pathlib.Path, image_hw: tuple[int, int] | None
+) -> np.ndarray:
+    """``K`` if it fits an image of ``image_hw`` (H, W): the size the file declares beside it
+    (BOP ``camera.json``'s ``width, height``, ROS ``image_width, image_height``) must be the
+    image's, and the principal point must lie inside the image."""
+    if image_hw is None:
+        return K
+    h, w = (int(x) for x in image_hw)
+    for fw, fh in SIZE_FIELDS:
+        if isinstance(d, Mapping) and fw in d and fh in d and (int(d[fw]), int(d[fh])) != (w, h):
+            raise IntrinsicsError(
+                f"{path}: the camera matrix is for {d[fw]}x{d[fh]} images (fields {fw}, {fh}), "
+                f"the image is {w}x{h}; give the intrinsics of this resolution"
+            )
+    if not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+        log.warning("%s: the principal point (%g, %g) lies outside the %dx%d image: a camera "
+                    "matrix for another resolution? (a crop of the image may be one)",
+                    path, K[0, 2], K[1, 2], w, h)  # fmt: skip
+    return K
+
+
+def load_intrinsics(
+    path: str | pathlib.Path, image_id: int | None = None, image_hw: tuple[int, int] | None = None
+) -> np.ndarray:
+    """Read a ``[3, 3]`` camera matrix from JSON or YAML.
+
+    Accepted: a top-level ``K`` / ``cam_K`` (9 numbers, row-major, or 3x3), ``fx, fy, cx, cy``,
+    a ROS ``camera_info`` YAML (``camera_matrix: {data: [...]}``), or a BOP ``scene_camera.json``
+    (``{"<im_id>": {"cam_K": [...]}}``: the entry of ``image_id``, or its only entry). With
+    ``image_hw`` (H, W) the matrix must fit that image (:data:`SIZE_FIELDS`, principal point).
+
+    Raises:
+      IntrinsicsError: naming the file and the missing or malformed field (a matrix that is no
+        camera matrix, e.g. a transposed one), non-zero distortion coefficients beside it
+        (:data:`DISTORTION_FIELDS`: the images must be undistorted first), or a size mismatch.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise IntrinsicsError(f"intrinsics file not found: {path}")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as e:
+        raise IntrinsicsError(f"{path}: cannot parse ({e})") from None
+    K = _from_mapping(data, path)
+    if K is not None:
+        return _check_size(K, data, path, image_hw)
+    if isinstance(data, Mapping) and data and all(str(k).isdigit() for k in data):
+        if not any(isinstance(v, Mapping) and "cam_K" in v for v in data.values()):
+            raise IntrinsicsError(
+                f"{path}: not a camera file: its numbered entries have no 'cam_K' (expected a "
+                "BOP scene_camera.json or camera.json, a ROS camera_info YAML, or a JSON with K, "
+                "camera_matrix or fx/fy/cx/cy)"
+            )
+        if image_id is None and len(data) > 1:
+            raise IntrinsicsError(
+                f"{path}: a scene_camera.json with {len(data)} entries; name the image by its "
+                "BOP id (file stem such as 000042.png) so that its entry can be chosen"
+            )
+        key = str(image_id) if image_id is not None else next(iter(data))
+        if key not in data:
+            raise IntrinsicsError(f"{path}: no entry for image id {key}")
+        K = _from_mapping(data[key], path, f"{key}.")
+        if K is not None:
+            return _check_size(K, data[key], path, image_hw)
+        raise IntrinsicsError(f"{path}: entry {key} has no field 'cam_K'")
+    raise IntrinsicsError(
+        f"{path}: no camera matrix found (expected a field K, cam_K, camera_matrix or fx/fy/cx/cy)"
+    )

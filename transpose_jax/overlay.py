@@ -1,0 +1,95 @@
+"""Pictures of predictions: each object's projected 3D box and axes, and colour-mapped depth.
+
+What ``bin/predict`` writes beside its JSON (``<name>_overlay.png``, ``<name>_depth.png``) and the
+evaluation's overlay plots draw.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+
+from transpose_jax import geometry
+
+_EDGES = [
+    (0, 1),
+    (1, 3),
+    (3, 2),
+    (2, 0),
+    (4, 5),
+    (5, 7),
+    (7, 6),
+    (6, 4),
+    (0, 4),
+    (1, 5),
+    (2, 6),
+    (3, 7),
+]
+_PALETTE = [
+    (230, 25, 75),
+    (60, 180, 75),
+    (255, 225, 25),
+    (0, 130, 200),
+    (245, 130, 48),
+    (145, 30, 180),
+    (70, 240, 240),
+    (240, 50, 230),
+]
+
+
+def draw_overlay(
+    image: np.ndarray,
+    detections: Sequence[Mapping[str, Any]],
+    K: np.ndarray,
+    info: Mapping[str, Any],
+) -> np.ndarray:
+    """Draw each detection's projected 3D bounding box, its axes (x red, y green, z blue), class
+    and score on a copy of ``image`` (uint8 RGB ``[H, W, 3]``, the frame ``K`` belongs to)."""
+    out = np.ascontiguousarray(image.copy())
+    for det in detections:
+        c = int(det["label"])
+        lo, hi = np.asarray(info["bbox_min"][c]), np.asarray(info["bbox_max"][c])
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
+        R, t = np.asarray(det["R"]), np.asarray(det["t"])
+        if t[2] <= 1e-3:
+            continue
+        axis_len = 0.5 * float(np.max(hi - lo))
+        pts3 = np.concatenate([corners, [[0, 0, 0]], np.eye(3) * axis_len]) @ R.T + t
+        uv = np.asarray(geometry.project(pts3, K))
+        colour = _PALETTE[c % len(_PALETTE)]
+        pix = np.round(uv).astype(np.int32)
+        for i, j in _EDGES:
+            cv2.line(out, tuple(pix[i]), tuple(pix[j]), colour, 1, cv2.LINE_AA)
+        for axis, axis_colour in zip(
+            range(3), [(255, 0, 0), (0, 255, 0), (0, 0, 255)], strict=True
+        ):
+            cv2.line(out, tuple(pix[8]), tuple(pix[9 + axis]), axis_colour, 2, cv2.LINE_AA)
+        x1, y1 = int(det["box"][0]), int(det["box"][1])
+        cv2.putText(
+            out,
+            f"{det['class']} {det['score']:.2f}",
+            (x1, max(10, y1 - 3)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.35,
+            colour,
+            1,
+            cv2.LINE_AA,
+        )
+    return out
+
+
+def colour_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarray:
+    """Depth in metres ``[H, W]`` (0 = invalid, black) -> uint8 RGB with the turbo colour map."""
+    depth = np.asarray(depth, np.float32)
+    valid = depth > 0
+    top = max_depth if max_depth is not None else (depth[valid].max() if valid.any() else 1.0)
+    scaled = np.clip(depth / max(top, 1e-6), 0, 1)
+    rgb = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+    rgb = rgb.copy()
+    rgb[~valid] = 0
+    return rgb

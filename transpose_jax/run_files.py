@@ -1,0 +1,234 @@
+"""What a training run's folder holds for inference, read and written.
+
+``checkpoints/`` (the networks, :mod:`transpose_jax.checkpoint`), ``calibration.json`` (the
+refinement's fusion weight w1 of eq. 14 and its depth offset per class, written by
+``train.calibrate_refinement``) and ``models.json`` (class names, diameters, symmetries and
+model bounding boxes, so that a run predicts without its dataset). ``bin/evaluate``,
+``bin/predict`` and ``config.train.init_<network>`` read them through here; a damaged or missing
+file is named with the command that writes it again.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import pathlib
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from transpose_jax.data.io import DatasetError
+
+log = logging.getLogger(__name__)
+
+
+#: The run's class names, diameters, symmetries and model points (:func:`save_model_info`).
+MODEL_INFO_FILE = "models.json"
+
+
+def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) -> dict[str, Any]:
+    """The inference variables of a training run: ``dict(detector, depth, w1, depth_offset)``,
+    with only the networks the run trained (``config.train.stage``) and the refinement's
+    ``w1`` / ``depth_offset`` only when it trained both.
+
+    Restores the newest (or ``step``) checkpoint of ``workdir`` and the refinement calibration
+    (``w1`` and ``depth_offset`` per class) from ``workdir/calibration.json``, written at the end
+    of training. Without it, ``config.refine.w1`` is used when it is ≥ 0, else an even 0.5, and
+    no depth offset, with a warning that gives the command calibrating the run at its step. The
+    loss weights of ``config`` play no part: a run trained with your own loss terms loads.
+
+    Raises:
+      FileNotFoundError: ``workdir`` holds no checkpoint (or not at ``step``).
+      CheckpointMismatch: the checkpoint is of other networks than ``config`` builds.
+    """
+    workdir = pathlib.Path(workdir)
+    out, step_restored = restore_networks(config, workdir, step)
+    if "detector" in out and "depth" in out:
+        w1, offset = _calibration(config, workdir, int(config.model.num_classes), step_restored)
+        out.update(w1=jnp.asarray(w1, jnp.float32), depth_offset=jnp.asarray(offset, jnp.float32))
+    return out
+
+
+def restore_networks(
+    config: Any, workdir: str | pathlib.Path, step: int | None = None
+) -> tuple[dict[str, dict[str, Any]], int]:
+    """``({network: dict(params, batch_stats)}, step)`` of the newest (or ``step``) checkpoint of
+    the run in ``workdir``, for the networks ``config.train.stage`` builds.
+
+    Raises:
+      FileNotFoundError: ``workdir`` holds no checkpoint (or not at ``step``).
+      CheckpointMismatch: the checkpoint is of other networks than ``config`` builds.
+    """
+    from transpose_jax import train as train_lib
+    from transpose_jax.checkpoint import Checkpointer, CheckpointMismatch
+
+    workdir = pathlib.Path(workdir)
+    if not (workdir / "checkpoints").is_dir():
+        raise FileNotFoundError(
+            f"{workdir / 'checkpoints'} not found: is --workdir a training run?"
+        )
+    task = train_lib.build_task(config, for_training=False)
+    mesh = train_lib.make_mesh(jax.local_devices()[:1])
+    ckpt = Checkpointer(workdir / "checkpoints", keep=1000, async_save=False, read_only=True)
+    try:
+        state, _ = ckpt.restore(train_lib.abstract_state(task, mesh), step)
+    except CheckpointMismatch as e:
+        raise CheckpointMismatch(
+            f"{e}. A run evaluates with its own config: leave out --config (then "
+            f"{workdir / 'config.json'} is used) or give the config and flags it trained with"
+        ) from None
+    finally:
+        ckpt.close()
+    networks = {
+        name: dict(params=state.params[name], batch_stats=state.batch_stats[name])
+        for name in task.modules
+    }
+    return networks, int(state.step)
+
+
+def _newest_step(workdir: pathlib.Path) -> int | None:
+    """The step of the newest checkpoint folder of a run (``checkpoints/<step>``), or None."""
+    folder = workdir / "checkpoints"
+    steps = [int(p.name) for p in folder.iterdir() if p.name.isdigit()] if folder.is_dir() else []
+    return max(steps, default=None)
+
+
+def _retrain_hint(workdir: pathlib.Path, step: int | None, what: str) -> str:
+    """How to write a run's ``calibration.json`` / ``models.json`` again (README, train.py): the
+    run's own bin/train command at the step its checkpoint holds only calibrates."""
+    steps = "STEP (the newest folder in checkpoints/)" if step is None else str(step)
+    return (
+        f"delete it and run the command that trained the run again with --workdir {workdir} "
+        f"--config.train.steps={steps} (bin/train --config <its config file> <its flags>): at "
+        f"the step its checkpoint holds, training is not repeated and {what}"
+    )
+
+
+def _calibration(
+    config: Any, workdir: pathlib.Path, num_classes: int, step: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The refinement's ``(w1, depth_offset)``, ``[num_classes]`` each (depth offset in metres),
+    from ``workdir/calibration.json``, else ``config.refine.w1`` (or 0.5) and no offset.
+
+    Raises:
+      DatasetError: ``calibration.json`` is truncated or not JSON, or ``w1`` / ``depth_offset``
+        are missing, non-numeric, non-finite or not 1 or ``num_classes`` values; the message
+        names the file and says how to calibrate the run again.
+    """
+    path = workdir / "calibration.json"
+    if path.is_file():
+        hint = _retrain_hint(workdir, step, "the calibration is written again")
+        try:
+            saved = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{path}: truncated or invalid JSON ({e}); {hint}") from None
+        if not isinstance(saved, Mapping):
+            raise DatasetError(f"{path}: expected an object with w1 and depth_offset; {hint}")
+        fitted = saved.get("fusion", "translation")  # files before the option: eq. 14
+        if fitted != config.refine.fusion:
+            raise DatasetError(
+                f"{path}: field 'fusion' is {fitted!r}, but config.refine.fusion is "
+                f"{config.refine.fusion!r}: the weights were fitted for the other fusion. Use "
+                f"--config.refine.fusion={fitted}, or, to fit them for "
+                f"{config.refine.fusion!r}, {hint} (with --config.refine.fusion="
+                f"{config.refine.fusion})"
+            )
+        values = []
+        for key in ("w1", "depth_offset"):
+            try:
+                v = np.asarray(saved[key], np.float32)
+                v = (
+                    np.broadcast_to(v, (num_classes,)).copy()
+                    if v.size in (1, num_classes)
+                    else None
+                )
+            except (KeyError, TypeError, ValueError):
+                v = None
+            if v is None or not np.isfinite(v).all():
+                got = f"is {saved[key]!r}" if key in saved else "is missing"
+                raise DatasetError(
+                    f"{path}: field {key!r} {got}, expected 1 or "
+                    f"{num_classes} finite numbers (config.model.num_classes); {hint}"
+                )
+            values.append(v)
+        w1, offset = values
+        log.info(
+            "refinement from %s: w1 %s, depth offset (m) %s",
+            path,
+            np.round(w1, 3).tolist(),
+            np.round(offset, 4).tolist(),
+        )
+        return w1, offset
+    w = float(config.refine.w1)
+    if w < 0:
+        log.warning(
+            "%s missing (the run stopped before its calibration) and config.refine.w1 < 0: "
+            "fusing t1 and t2 with w1 = 0.5, no depth offset. To calibrate the run at its step %d "
+            "on the validation split: bin/train with its config and --workdir %s "
+            "--config.train.steps=%d",
+            path, step, workdir, step,
+        )  # fmt: skip
+        w = 0.5
+    return np.full(num_classes, w, np.float32), np.zeros(num_classes, np.float32)
+
+
+def save_model_info(workdir: str | pathlib.Path, models: Mapping[str, Any]) -> pathlib.Path:
+    """Write ``workdir/models.json``: class names, diameters, symmetry flags and the model-frame
+    bounding box of each class (for overlays), so that a run predicts without its dataset."""
+    points = np.asarray(models["points"], np.float64)
+    info = dict(
+        names=[str(n) for n in models["names"]],
+        diameter=np.asarray(models["diameter"], float).tolist(),
+        symmetric=np.asarray(models["symmetric"], bool).tolist(),
+        bbox_min=points.min(axis=1).tolist(),
+        bbox_max=points.max(axis=1).tolist(),
+    )
+    path = pathlib.Path(workdir) / MODEL_INFO_FILE
+    path.write_text(json.dumps(info, indent=1))
+    return path
+
+
+def load_model_info(workdir: str | pathlib.Path, num_classes: int | None = None) -> dict[str, Any]:
+    """Read ``workdir/models.json`` (see :func:`save_model_info`).
+
+    Args:
+      workdir: the run folder.
+      num_classes: the class count the file must describe (``config.model.num_classes``), or
+        None to take the count of its ``names``.
+    Raises:
+      FileNotFoundError: no ``models.json`` in ``workdir``.
+      DatasetError: truncated or invalid JSON, or a field missing or of the wrong length (names,
+        diameter and symmetric one per class, bbox_min and bbox_max 3 numbers per class); the
+        message names the file and says how bin/train writes it again.
+    """
+    workdir = pathlib.Path(workdir)
+    path = workdir / MODEL_INFO_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {workdir} a training run folder?")
+    hint = _retrain_hint(workdir, _newest_step(workdir), "models.json is written again")
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: truncated or invalid JSON ({e}); {hint}") from None
+    if not isinstance(info, Mapping) or not isinstance(info.get("names"), list):
+        raise DatasetError(f"{path}: expected an object with a list 'names'; {hint}")
+    n = len(info["names"]) if num_classes is None else int(num_classes)
+    for key, shape in (("names", (n,)), ("diameter", (n,)), ("symmetric", (n,)),
+                       ("bbox_min", (n, 3)), ("bbox_max", (n, 3))):  # fmt: skip
+        value = info.get(key)
+        try:
+            ok = np.shape(value) == shape and (key == "names" or np.isfinite(
+                np.asarray(value, np.float64)).all())  # fmt: skip
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise DatasetError(
+                f"{path}: field {key!r} is {'missing' if value is None else np.shape(value)}, "
+                f"expected shape {shape} ({n} classes"
+                + ("" if num_classes is None else ", config.model.num_classes")
+                + f"); {hint}"
+            )
+    return dict(info)
