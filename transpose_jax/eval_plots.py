@@ -43,7 +43,13 @@ def write_plots(
     return written
 
 
-def accuracy_curves(path, results, rows, models, max_threshold: float = 0.1) -> pathlib.Path:
+def accuracy_curves(
+    path: pathlib.Path,
+    results: Mapping[str, Any],
+    rows: Mapping[str, np.ndarray],
+    models: Mapping[str, Any],
+    max_threshold: float = 0.1,
+) -> pathlib.Path:
     """Accuracy (%) against the ADD / ADD-S threshold (0–10 cm), per class, t2 dashed, t solid."""
     plt = _pyplot()
     names = list(models["names"])
@@ -78,7 +84,9 @@ def accuracy_curves(path, results, rows, models, max_threshold: float = 0.1) -> 
     return path
 
 
-def pose_traces(folder: pathlib.Path, rows, models, num: int = 20) -> list[pathlib.Path]:
+def pose_traces(
+    folder: pathlib.Path, rows: Mapping[str, np.ndarray], models: Mapping[str, Any], num: int = 20
+) -> list[pathlib.Path]:
     """Per class: tx, ty, tz and qx, qy, qz, qw of up to ``num`` objects, GT vs prediction."""
     plt = _pyplot()
     folder.mkdir(parents=True, exist_ok=True)
@@ -123,7 +131,13 @@ def _rgb(sample: Mapping[str, Any]) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def overlay_grid(path, samples, models, *, cols: int = 4):
+def overlay_grid(
+    path: pathlib.Path,
+    samples: Sequence[Mapping[str, Any]],
+    models: Mapping[str, Any],
+    *,
+    cols: int = 4,
+) -> pathlib.Path:
     """A grid of the sampled frames with the 3D box and axes of the detection that the protocol
     scores for each ground-truth object (the best-scoring query of its class)."""
     import cv2
@@ -160,7 +174,9 @@ def overlay_grid(path, samples, models, *, cols: int = 4):
     return path
 
 
-def depth_rows(path, samples, rows: int = 4) -> pathlib.Path:
+def depth_rows(
+    path: pathlib.Path, samples: Sequence[Mapping[str, Any]], rows: int = 4
+) -> pathlib.Path:
     """RGB | ground-truth depth | predicted depth for the first sampled frames (Fig. 4)."""
     plt = _pyplot()
     samples = samples[:rows]

@@ -637,6 +637,8 @@ def _write_bop_csv(path: pathlib.Path, rows: Mapping[str, np.ndarray], dataset: 
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """``bin/evaluate``'s flags: the config ones (``--workdir``, ``--config``, overrides), split,
+    image limit and output folder."""
     from transpose_jax import config as config_lib
 
     p = argparse.ArgumentParser(
@@ -651,6 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``bin/evaluate``: score a run on a split and write its tables and plots; the exit code
+    (0, or 2 with a one-line error naming the flag, file or field)."""
     from transpose_jax import config as config_lib
     from transpose_jax import logs
 

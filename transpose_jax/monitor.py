@@ -60,6 +60,7 @@ class MetricsFile:
         os.replace(tmp, self.path)
 
     def append(self, row: Mapping[str, Any]) -> None:
+        """Add one row (a JSON object) to the end of the file."""
         with self.path.open("a") as f:
             f.write(json.dumps(dict(row)) + "\n")
 
@@ -237,6 +238,7 @@ class Monitor:
         self._t0 += seconds
 
     def close(self) -> None:
+        """Close the progress bar and the TensorBoard writer, if any."""
         if self._bar is not None:
             self._bar.close()
         if self._writer is not None:

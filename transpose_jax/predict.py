@@ -282,6 +282,8 @@ def _image_id(path: pathlib.Path) -> int | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """``bin/predict``'s flags: the config ones (``--workdir``, ``--config``, overrides), inputs,
+    intrinsics, output folder and score threshold."""
     from transpose_jax import config as config_lib
 
     p = argparse.ArgumentParser(
@@ -343,6 +345,8 @@ def _write(out_dir: pathlib.Path, name: str, image, K, dets, depth, info, note) 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``bin/predict``: predict every input image or video frame and write its JSON, overlay and
+    depth picture; the exit code (0, or 2 with a one-line error naming the flag or file)."""
     from transpose_jax import config as config_lib
     from transpose_jax import logs
     from transpose_jax.data.io import read_rgb

@@ -53,7 +53,9 @@ def _hw(image_hw) -> tuple[jnp.ndarray, jnp.ndarray]:
     return hw[0], hw[1]
 
 
-def patch_to_depth(psi: ArrayLike, image_hw, depth_hw) -> jnp.ndarray:
+def patch_to_depth(
+    psi: ArrayLike, image_hw: tuple[int, int] | ArrayLike, depth_hw: tuple[int, int] | ArrayLike
+) -> jnp.ndarray:
     """Eq. 9: the patch ψ ``[..., 4]`` of the original image scaled onto the depth map.
 
     Args:
@@ -80,7 +82,7 @@ def patch_centre(psi: ArrayLike) -> jnp.ndarray:
 
 
 def centre_depth(
-    box_xyxy: ArrayLike, depth: ArrayLike, image_hw, *, window: int = 1
+    box_xyxy: ArrayLike, depth: ArrayLike, image_hw: tuple[int, int] | ArrayLike, *, window: int = 1
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """The depth at the patch centre C_d (eq. 10) on the depth map, and whether it exists.
 
@@ -143,7 +145,7 @@ def translation_from_depth(
     box_xyxy: ArrayLike,
     depth: ArrayLike,
     K: ArrayLike,
-    image_hw,
+    image_hw: tuple[int, int] | ArrayLike,
     *,
     window: int = 1,
     depth_offset: ArrayLike = 0.0,
@@ -250,7 +252,7 @@ def refine_translation(
     box_xyxy: ArrayLike,
     depth: ArrayLike,
     K: ArrayLike,
-    image_hw,
+    image_hw: tuple[int, int] | ArrayLike,
     t2: ArrayLike,
     w1: ArrayLike,
     *,

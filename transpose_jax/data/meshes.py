@@ -445,6 +445,7 @@ class ObjectModel:
 
     @property
     def symmetric(self) -> bool:
+        """Whether the mesh declares any symmetry (continuous axes or discrete turns)."""
         return bool(len(self.continuous_axes) or len(self.discrete))
 
     def albedo(self, points: np.ndarray, look: InstanceLook) -> np.ndarray:
@@ -463,7 +464,9 @@ def _stl_path(stem: str) -> pathlib.Path:
     return pathlib.Path(str(path))
 
 
-def avocado_mesh(height: float = 0.10, width: float = 0.07, rings: int = 128, sections: int = 64):
+def avocado_mesh(
+    height: float = 0.10, width: float = 0.07, rings: int = 128, sections: int = 64
+) -> trimesh.Trimesh:
     """A pear-shaped surface of revolution about z (an avocado), centred on its bounding box.
 
     Profile radius r(s) ∝ sqrt(s (1 − s)) (1 − 0.45 s) for s = z / height ∈ [0, 1]: a rounded bulb

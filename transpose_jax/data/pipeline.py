@@ -695,7 +695,7 @@ def _cfg_get(cfg: Mapping, key: str, default: Any = None) -> Any:
     return cfg[key] if key in cfg and cfg[key] is not None else default
 
 
-def build_dataset(data_cfg: Mapping[str, Any], split: str):
+def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str, Any]]:
     """The dataset of config section ``data`` for ``split`` (a split / image-set name).
 
     ``data.dataset`` selects the reader:
