@@ -789,36 +789,9 @@ def _check_targets(ds: Any, name: str, data_cfg: Mapping[str, Any]) -> None:
     log.info("%s split: %d images, %d target objects", name, len(ds), count)
 
 
-def train(
-    config: ml_collections.ConfigDict,
-    workdir: str | pathlib.Path,
-    *,
-    task: Task | None = None,
-    datasets: Mapping[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Train (or resume) the run in ``workdir``; see the module docstring.
-
-    Args:
-      config: the locked config.
-      workdir: the run folder (created).
-      task: ``build_task(config)`` (the default), or one built with other modules; a task
-        reused across calls keeps its compiled steps.
-      datasets: ``{"train": ds, "val": ds}`` (sequences of records with ``.models``, see
-        ``data/``) replacing the config's ``data`` splits; a missing ``val`` is built.
-    Returns:
-      ``dict(status="done" | "interrupted", step, train=last train row, val=last val row)``.
-    Raises:
-      NonFiniteLossError: a step's loss or gradients went non-finite (nothing was saved after
-        the last good checkpoint).
-      ConfigError: an interval ``train.*_every`` < 1 (``eval_every`` < 0), a batch size that does
-        not split over the devices, a validation split smaller than one batch, a training or
-        validation split without a target object (BOP layout).
-    """
-    from transpose_jax.data import pipeline
-
-    workdir = pathlib.Path(workdir)
-    primary = jax.process_index() == 0
-    steps = int(config.train.steps)
+def _intervals(config: ml_collections.ConfigDict) -> dict[str, int]:
+    """The ``log_every``, ``eval_every``, ``checkpoint_every`` and ``plot_every`` intervals of
+    ``config.train`` (steps), each ≥ 1 (``eval_every`` ≥ 0: 0 is no validation)."""
     every = {k: int(config.train[k]) for k in ("log_every", "eval_every", "checkpoint_every",
                                                "plot_every")}  # fmt: skip
     for key, value in every.items():
@@ -827,17 +800,15 @@ def train(
                 f"config.train.{key}={value}: must be ≥ {0 if key == 'eval_every' else 1}"
                 + (" (0 = no validation)" if key == "eval_every" else " (steps)")
             )
-    mesh = make_mesh()
-    if config.train.keep_host_memory and jax.default_backend() == "cpu":
-        host_memory.keep_freed_memory()  # no page faults on the step's buffers (~10 % of a step)
-    global_batch = int(config.data.batch_size)
-    if global_batch % mesh.size or global_batch % jax.process_count():
-        raise config_lib.ConfigError(
-            f"config.data.batch_size={global_batch} must be a multiple of the {mesh.size} devices "
-            f"({jax.process_count()} processes): the batch is split evenly between them"
-        )
-    task = task if task is not None else build_task(config)
-    networks = tuple(sorted(task.modules))
+    return every
+
+
+def _check_inits(
+    config: ml_collections.ConfigDict, networks: tuple[str, ...], workdir: pathlib.Path
+) -> None:
+    """Refuse ``config.train.init_<network>`` for a network the stage does not train, or naming
+    the run's own folder, and ``train.steps=0`` (assembling) without every network's init."""
+    steps = int(config.train.steps)
     for name in ("detector", "depth"):
         if name not in networks and config.train[f"init_{name}"]:
             raise config_lib.ConfigError(
@@ -860,7 +831,19 @@ def train(
                 f"config.train.init_{name}={source!r} is this run's own --workdir: a run "
                 "starts from another run's folder (resuming a run needs no init_*)"
             )
+
+
+def _datasets(
+    config: ml_collections.ConfigDict, datasets: Mapping[str, Any] | None, networks: tuple[str, ...]
+) -> dict[str, Any]:
+    """``{"train": ..., "val": ...}``: the given ones, the rest built from ``config.data``
+    (``val`` only where validation or the refinement's calibration reads it), each checked: at
+    least one batch of images, the model's classes, a target object, no more objects per image
+    than queries."""
+    from transpose_jax.data import pipeline
+
     data_cfg = config.data.to_dict()
+    global_batch = int(data_cfg["batch_size"])
     datasets = dict(datasets or {})
     if "train" not in datasets:
         datasets["train"] = pipeline.build_dataset(data_cfg, data_cfg["splits"][0])
@@ -896,30 +879,28 @@ def train(
                 "queries would get no loss; lower data.max_objects (images with more objects "
                 "then follow data.overflow, which warns) or raise model.num_queries"
             )
-    inits = {n: str(config.train[f"init_{n}"]) for n in networks}
-    class_names = list(train_ds.models["names"]) if "detector" in networks else None
-    state = None
-    if _latest_step(workdir / "checkpoints") is None:  # fresh: init weights that do not fit
-        state = load_pretrained(  # are refused before the run folder is made
-            init_state(task, mesh), inits, task, mesh, class_names=class_names,
-            complete=steps == 0,
-        )  # fmt: skip
-    if primary:  # after the checks: a refused config leaves no run folder behind
-        workdir.mkdir(parents=True, exist_ok=True)
-    models_np = {}
-    if "detector" in networks:
-        models_np = pipeline.model_arrays(
-            train_ds.models, int(data_cfg["num_points"]), int(data_cfg["seed"])
-        )
-        if primary:
-            info = {**train_ds.models, **models_np, "names": train_ds.models["names"]}
-            save_model_info(workdir, info)
-    models = device_models(models_np, mesh)
-    loader = pipeline.build_loader(
-        train_ds, data_cfg, train=True, batch_size=global_batch // jax.process_count()
-    )
+    return datasets
 
-    ckpt = Checkpointer(workdir / "checkpoints", keep=int(config.train.keep_checkpoints))
+
+def _start_or_resume(
+    config: ml_collections.ConfigDict,
+    task: Task,
+    mesh: Mesh,
+    ckpt: Checkpointer,
+    loader: Any,
+    train_ds: Any,
+    state: TrainState | None,
+    inits: Mapping[str, str],
+    class_names: Sequence[str] | None,
+) -> tuple[int, TrainState]:
+    """``(start step, state)``: a fresh run's state (``state``, already loaded from ``inits``,
+    or loaded now) with the frozen batch norm of its scratch networks calibrated, or the newest
+    intact checkpoint of ``ckpt`` with the loader's position. A resume that reads other data
+    or reassembles other networks (``train.steps=0``) is refused."""
+    from transpose_jax.data import pipeline
+
+    steps, networks = int(config.train.steps), tuple(sorted(task.modules))
+    data_cfg, global_batch = config.data.to_dict(), int(config.data.batch_size)
     start = ckpt.latest_step()
     if start is None:
         if state is None:  # the steps seen before the run folder was made are gone
@@ -957,6 +938,109 @@ def train(
                 )
         _warn_config_changes(meta.get("config", {}), config, start)
         log.info("resumed from %s at step %d of %d", ckpt.directory, start, steps)
+    return start, state
+
+
+def _write_calibration(
+    config: ml_collections.ConfigDict,
+    eval_step: Callable,
+    state: TrainState,
+    val_ds: Any,
+    models: Mapping[str, jax.Array],
+    mesh: Mesh,
+    path: pathlib.Path | None,
+) -> None:
+    """Calibrate the refinement (eq. 11–14, :func:`calibrate_refinement`) on every object of
+    the validation split and write it to ``path`` (None: not this process's to write)."""
+    calibration = calibrate_refinement(
+        eval_step, state, _val_batches(config, val_ds, None, pad=True), models,
+        mesh, num_classes=int(config.model.num_classes),
+        per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
+        fusion=str(config.refine.fusion),
+    )  # fmt: skip
+    if path is not None:
+        # atomic: a kill mid-write leaves no truncated file that a rerun would take for a
+        # finished calibration
+        write_atomic(path, json.dumps(calibration, indent=1) + "\n")
+    log.info("refinement calibrated on the validation split (%d objects): w1 %s, depth offset "
+             "%s m", calibration["objects"], calibration["w1"],
+             calibration["depth_offset"])  # fmt: skip
+
+
+def train(
+    config: ml_collections.ConfigDict,
+    workdir: str | pathlib.Path,
+    *,
+    task: Task | None = None,
+    datasets: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train (or resume) the run in ``workdir``; see the module docstring.
+
+    Args:
+      config: the locked config.
+      workdir: the run folder (created).
+      task: ``build_task(config)`` (the default), or one built with other modules; a task
+        reused across calls keeps its compiled steps.
+      datasets: ``{"train": ds, "val": ds}`` (sequences of records with ``.models``, see
+        ``data/``) replacing the config's ``data`` splits; a missing ``val`` is built.
+    Returns:
+      ``dict(status="done" | "interrupted", step, train=last train row, val=last val row)``.
+    Raises:
+      NonFiniteLossError: a step's loss or gradients went non-finite (nothing was saved after
+        the last good checkpoint).
+      ConfigError: an interval ``train.*_every`` < 1 (``eval_every`` < 0), a batch size that does
+        not split over the devices, a validation split smaller than one batch, a training or
+        validation split without a target object (BOP layout).
+    """
+    from transpose_jax.data import pipeline
+
+    workdir = pathlib.Path(workdir)
+    primary = jax.process_index() == 0
+    steps = int(config.train.steps)
+    every = _intervals(config)
+    mesh = make_mesh()
+    if config.train.keep_host_memory and jax.default_backend() == "cpu":
+        host_memory.keep_freed_memory()  # no page faults on the step's buffers (~10 % of a step)
+    global_batch = int(config.data.batch_size)
+    if global_batch % mesh.size or global_batch % jax.process_count():
+        raise config_lib.ConfigError(
+            f"config.data.batch_size={global_batch} must be a multiple of the {mesh.size} devices "
+            f"({jax.process_count()} processes): the batch is split evenly between them"
+        )
+    task = task if task is not None else build_task(config)
+    networks = tuple(sorted(task.modules))
+    _check_inits(config, networks, workdir)
+    data_cfg = config.data.to_dict()
+    datasets = _datasets(config, datasets, networks)
+    train_ds = datasets["train"]
+    refinement = "detector" in networks and "depth" in networks
+    inits = {n: str(config.train[f"init_{n}"]) for n in networks}
+    class_names = list(train_ds.models["names"]) if "detector" in networks else None
+    state = None
+    if _latest_step(workdir / "checkpoints") is None:  # fresh: init weights that do not fit
+        state = load_pretrained(  # are refused before the run folder is made
+            init_state(task, mesh), inits, task, mesh, class_names=class_names,
+            complete=steps == 0,
+        )  # fmt: skip
+    if primary:  # after the checks: a refused config leaves no run folder behind
+        workdir.mkdir(parents=True, exist_ok=True)
+    models_np = {}
+    if "detector" in networks:
+        models_np = pipeline.model_arrays(
+            train_ds.models, int(data_cfg["num_points"]), int(data_cfg["seed"])
+        )
+        if primary:
+            info = {**train_ds.models, **models_np, "names": train_ds.models["names"]}
+            save_model_info(workdir, info)
+    models = device_models(models_np, mesh)
+    loader = pipeline.build_loader(
+        train_ds, data_cfg, train=True, batch_size=global_batch // jax.process_count()
+    )
+
+    ckpt = Checkpointer(workdir / "checkpoints", keep=int(config.train.keep_checkpoints))
+    start, state = _start_or_resume(
+        config, task, mesh, ckpt, loader, train_ds, state, inits, class_names
+    )
     warmup = int(config.optimizer.warmup_steps)
     if start < steps <= warmup:
         log.warning("config.optimizer.warmup_steps=%d >= config.train.steps=%d: the learning "
@@ -1055,21 +1139,8 @@ def train(
                     log.info("already trained to step %d (config.train.steps=%d)", start, steps)
                 calibration_file = workdir / "calibration.json"
                 if refinement and (start < steps or not calibration_file.is_file()):
-                    every_val = _val_batches(config, datasets["val"], None, pad=True)
-                    calibration = calibrate_refinement(
-                        eval_step, state, every_val, models,
-                        mesh, num_classes=int(config.model.num_classes),
-                        per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
-                        fusion=str(config.refine.fusion),
-                    )  # fmt: skip
-                    if primary:
-                        # atomic: a kill mid-write leaves no truncated file that a rerun
-                        # would take for a finished calibration
-                        write_atomic(calibration_file, json.dumps(calibration, indent=1)
-                                          + "\n")  # fmt: skip
-                    log.info("refinement calibrated on the validation split (%d objects): w1 %s, "
-                             "depth offset %s m", calibration["objects"], calibration["w1"],
-                             calibration["depth_offset"])  # fmt: skip
+                    _write_calibration(config, eval_step, state, datasets["val"], models, mesh,
+                                       calibration_file if primary else None)  # fmt: skip
         ckpt.wait()
         monitor.plot()
         final_step = int(jax.device_get(state.step))
