@@ -962,9 +962,9 @@ def _write_calibration(
         # atomic: a kill mid-write leaves no truncated file that a rerun would take for a
         # finished calibration
         write_atomic(path, json.dumps(calibration, indent=1) + "\n")
-    log.info("refinement calibrated on the validation split (%d objects): w1 %s, depth offset "
-             "%s m", calibration["objects"], calibration["w1"],
-             calibration["depth_offset"])  # fmt: skip
+    log.info("refinement calibrated on the validation split (%d detected objects): w1 %s, depth "
+             "offset %s m", calibration["objects"], np.round(calibration["w1"], 3).tolist(),
+             np.round(calibration["depth_offset"], 4).tolist())  # fmt: skip
 
 
 def train(
