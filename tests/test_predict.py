@@ -90,6 +90,9 @@ def test_list_inputs(tmp_path):
         predict.list_inputs(str(listing))
     with pytest.raises(FileNotFoundError, match="no such file"):
         predict.list_inputs(str(tmp_path / "nope.png"))
+    (tmp_path / "clip.MP4").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"clip\.MP4: a video; give it as --video "):
+        predict.list_inputs(str(tmp_path / "clip.MP4"))
 
 
 def test_outputs_of_inputs_sharing_a_stem_keep_apart(tmp_path):

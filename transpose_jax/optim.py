@@ -30,7 +30,6 @@ import optax
 
 from transpose_jax.config import ConfigError
 
-LABELS = ("default", "backbone", "frozen")
 SCHEDULES = ("cosine", "step", "constant")
 
 

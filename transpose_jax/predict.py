@@ -240,6 +240,7 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
     Raises:
       FileNotFoundError: naming ``--input``: no such path, a folder without images, a list
         without entries, or listed images that do not exist.
+      ValueError: a video file (:data:`VIDEO_SUFFIXES`), which ``--video`` reads.
     """
     path = pathlib.Path(spec)
     if path.is_dir():
@@ -249,6 +250,8 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
         return files
     if not path.is_file():
         raise FileNotFoundError(f"--input {spec}: no such file or folder")
+    if path.suffix.lower() in VIDEO_SUFFIXES:
+        raise ValueError(f"--input {spec}: a video; give it as --video {spec}")
     if path.suffix.lower() == ".txt":
         lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
         if not lines:

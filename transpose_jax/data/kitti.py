@@ -38,7 +38,6 @@ from transpose_jax.data.models import make_models
 log = logging.getLogger(__name__)
 
 DEPTH_SCALE = 1.0 / 256.0  # KITTI depth PNG units per metre: 256
-LAYOUTS = ("raw", "object")
 SOURCES = ("png", "velodyne")
 
 
