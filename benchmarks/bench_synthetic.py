@@ -30,6 +30,7 @@ import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from transpose_jax.data import meshes, render, synthetic
+from transpose_jax.data import scene as scene_lib
 
 SIZES = ((120, 160), (480, 640))
 
@@ -39,7 +40,7 @@ def _scenes(size: tuple[int, int], count: int):
     K = synthetic.camera_matrix(size)
     rng = np.random.default_rng(0)
     scenes = [
-        synthetic.sample_scene(
+        scene_lib.sample_scene(
             rng,
             models,
             casters,

@@ -15,6 +15,7 @@ from scipy.spatial import Delaunay
 from scipy.spatial.distance import cdist
 
 from transpose_jax.data import bop, meshes, render, synthetic
+from transpose_jax.data import scene as scene_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PARAMS = dict(preset="fruit", num_images=6, seed=3, image_size=(96, 128), objects_per_image=(2, 5))
@@ -357,7 +358,7 @@ def test_model_textures_change_only_the_colours(dataset, tmp_path):
 
     def looks(textures: str) -> list[meshes.InstanceLook]:
         rng = np.random.default_rng(5)
-        scene = synthetic.sample_scene(
+        scene = scene_lib.sample_scene(
             rng, models, casters, K, PARAMS["image_size"], num_objects=5, distance=(0.4, 0.6),
             textures=textures,
         )  # fmt: skip
@@ -448,7 +449,7 @@ def test_resting_poses_lie_on_the_table(dataset):
     K = synthetic.camera_matrix(PARAMS["image_size"])
     turns = []
     for seed in range(40):
-        scene = synthetic.sample_scene(
+        scene = scene_lib.sample_scene(
             np.random.default_rng(seed), models, casters, K, PARAMS["image_size"], num_objects=5,
             distance=(0.4, 0.6), resting=resting,
         )  # fmt: skip
@@ -465,7 +466,7 @@ def test_resting_poses_lie_on_the_table(dataset):
     counts = np.histogram(turns, bins=4, range=(-np.pi, np.pi))[0]
     assert len(turns) >= 30 and counts.min() >= len(turns) // 8, counts
     with pytest.raises(ValueError, match="resting"):
-        synthetic.sample_scene(
+        scene_lib.sample_scene(
             np.random.default_rng(0), models, casters, K, PARAMS["image_size"], num_objects=2,
             distance=(0.4, 0.6), resting=resting[:2],
         )  # fmt: skip

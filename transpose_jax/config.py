@@ -357,7 +357,7 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
 CHOICES: dict[str, tuple[str, str, bool]] = {
     "data.dataset": ("transpose_jax.data.pipeline", "DATASETS", False),
     "data.preset": ("transpose_jax.data.meshes", "PRESETS", False),
-    "data.textures": ("transpose_jax.data.synthetic", "TEXTURES", False),
+    "data.textures": ("transpose_jax.data.scene", "TEXTURES", False),
     "data.poses": ("transpose_jax.data.synthetic", "POSES", False),
     "data.cues": ("transpose_jax.data.meshes", "CUES", False),
     "data.resize_mode": ("transpose_jax.data.pipeline", "RESIZE_MODES", False),
