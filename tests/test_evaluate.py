@@ -69,6 +69,17 @@ def test_pick_detections_shares_out_instances_of_one_class():
     assert sorted(one_query[0, :2].tolist()) == [-1, 0] and one_query[0, 2] == 1
 
 
+def test_instances_of_one_class_are_paired_by_t2_in_both_tables():
+    """Two apples whose refined t would swap the pairing that t2 gives: bin/evaluate pairs by
+    t2, so the refined and unrefined tables score the same detections."""
+    batch = dict(labels=np.array([[0, 0]]), valid=np.ones((1, 2), bool),
+                 t=np.array([[[0.0, 0, 1], [0.1, 0, 1]]]))  # fmt: skip
+    out = dict(labels=np.array([[0, 0]]), scores=np.array([[0.9, 0.8]]),
+               t2=np.array([[[0.0, 0, 1], [0.1, 0, 1]]]),
+               t=np.array([[[0.1, 0, 1], [0.0, 0, 1]]]))  # fmt: skip
+    np.testing.assert_array_equal(evaluate.pick_batch(batch, out, 0.0), [[0, 1]])
+
+
 @pytest.fixture(scope="module")
 def ycbv_objects(shared_data):
     ds = YCBVideo(

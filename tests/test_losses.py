@@ -189,6 +189,29 @@ def test_no_real_targets_normalises_by_one(data):
     np.testing.assert_allclose(logs["class"], ce.mean(), rtol=1e-5)  # all no-object: plain mean
 
 
+def test_nan_in_padding_reaches_neither_the_loss_nor_its_gradient(data):
+    """A padded target (valid False) holding NaN boxes, R and t: the loss and its gradient with
+    respect to every output are those of the finitely padded targets."""
+    outputs, targets, models = data
+    final = {k: v for k, v in outputs.items() if k != "aux"}
+    idx = np.array([[2, 0, 3], [1, -1, -1]], np.int32)
+    nan = {k: np.array(targets[k]) for k in ("boxes", "R", "t")}
+    for x in nan.values():
+        x[1, 2] = np.nan  # target (1, 2) is the padding
+    weights = {"class": 1.0, "patch": 1.0, "pose": 0.05, "rot_matrix": 0.01}
+
+    def total(o, t):
+        return losses.hungarian_loss(o, t, idx, weights=weights, models=models)[0]
+
+    grad = jax.jit(jax.value_and_grad(total))
+    value, g = grad(final, targets)
+    value_nan, g_nan = grad(final, {**targets, **nan})
+    np.testing.assert_allclose(value_nan, value, rtol=1e-6)
+    for k in final:
+        assert np.isfinite(g_nan[k]).all(), k
+        np.testing.assert_allclose(g_nan[k], g[k], rtol=1e-5, atol=1e-8, err_msg=k)
+
+
 def test_patch_loss_finite_for_zero_area_and_identical_boxes():
     pred = np.array([[0.5, 0.5, 0.0, 0.2], [0.5, 0.5, 0.0, 0.0], [0.3, 0.4, 0.2, 0.1]], np.float32)
     gt = np.array([[0.5, 0.5, 0.0, 0.2], [0.2, 0.2, 0.0, 0.0], [0.3, 0.4, 0.2, 0.1]], np.float32)

@@ -50,6 +50,17 @@ DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 # ------------------------------------------------------------------------------ the protocol
 
 
+def pick_batch(
+    batch: Mapping[str, np.ndarray], out: Mapping[str, np.ndarray], min_score: float
+) -> np.ndarray:
+    """:func:`pick_detections` of a batch and its predictions (``predict.make_predict_fn``):
+    instances of one class paired with queries by the regressed t2, as validation pairs them,
+    so that the refined and unrefined tables score the same detections whatever the depth
+    network."""
+    return pick_detections(batch["labels"], batch["valid"], out["labels"], out["scores"],
+                           batch["t"], out["t2"], min_score=min_score)  # fmt: skip
+
+
 def pick_detections(
     labels_gt: np.ndarray,
     valid: np.ndarray,
@@ -336,10 +347,7 @@ def evaluate(
             out = jax.device_get(fn(variables, batch["image"], batch["K"], batch["mask"]))
             per_image_s = (time.perf_counter() - t0) / n
             if has_detector:
-                pick = pick_detections(
-                    batch["labels"], batch["valid"], out["labels"], out["scores"],
-                    batch["t"], out["t"], min_score=float(config.eval.score_threshold),
-                )  # fmt: skip
+                pick = pick_batch(batch, out, float(config.eval.score_threshold))
             for b in range(n):
                 if has_detector:
                     _collect(rows, batch, out, pick, b, n_images + b, per_image_s)

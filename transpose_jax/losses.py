@@ -485,6 +485,26 @@ def _reduce(tv: TermValues, num_targets: jax.Array, axis_name: str | None) -> ja
     return jnp.where(norm > 0, total / jnp.where(norm > 0, norm, 1.0), 0.0)
 
 
+def _finite_padding(targets: Arrays) -> Arrays:
+    """``targets`` with the padded (``valid`` False) entries of ``boxes``, ``R`` and ``t`` set to
+    the pipeline's finite dummies (the whole image, R = I, t = (0, 0, 1) m): masking a term's
+    value does not mask its gradient (0 · NaN is NaN), so a NaN in padding would reach the
+    parameters through it."""
+    valid = jnp.asarray(targets["valid"], bool)
+    dummies = {
+        "boxes": jnp.array([0.5, 0.5, 1.0, 1.0]),
+        "R": jnp.eye(3),
+        "t": jnp.array([0.0, 0.0, 1.0]),
+    }
+    out = dict(targets)
+    for key, dummy in dummies.items():
+        if key in out:
+            x = jnp.asarray(out[key])
+            keep = valid.reshape(valid.shape + (1,) * (x.ndim - valid.ndim))
+            out[key] = jnp.where(keep, x, dummy.astype(x.dtype))
+    return out
+
+
 def hungarian_loss(
     outputs: Arrays,
     targets: Arrays,
@@ -537,6 +557,7 @@ def hungarian_loss(
             f"{labels.shape} ([B, M])"
         )
     num_targets = _num_targets(targets, axis_name)
+    targets = _finite_padding(targets)
     logs: dict[str, jax.Array] = {}
     total = jnp.zeros((), jnp.float32)
     for name, weight in weights.items():
