@@ -3,7 +3,9 @@
 The paper's YCB-Video setting: 21 classes, 640x480, ResNet-101, 6 + 6 layers, d_model 256, 8 heads,
 FFN 2048, N_c = 21 queries, AdamW lr 1e-3 with step decay, batch 16, σ1 = 2, σ2 = 5,
 λ_pose = 0.05. ``data.dataset="bop"`` reads the BOP layout (train_real / train_synt / test);
-``data.dataset="ycbv"`` with ``data.splits`` naming image-set files reads the original layout.
+``data.dataset="ycbv"`` with ``data.splits`` naming image-set files and
+``data.symmetric_obj_ids=None`` (the original layout's ``data.symmetric="ycbv"`` flags the same
+five objects) reads the original layout.
 Validation and the refinement's calibration use four training videos held out of training
 (train_real scenes 44-47), never the test videos (48-59) the tables report.
 """

@@ -499,6 +499,13 @@ def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path, caplog):
     with pytest.raises(ConfigError, match=r"data.symmetric='bop' is read for data.dataset 'ycbv' "
                        r"only, not 'bop': BOP datasets take data.symmetric_obj_ids"):  # fmt: skip
         build_dataset(bop, "train")
+    unset = {key: pipeline.DEFAULT_READER_KEYS[key] for key in pipeline.READER_KEYS}
+    files = {**bop, **unset, "split_files": {"train": "train.txt"}}
+    with pytest.raises(ConfigError, match=r"data.split_files=.* not 'bop': a BOP split is its"):
+        build_dataset(files, "train")  # once silently ignored
+    paper = {**bop, **unset, "dataset": "ycbv", "symmetric_obj_ids": (13, 16)}
+    with pytest.raises(ConfigError, match=r"needs --config.data.symmetric_obj_ids=None"):
+        build_dataset(paper, "train")
     data.image_ids, data.scenes = None, [0]  # ids of which folder's scenes?
     with pytest.raises(
         ConfigError, match=r"config.data.scenes=\[0\] would select .* test, train, val"

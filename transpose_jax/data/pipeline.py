@@ -68,9 +68,14 @@ READER_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
     "depth_noise": (("synthetic",), ""),
     "depth_root": (("kitti",), ""),
     "depth_source": (("kitti",), ""),
+    "split_files": (
+        ("ycbv", "kitti"),
+        ": a BOP split is its folder (select scenes with 'test:48-59' or data.scenes, images "
+        "with data.image_ids)",
+    ),
 }
 #: The values of :data:`READER_KEYS` that mean "not set" (besides None).
-DEFAULT_READER_KEYS = {key: None for key in READER_KEYS} | {"symmetric": "ycbv"}
+DEFAULT_READER_KEYS = {key: None for key in READER_KEYS} | {"symmetric": "ycbv", "split_files": {}}
 
 
 def split_scenes(split: str) -> tuple[str, list[int] | None]:
@@ -734,7 +739,12 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
     root = pathlib.Path(data_cfg["root"])
     split_files = dict(_cfg_get(data_cfg, "split_files", {}))
     for key, (readers, instead) in READER_KEYS.items():
-        if kind not in readers and _cfg_get(data_cfg, key) not in (None, DEFAULT_READER_KEYS[key]):
+        value = _cfg_get(data_cfg, key)
+        if hasattr(value, "to_dict"):  # a ConfigDict compares unequal to a dict
+            value = value.to_dict()
+        if kind not in readers and value not in (None, DEFAULT_READER_KEYS[key]):
+            if key == "symmetric_obj_ids" and kind == "ycbv":  # configs/ycbv_paper.py's BOP set
+                instead += "; a BOP config read as ycbv needs --config.data.symmetric_obj_ids=None"
             raise ConfigError(
                 f"data.{key}={data_cfg[key]!r} is read for data.dataset "
                 f"{' and '.join(repr(r) for r in readers)} only, not {kind!r}{instead}"
