@@ -727,3 +727,20 @@ def test_calibration_fits_the_weight_for_the_configs_fusion():
     assert 0.2 < whole["w1"] < 0.8
     assert depth["w1"] == pytest.approx(1.0)
     assert depth["depth_offset"] == pytest.approx(whole["depth_offset"])
+
+
+def test_a_calibration_without_a_detection_says_so(caplog):
+    """No validation object detected (an undertrained run): t2 alone, no offset, and a warning
+    that says why, not a silent w1 = 0."""
+    per_item = {"t1": np.zeros((1, 4, 3)), "t1_valid": np.zeros((1, 4), bool),
+                "t2": np.zeros((1, 4, 3)), "t_gt": np.zeros((1, 4, 3)),
+                "labels": np.zeros((1, 4), np.int32), "valid": np.ones((1, 4), bool),
+                "hit": np.zeros((1, 4), bool)}  # fmt: skip
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
+        out = train_lib.calibrate_refinement(
+            lambda *_: ({}, per_item), None, iter([{}]), {}, train_lib.make_mesh(),
+            num_classes=1, per_class=False, w1=-1.0,
+        )  # fmt: skip
+    assert out["w1"] == 0.0 and out["depth_offset"] == 0.0 and out["objects"] == 0
+    assert "none of the 4 validation objects was detected" in caplog.text
+    assert "w1 = 0 (t2 alone)" in caplog.text

@@ -604,6 +604,13 @@ def calibrate_refinement(
     sel = cat["valid"].astype(bool) & cat["hit"].astype(bool)
     t1, ok, t2, t_gt, labels = (cat[k][sel] for k in ("t1", "t1_valid", "t2", "t_gt", "labels"))
     by_class = dict(labels=labels, num_classes=num_classes) if per_class else {}
+    if not ok.any():
+        log.warning(
+            "refinement calibration: none of the %d validation objects was detected with a depth "
+            "translation t1 (%d detected at all): %s and no depth offset. Train longer, or check "
+            "the validation split", int(cat["valid"].sum()), int(sel.sum()),
+            "w1 = 0 (t2 alone)" if w1 < 0 else f"w1 = {w1} (config.refine.w1)",
+        )  # fmt: skip
     offset = refine.calibrate_depth_offset(t1[:, 2], t_gt, valid=ok, **by_class)
     off = np.asarray(offset)[labels] if per_class else float(offset)
     with np.errstate(invalid="ignore", divide="ignore"):
