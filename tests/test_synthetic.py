@@ -129,11 +129,11 @@ def test_layout_and_gt_info_consistent_with_masks(dataset):
             if visib.any():
                 ys, xs = np.nonzero(visib)
                 x, y = xs.min(), ys.min()
-                assert info["bbox_visib"] == [x, y, xs.max() - x + 1, ys.max() - y + 1]
+                assert info["bbox_visib"] == [x, y, xs.max() - x, ys.max() - y]  # bop_toolkit
             if info["px_count_all"] == full.sum():  # silhouette inside the image
                 ys, xs = np.nonzero(full)
                 x, y = xs.min(), ys.min()
-                assert info["bbox_obj"] == [x, y, xs.max() - x + 1, ys.max() - y + 1]
+                assert info["bbox_obj"] == [x, y, xs.max() - x, ys.max() - y]
             assert np.allclose(np.reshape(gt["cam_R_m2c"], (3, 3)) @ np.reshape(
                 gt["cam_R_m2c"], (3, 3)).T, np.eye(3), atol=1e-12)  # fmt: skip
 

@@ -62,7 +62,8 @@ from transpose_jax.data.scene import TEXTURES, sample_scene, shade
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+# 2: bbox_obj / bbox_visib w, h as bop_toolkit writes them (version 1 had one pixel more)
+FORMAT_VERSION = 2
 MANIFEST = "synthetic.json"
 SPLITS = ("train", "val", "test")
 DEPTH_SCALE = 0.1  # depth PNG value × DEPTH_SCALE = mm
@@ -134,12 +135,14 @@ def _init_worker(resting: dict[str, tuple[tuple[np.ndarray, np.ndarray], ...]]) 
 
 
 def _bbox(mask: np.ndarray, dx: int = 0, dy: int = 0) -> list[int]:
-    """BOP bbox [x, y, w, h] of a boolean mask (offset by dx, dy), [-1, -1, -1, -1] when empty."""
+    """BOP bbox [x, y, w, h] of a boolean mask (offset by dx, dy), [-1, -1, -1, -1] when empty:
+    w and h are the spans between the first and last pixels' centres, as bop_toolkit's
+    ``calc_2d_bbox`` writes them, so that ``x + w`` is the last pixel (the readers' x2)."""
     ys, xs = np.nonzero(mask)
     if not len(xs):
         return [-1, -1, -1, -1]
     x0, y0 = int(xs.min()), int(ys.min())
-    return [x0 + dx, y0 + dy, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]
+    return [x0 + dx, y0 + dy, int(xs.max()) - x0, int(ys.max()) - y0]
 
 
 def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
