@@ -1,9 +1,16 @@
 """bin/train --config configs/kitti_depth.py --workdir runs/kitti_depth --config.data.root=/path/to/kitti  (a GPU job)
 
 The Depth Estimation Network alone on KITTI (the paper's Table I): the official depth layout
-(``<root>/<split>/<drive>/proj_depth/groundtruth/image_02/*.png`` beside the raw images) with the
-Eigen split lists, a ResNet-101 FPN with CARAFE upsampling, L1 + Sobel-gradient loss, depth capped
-at 80 m as is usual for KITTI.
+(``data_depth_annotated.zip`` unpacked in ``<root>`` or in ``<root>/data_depth_annotated``:
+``[data_depth_annotated/]train|val/<drive>/proj_depth/groundtruth/image_02/*.png`` beside the raw
+``<root>/<date>/<drive>/`` images; elsewhere: ``--config.data.depth_root``) with the Eigen split
+lists ``<root>/train.txt`` and ``<root>/val.txt`` (or ``data.split_files``), a ResNet-101 FPN with
+CARAFE upsampling, L1 + Sobel-gradient loss, depth capped at 80 m as is usual for KITTI.
+
+An object-benchmark folder (``…/object/training``: ``image_2/``, ``velodyne/``, ``calib/``) is read
+with its projected Velodyne scans; each split then needs its frame-id list at ``<root>/train.txt``,
+``<root>/val.txt`` (or ``data.split_files``), or ``--config.data.split_files.val=all`` to read a
+split whole (every frame: a split read so beside another is not held out from it).
 """
 
 from transpose_jax.config import default_config

@@ -13,6 +13,7 @@ import pytest
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.kitti import (
     KITTIDepth,
+    MissingSplitList,
     read_calib,
     read_scan,
     read_split,
@@ -229,6 +230,21 @@ def test_bad_depth_png(raw_root):
         KITTIDepth(raw_root, files=split)
 
 
+def test_depth_benchmark_unpacked_in_root(raw_root):
+    """data_depth_annotated.zip holds train/ and val/: unpacked in root itself (the layout
+    configs/kitti_depth.py documents) or in root/data_depth_annotated, both are found."""
+    split = raw_root / "test_files.txt"
+    reference = KITTIDepth(raw_root, files=split)[0]["depth"]
+    (raw_root / "val").mkdir()
+    shutil.move(raw_root / "data_depth_annotated" / "train" / DRIVE, raw_root / "val" / DRIVE)
+    np.testing.assert_array_equal(KITTIDepth(raw_root, files=split)[0]["depth"], reference)
+    shutil.rmtree(raw_root / "val")
+    with pytest.raises(DatasetError, match=r"not found under .*data_depth_annotated or .*"):
+        KITTIDepth(raw_root, files=split)
+    with pytest.raises(DatasetError, match=r"files='all' reads every frame of the object layout"):
+        KITTIDepth(raw_root, files="all")
+
+
 def test_bad_calib_scan_and_image(raw_root):
     split = raw_root / "test_files.txt"
     cam = raw_root / "2011_09_26" / "calib_cam_to_cam.txt"
@@ -261,8 +277,46 @@ def test_bad_calib_scan_and_image(raw_root):
 
 
 def test_object_layout_rejects_png_source(obj_root):
-    with pytest.raises(ValueError, match="object layout has no depth PNGs"):
+    """A user's source is a DatasetError (one line, exit 2) naming the config key, not a bare
+    ValueError's traceback."""
+    with pytest.raises(
+        DatasetError, match=r"source='png' \(config\.data\.depth_source\).*no depth PNGs"
+    ):
         KITTIDepth(obj_root, source="png")
+    with pytest.raises(DatasetError, match=r"source='velo' \(config\.data\.depth_source\)"):
+        KITTIDepth(obj_root, source="velo")
+
+
+def test_object_split_needs_its_list_or_all(obj_root, tmp_path):
+    """A split of several (build_dataset's split=) without a frame list is refused, naming
+    <root>/<split>.txt and data.split_files: it would read the same frames as every other split."""
+    with pytest.raises(
+        DatasetError, match=r"split 'val'.*training/val\.txt.*data\.split_files\['val'\]='all'"
+    ):
+        KITTIDepth(obj_root, split="val")
+    assert len(KITTIDepth(obj_root, files="all", split="val")) == 3  # read whole, on purpose
+    (tmp_path / "val.txt").write_text("000002\n")
+    val = KITTIDepth(obj_root, files=tmp_path / "val.txt", split="val")
+    assert [val[i]["id"] for i in range(len(val))] == ["000002"]
+    assert len(KITTIDepth(obj_root)) == 3  # one folder read alone: every frame, as before
+
+
+def test_object_benchmark_parent_folder_is_named(obj_root, shared_data, tmp_path):
+    """data.root one level (or a download) above training/: the hint names the folder to use."""
+    for root in (obj_root.parent, shared_data / "kitti_object_kuixu"):
+        with pytest.raises(DatasetError) as e:
+            KITTIDepth(root)
+        assert not isinstance(e.value, MissingSplitList)  # not the raw layout's list message
+        assert "object layout wants the training/ or testing/ folder holding image_2/, " in str(
+            e.value
+        ) and f"(data.root={obj_root})" in str(e.value)
+    stereo = shared_data / "kitti2015_stereo_sttr" / "training"  # image_2/, no calib/
+    with pytest.raises(DatasetError, match=r"training: holds image_2/ but no calib/"):
+        KITTIDepth(stereo)
+    for d in ("image_2", "calib"):  # no velodyne/: named when opened, not frame by frame
+        shutil.copytree(obj_root / d, tmp_path / d)
+    with pytest.raises(DatasetError, match=r"velodyne: folder not found"):
+        KITTIDepth(tmp_path)
 
 
 def test_pipeline_finds_the_split_list_beside_the_data_or_names_where_it_goes(raw_root):
@@ -275,3 +329,12 @@ def test_pipeline_finds_the_split_list_beside_the_data_or_names_where_it_goes(ra
     shutil.copy(raw_root / "test_files.txt", raw_root / "val.txt")
     ds = pipeline.build_dataset(data, "val")
     assert len(ds) == 1 and ds[0]["id"] == f"{DRIVE}/image_02/{FRAME}"
+
+
+def test_pipeline_refuses_an_object_split_without_its_list(obj_root):
+    from transpose_jax.data import pipeline
+
+    data = dict(dataset="kitti", root=str(obj_root), split_files={})
+    with pytest.raises(DatasetError, match=r"split 'val'.*val\.txt.*data\.split_files\['val'\]"):
+        pipeline.build_dataset(data, "val")
+    assert len(pipeline.build_dataset({**data, "split_files": {"val": "all"}}, "val")) == 3

@@ -435,6 +435,7 @@ def test_build_dataset_real_samples(shared_data):
         dict(
             dataset="kitti",
             root=str(shared_data / "kitti_object_kuixu" / "data" / "object" / "training"),
+            split_files=dict(train="all"),
         ),
         "train",
     )

@@ -118,7 +118,8 @@ def default_config() -> ml_collections.ConfigDict:
         symmetric="ycbv",  # ycbv reader: the protocol's 5 symmetric classes | bop: the toolkit's 8
         symmetric_obj_ids=None,  # bop: obj ids scored and trained as symmetric (None: models_info)
         split_files={},  # ycbv/kitti: split name -> frame list (file or list); set in a config
-        depth_root=None,  # kitti: folder of the depth PNGs (default root/data_depth_annotated)
+        # kitti: where data_depth_annotated.zip was unpacked (root/data_depth_annotated, then root)
+        depth_root=None,
         depth_source=None,  # kitti: png | velodyne (default: png for raw, velodyne for object)
     )
     c.optimizer = dict(  # optim.make_optimizer: AdamW + schedule + groups (see optim.py)

@@ -7,16 +7,21 @@ Two layouts:
     root/<date>/<drive>/image_02/data/<frame:010d>.png          (image_03 for the right camera)
     root/<date>/<drive>/velodyne_points/data/<frame:010d>.bin   float32 [N, 4] x, y, z, reflectance
     root/<date>/calib_cam_to_cam.txt (P_rect_02, R_rect_00), calib_velo_to_cam.txt (R, T)
-    depth_root/[train|val/]<drive>/proj_depth/groundtruth/image_02/<frame:010d>.png
+    root/[data_depth_annotated/]train|val/<drive>/proj_depth/groundtruth/image_02/<frame:010d>.png
                                                                 uint16, ÷ 256 = metres, 0 = none
 
-  selected by an Eigen-split list in either common format: BTS/AdaBins lines
-  ``<image path> <depth path | None> <focal>`` or monodepth2 lines ``<date>/<drive> <frame> l|r``.
+  (``data_depth_annotated.zip`` unpacks to ``train/`` and ``val/``: into ``root`` or into
+  ``root/data_depth_annotated``, or anywhere with ``depth_root``), selected by an Eigen-split list
+  in either common format: BTS/AdaBins lines ``<image path> <depth path | None> <focal>`` or
+  monodepth2 lines ``<date>/<drive> <frame> l|r``.
 
 ``object`` — the 3D object benchmark's frames (``training/`` or ``testing/``), which ship no
 depth PNGs (the odometry benchmark's ``sequences/`` layout is not read)::
 
     root/image_2/<id>.png, root/velodyne/<id>.bin, root/calib/<id>.txt (P2, R0_rect, Tr_velo_to_cam)
+
+  selected by a list of frame ids (one a line, ``000042``), or every frame with ``files="all"``
+  (or ``files=None`` when no ``split`` is named).
 
 With ``source="velodyne"`` the depth map is the scan projected through ``P2 · R0_rect ·
 Tr_velo_to_cam`` (sparse; the nearest return wins where several hit one pixel). Records have no
@@ -39,6 +44,8 @@ log = logging.getLogger(__name__)
 
 DEPTH_SCALE = 1.0 / 256.0  # KITTI depth PNG units per metre: 256
 SOURCES = ("png", "velodyne")
+ALL = "all"  # files=ALL: every frame of an object-layout folder (a split read whole, on purpose)
+OBJECT_DIRS = ("image_2", "velodyne", "calib")
 
 
 def read_calib(path: PathLike) -> dict[str, np.ndarray]:
@@ -150,6 +157,18 @@ class MissingSplitList(DatasetError):
     """A ``raw``-layout folder opened without the frame list that selects its images."""
 
 
+def object_folders(root: PathLike) -> list[pathlib.Path]:
+    """The object-layout folders (``training/``, ``testing/`` holding ``image_2/`` and ``calib/``)
+    at most three levels below ``root`` (``…/data/object/training`` below a download's folder)."""
+    root = pathlib.Path(root)
+    found = []
+    for level in ("", "*/", "*/*/"):
+        for name in ("training", "testing"):
+            found += [p for p in root.glob(level + name)
+                      if all((p / d).is_dir() for d in ("image_2", "calib"))]  # fmt: skip
+    return sorted(found)
+
+
 class KITTIDepth:
     """KITTI frames with metric depth as a sequence of records (no objects).
 
@@ -162,13 +181,22 @@ class KITTIDepth:
         ``velodyne`` and ``calib`` (``object`` layout, detected from those folders).
       files: ``raw``: an Eigen-split list path, ``(image, depth | None)`` pairs or image paths
         (their depth at :func:`benchmark_depth_path`) (required);
-        ``object``: frame ids or the path of an id list (default: every image_2/*.png).
-      depth_root: ``raw`` with ``source="png"``: the depth benchmark folder (default
-        ``root/data_depth_annotated``); each depth path is looked up there, then in its
-        ``train/`` and ``val/`` folders.
+        ``object``: frame ids, the path of an id list, or ``"all"`` (every image_2/*.png; also
+        the default when ``split`` is None).
+      depth_root: ``raw`` with ``source="png"``: the depth benchmark folder, where
+        ``data_depth_annotated.zip`` was unpacked (default: ``root/data_depth_annotated``, then
+        ``root``); each depth path is looked up there, then in its ``train/`` and ``val/``.
       source: ``png`` (official depth maps; ``raw`` only) or ``velodyne`` (projected scans);
         default ``png`` for ``raw``, ``velodyne`` for ``object``. List entries without a depth
         PNG (``None``) are skipped with a warning under ``png``.
+      split: the name of the split being read, for a caller that reads several
+        (:func:`~transpose_jax.data.pipeline.build_dataset`): ``object`` with ``files=None`` is
+        then refused, naming ``root/<split>.txt``, since every split would read the same frames.
+
+    Raises:
+      DatasetError: a folder of neither layout (one holding the object benchmark's
+        ``training/``, say); a bad ``source``; a missing list, frame or depth PNG.
+      MissingSplitList: ``raw`` with ``files=None``.
     """
 
     def __init__(
@@ -178,34 +206,76 @@ class KITTIDepth:
         files: Sequence[str] | Sequence[tuple[str, str | None]] | PathLike | None = None,
         depth_root: PathLike | None = None,
         source: str | None = None,
+        split: str | None = None,
     ) -> None:
         self.root = pathlib.Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: KITTI folder not found")
-        is_object = all((self.root / d).is_dir() for d in ("image_2", "calib"))
+        present = [d for d in OBJECT_DIRS if (self.root / d).is_dir()]
+        is_object = "image_2" in present and "calib" in present
+        if "image_2" in present and not is_object:
+            raise DatasetError(
+                f"{self.root}: holds image_2/ but no calib/; the object layout wants a folder "
+                "holding image_2/, velodyne/ and calib/ (a raw-layout folder holds <date>/<drive>/)"
+            )
         self.layout = "object" if is_object else "raw"
         self.source = source or ("velodyne" if is_object else "png")
         if self.source not in SOURCES:
-            raise ValueError(f"source={self.source!r}: expected one of {SOURCES}")
+            raise DatasetError(
+                f"source={self.source!r} (config.data.depth_source): expected one of {SOURCES}"
+            )
         if is_object and self.source == "png":
-            raise ValueError(f"{self.root}: the object layout has no depth PNGs; use 'velodyne'")
+            raise DatasetError(
+                f"{self.root}: source='png' (config.data.depth_source), but the object layout "
+                "has no depth PNGs; use 'velodyne' (its scans projected into image_2)"
+            )
+        if is_object and "velodyne" not in present:
+            raise DatasetError(
+                f"{self.root / 'velodyne'}: folder not found (source='velodyne' projects its scans)"
+            )
         self.class_names: list[str] = []
         self._models = make_models([], point_sets=[], meshes=[], symmetric=[], diameters=[],
                                    num_points=0)  # fmt: skip
         self._calib_cache: dict[pathlib.Path, tuple] = {}
+        where = f"data.split_files[{split!r}]" if split is not None else "files"
         if is_object:
-            self._items = self._object_items(files)
-        else:
-            if files is None:
-                raise MissingSplitList(
-                    f"{self.root}: the raw layout needs an Eigen-split list (files=)"
-                )
-            depth_root = pathlib.Path(depth_root or self.root / "data_depth_annotated")
-            self._items = self._raw_items(files, depth_root)
-
-    def _object_items(self, files) -> list[dict]:
+            self._items = self._object_items(files, split, where)
+            return
         if files is None:
+            if found := object_folders(self.root):
+                raise DatasetError(
+                    f"{self.root}: holds the object benchmark's "
+                    f"{', '.join(str(p.relative_to(self.root)) + '/' for p in found)}: the object "
+                    "layout wants the training/ or testing/ folder holding image_2/, velodyne/ "
+                    f"and calib/ (data.root={found[0]}); a raw-layout folder holds <date>/<drive>/"
+                )
+            raise MissingSplitList(
+                f"{self.root}: the raw layout needs an Eigen-split list (files=)"
+            )
+        if isinstance(files, str) and files == ALL:
+            raise DatasetError(
+                f"{where}={ALL!r} reads every frame of the object layout (image_2/, velodyne/, "
+                f"calib/), but {self.root} is a raw-layout folder: name its Eigen-split list"
+            )
+        if depth_root is None:
+            depth_dirs = (self.root / "data_depth_annotated", self.root)
+        else:
+            depth_dirs = (pathlib.Path(depth_root),)
+        self._items = self._raw_items(files, depth_dirs)
+
+    def _object_items(self, files, split: str | None, where: str) -> list[dict]:
+        if files is None and split is not None:
+            raise DatasetError(
+                f"{self.root}: no frame list for split {split!r}: the object layout reads the "
+                f"frame ids (one a line, e.g. 000042) in {self.root / (split + '.txt')} or in "
+                f"{where} (a list file or ids); without one every split would read the same "
+                f"frames. To read every image_2/*.png in this split, set {where}={ALL!r} "
+                f"(--config.data.split_files.{split}={ALL})"
+            )
+        if files is None or (isinstance(files, str) and files == ALL):
             ids = sorted(p.stem for p in (self.root / "image_2").glob("*.png"))
+            if not ids:
+                raise DatasetError(f"{self.root / 'image_2'}: no .png images")
         elif isinstance(files, str | pathlib.Path):
             path = pathlib.Path(files)
             if not path.is_file():
@@ -219,13 +289,14 @@ class KITTIDepth:
             for i in ids
         ]  # fmt: skip
 
-    def _raw_items(self, files, depth_root: pathlib.Path) -> list[dict]:
+    def _raw_items(self, files, depth_dirs: tuple[pathlib.Path, ...]) -> list[dict]:
         name = str(files) if isinstance(files, str | pathlib.Path) else "files"
         if isinstance(files, str | pathlib.Path):
             entries = read_split(files)
         else:
             entries = [(f, benchmark_depth_path(f)) if isinstance(f, str) else (f[0], f[1])
                        for f in files]  # fmt: skip
+        roots = [r for d in depth_dirs for r in (d, d / "train", d / "val")]
         items, no_depth, missing = [], 0, []
         for image_rel, depth_rel in entries:
             image = self.root / image_rel
@@ -245,7 +316,6 @@ class KITTIDepth:
                 no_depth += 1
                 continue
             else:
-                roots = (depth_root, depth_root / "train", depth_root / "val")
                 found = [d / depth_rel for d in roots if (d / depth_rel).is_file()]
                 if not found:
                     missing.append(depth_rel)
@@ -254,8 +324,9 @@ class KITTIDepth:
             items.append(item)
         if missing:
             raise DatasetError(
-                f"{name}: {len(missing)} listed depth PNGs not found under {depth_root} "
-                f"(or its train/, val/), first {missing[0]}"
+                f"{name}: {len(missing)} listed depth PNGs not found under "
+                f"{' or '.join(str(d) for d in depth_dirs)} (or their train/, val/; "
+                f"data.depth_root names another folder), first {missing[0]}"
             )
         if no_depth:
             log.warning("%s: %d of %d entries have no depth PNG ('None') and are skipped",

@@ -715,7 +715,8 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
     - ``ycbv``: ``YCBVideo(root, frames=split_files[split] or root/image_sets/<split>.txt,
       classes, symmetric, box, min_visib_fract)``.
     - ``kitti``: ``KITTIDepth(root, files=split_files[split] or root/<split>.txt, depth_root,
-      source)``.
+      source, split)``; in the object layout a split without a list is refused unless its entry
+      is ``'all'``.
     - ``synthetic``: ``synthetic.ensure(root, preset, num_images, seed, image_size=render_size)``
       generates the BOP dataset when missing (``num_images`` a total or (train, val, test)
       counts; ``objects_per_image``, ``images_per_scene``, ``rgb_noise``, ``depth_noise``,
@@ -836,6 +837,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
             files=files,
             depth_root=_cfg_get(data_cfg, "depth_root"),
             source=_cfg_get(data_cfg, "depth_source"),
+            split=split,
         )
     except MissingSplitList as e:
         raise ConfigError(
