@@ -149,6 +149,19 @@ def test_depth_agrees_with_posed_model_surface(ds, records, paths):
     assert checked == 6
 
 
+def _mesh_visib_fract(vertices, faces, R, t, K, mask) -> float:
+    """Visible pixels / the mesh silhouette united with them, the silhouette drawn (as BOP's
+    calc_gt_info.py renders px_count_all) on a canvas three times the image's size."""
+    h, w = mask.shape
+    uv, _ = _project(vertices, R, t, K)
+    canvas = np.zeros((3 * h, 3 * w), np.uint8)
+    polygons = np.round((uv[faces] + [w, h]) * 16).astype(np.int32)
+    cv2.fillPoly(canvas, list(polygons), 1, shift=4)
+    full = canvas.astype(bool)
+    full[h : 2 * h, w : 2 * w] |= mask
+    return mask.sum() / full.sum()
+
+
 def test_visib_fract_against_mesh_silhouette(ds, records, paths):
     """The point-splat silhouette behind visib_fract agrees with the real banana mesh's."""
     vertices, faces = load_mesh(paths["root"] / "models" / "011_banana" / "textured_simple.obj")
@@ -156,12 +169,43 @@ def test_visib_fract_against_mesh_silhouette(ds, records, paths):
         if 9 not in r["labels"]:
             continue
         k = list(r["labels"]).index(9)
-        uv, _ = _project(vertices, r["R"][k], r["t"][k], r["K"])
-        canvas = np.zeros((480, 640), np.uint8)
-        cv2.fillPoly(canvas, list(np.round(uv[faces] * 16).astype(np.int32)), 1, shift=4)
-        mask = r["masks"][k]
-        mesh_fract = mask.sum() / (canvas.astype(bool) | mask).sum()
+        mesh_fract = _mesh_visib_fract(vertices, faces, r["R"][k], r["t"][k], r["K"], r["masks"][k])
         assert abs(r["visib_fract"][k] - mesh_fract) < 0.05, (r["id"], r["visib_fract"][k])
+
+
+def test_visib_fract_counts_the_silhouette_beyond_the_image(tmp_path, paths, ds, records):
+    """A truncated object is partly invisible (BOP's px_count_all counts beyond the border)."""
+    # The sugar box of 0001/000001 leaves the image at the bottom (its points reach v = 501):
+    # 0.994 with the silhouette clipped to the image, 0.932 with its off-image part.
+    r = records[ds.frames.index("0001/000001")]
+    sugar = list(r["labels"]).index(ds.class_names.index("004_sugar_box"))
+    assert 0.92 < r["visib_fract"][sugar] < 0.95
+    # Frame 0002/000001 (banana at x 148..319) cropped by 234 px on the left and padded back to
+    # 640 px (cx - 234): the left border cuts the banana in half, its silhouette is unchanged.
+    src = paths["root"] / "data" / "0002"
+    (tmp_path / "data" / "0002").mkdir(parents=True)
+    dx = 234
+    for suffix in ("color.png", "depth.png", "label.png"):
+        image = cv2.imread(str(src / f"000001-{suffix}"), cv2.IMREAD_UNCHANGED)
+        shifted = np.zeros_like(image)
+        shifted[:, :-dx] = image[:, dx:]
+        cv2.imwrite(str(tmp_path / "data" / "0002" / f"000001-{suffix}"), shifted)
+    meta = {k: v for k, v in scipy.io.loadmat(src / "000001-meta.mat").items() if k[:2] != "__"}
+    meta["intrinsic_matrix"][0, 2] -= dx
+    scipy.io.savemat(tmp_path / "data" / "0002" / "000001-meta.mat", meta)
+    (tmp_path / "models").symlink_to(paths["root"] / "models")
+    cut = YCBVideo(tmp_path, classes=paths["classes"])[0]
+    whole = records[ds.frames.index("0002/000001")]
+    k, k_cut = list(whole["labels"]).index(9), list(cut["labels"]).index(9)
+    kept = cut["masks"][k_cut].sum() / whole["masks"][k].sum()
+    assert 0.3 < kept < 0.7 and cut["boxes"][k_cut][0] == 0
+    frac = cut["visib_fract"][k_cut]
+    expected = whole["visib_fract"][k] * kept  # the full silhouette's area did not change
+    vertices, faces = load_mesh(paths["root"] / "models" / "011_banana" / "textured_simple.obj")
+    mesh = _mesh_visib_fract(vertices, faces, cut["R"][k_cut], cut["t"][k_cut], cut["K"],
+                             cut["masks"][k_cut])  # fmt: skip
+    print(f"cut banana: visib_fract {frac:.3f}, whole x kept {expected:.3f}, mesh {mesh:.3f}")
+    assert abs(frac - expected) < 0.02 and abs(frac - mesh) < 0.05, (frac, expected, mesh)
 
 
 def test_boxes_visible_and_full(paths, records):
@@ -184,8 +228,13 @@ def test_min_visib_fract_leaves_out_the_occluded(paths, records):
     strict = YCBVideo(paths["root"], classes=paths["classes"], min_visib_fract=threshold)
     kept = [strict[i] for i in range(len(strict))]
     assert sum(len(r["labels"]) for r in kept) == int((fracs >= threshold).sum()) < len(fracs)
+    assert strict.target_count() == sum(len(r["labels"]) for r in kept)
     for r, full in zip(kept, records, strict=True):
         np.testing.assert_array_equal(r["labels"], full["labels"][full["visib_fract"] >= threshold])
+
+
+def test_target_count_matches_the_records(ds, records):
+    assert ds.target_count() == sum(len(r["labels"]) for r in records) == 66
 
 
 def test_keyframe_list(paths):
@@ -279,3 +328,50 @@ def test_bad_frame_list(tmp_path):
     path.write_text("0048/000001\n48/1\n")
     with pytest.raises(DatasetError, match=r"list\.txt: line 2 is '48/1'"):
         read_frame_list(path)
+
+
+def test_points_in_millimetres(broken, paths):
+    path = broken / "models" / "011_banana" / "points.xyz"
+    path.unlink()
+    np.savetxt(path, 1000 * np.loadtxt(paths["root"] / "models" / "011_banana" / "points.xyz"))
+    message = (
+        r"011_banana/points\.xyz: the model points span 19\d(\.\d+)? m .*look like millimetres"
+    )
+    with pytest.raises(DatasetError, match=message):
+        YCBVideo(broken)[0]
+    with pytest.raises(DatasetError, match=message):
+        _ = YCBVideo(broken).models
+
+
+def test_pose_nearer_than_the_object(broken):
+    """A pose that puts the camera inside the object (its points or t in another unit)."""
+    meta = scipy.io.loadmat(_meta(broken))
+    good = {k: v for k, v in meta.items() if not k.startswith("__")}
+    poses = good["poses"].copy()
+    poses[:, 3, 1] = [0.0, 0.0, 0.01]  # entry 1 is 007_tuna_fish_can (diameter 0.09 m)
+    scipy.io.savemat(_meta(broken), {**good, "poses": poses})
+    with pytest.raises(DatasetError, match=r"000001-meta\.mat: field 'poses' entry 1 puts the "
+                       r"object 0\.01 m from the camera, less than a quarter .*007_tuna_fish_can/"
+                       r"points\.xyz"):  # fmt: skip
+        YCBVideo(broken)[0]
+
+
+def test_target_count_reads_labels_and_cls_indexes_only(broken):
+    frame = broken / "data" / "0049"
+    (frame / "000001-color.png").unlink()  # not needed to count
+    (frame / "000001-depth.png").unlink()
+    assert YCBVideo(broken).target_count() == 4
+    # An annotated object without a visible pixel is no target.
+    label = cv2.imread(str(frame / "000001-label.png"), cv2.IMREAD_UNCHANGED)
+    cls = scipy.io.loadmat(_meta(broken))["cls_indexes"].reshape(-1)
+    label[label == cls[0]] = 0
+    cv2.imwrite(str(frame / "000001-label.png"), label)
+    assert YCBVideo(broken).target_count() == 3
+    assert YCBVideo(broken, min_visib_fract=0.5).target_count() == 2  # 024_bowl is 0.44 visible
+    cv2.imwrite(str(frame / "000001-label.png"), np.zeros_like(label))
+    assert YCBVideo(broken).target_count() == 0
+    meta = scipy.io.loadmat(_meta(broken))
+    good = {k: v for k, v in meta.items() if not k.startswith("__")}
+    scipy.io.savemat(_meta(broken), {**good, "cls_indexes": np.array([[3], [6], [9], [40]])})
+    with pytest.raises(DatasetError, match=r"000001-meta\.mat: field 'cls_indexes' entry 3 is 40"):
+        YCBVideo(broken).target_count()

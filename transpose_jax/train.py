@@ -779,7 +779,8 @@ def _check_targets(ds: Any, name: str, data_cfg: Mapping[str, Any]) -> None:
     """Refuse a split the detector would learn (or be scored) on without one target object.
 
     Datasets that can count their targets from their annotation files alone (``target_count``:
-    the BOP layout, which the synthetic fruit use) are checked; the others are read as they are.
+    the BOP layout, which the synthetic fruit use, and YCB-Video's) are checked; the others are
+    read as they are.
     """
     if not hasattr(ds, "target_count"):
         return
@@ -787,11 +788,15 @@ def _check_targets(ds: Any, name: str, data_cfg: Mapping[str, Any]) -> None:
     index = 0 if name == "train" else 1
     where = f"config.data.splits[{index}]={data_cfg['splits'][index]!r}"
     if count == 0:
+        of = (
+            f"of config.data.obj_ids={data_cfg.get('obj_ids')!r} and "
+            if data_cfg.get("dataset") in ("bop", "synthetic")
+            else ""
+        )
         raise config_lib.ConfigError(
             f"the {name} split ({where}) has {len(ds)} images but no target object: none is "
-            f"of config.data.obj_ids={data_cfg.get('obj_ids')!r} and at least "
-            f"config.data.min_visib_fract={data_cfg.get('min_visib_fract')} visible; the "
-            "detector would learn to find nothing"
+            f"{of}at least config.data.min_visib_fract={data_cfg.get('min_visib_fract')} "
+            "visible; the detector would learn to find nothing"
         )
     log.info("%s split: %d images, %d target objects", name, len(ds), count)
 

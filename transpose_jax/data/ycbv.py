@@ -40,6 +40,8 @@ SYMMETRIC_SETS: dict[str, tuple[str, ...]] = {
 }  # fmt: skip
 _FRAME = re.compile(r"^\d{4}/\d{6}$")
 _META_FIELDS = ("poses", "cls_indexes", "intrinsic_matrix", "factor_depth")
+# The YCB objects span 0.09-0.27 m (points.xyz diameters); over 2 m the points are not metres.
+MAX_DIAMETER_M = 2.0
 
 
 def read_frame_list(path: PathLike) -> list[str]:
@@ -77,16 +79,8 @@ def read_meta(path: PathLike) -> dict[str, np.ndarray]:
         ``intrinsic_matrix`` that is no camera matrix (:func:`io.check_camera_matrix`).
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: meta file not found")
-    try:
-        mat = scipy.io.loadmat(path, variable_names=_META_FIELDS)  # skips the vertmap
-    except Exception as e:  # scipy raises ValueError, TypeError, MatReadError, ... on bad files
-        raise DatasetError(f"{path}: malformed .mat file ({type(e).__name__}: {e})") from None
-    for field in _META_FIELDS:
-        if field not in mat:
-            raise DatasetError(f"{path}: missing field {field!r}")
-    cls = np.asarray(mat["cls_indexes"]).reshape(-1)
+    mat = _load_mat(path, _META_FIELDS)
+    cls = _cls_indexes(mat)
     n = cls.size
     poses = np.asarray(mat["poses"], dtype=np.float64)
     if poses.ndim == 2 and n == 1:
@@ -101,8 +95,28 @@ def read_meta(path: PathLike) -> dict[str, np.ndarray]:
     factor = io.as_array(mat["factor_depth"], (1,), file=path, field="factor_depth")[0]
     if factor <= 0:
         raise DatasetError(f"{path}: field 'factor_depth' is {factor}, expected > 0")
-    return dict(poses=np.moveaxis(poses, -1, 0), cls_indexes=cls.astype(np.int64), K=K,
+    return dict(poses=np.moveaxis(poses, -1, 0), cls_indexes=cls, K=K,
                 factor_depth=factor)  # fmt: skip
+
+
+def _load_mat(path: pathlib.Path, fields: Sequence[str]) -> dict:
+    """The ``fields`` of a ``.mat`` file, each required. scipy stops reading once it has them
+    all, so fields stored before the [480, 640, 3] ``vertmap`` (``cls_indexes``,
+    ``factor_depth``, ``intrinsic_matrix``) read in ~0.2 ms, ``poses`` (after it) in ~4 ms."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: meta file not found")
+    try:
+        mat = scipy.io.loadmat(path, variable_names=list(fields))  # skips the vertmap
+    except Exception as e:  # scipy raises ValueError, TypeError, MatReadError, ... on bad files
+        raise DatasetError(f"{path}: malformed .mat file ({type(e).__name__}: {e})") from None
+    for field in fields:
+        if field not in mat:
+            raise DatasetError(f"{path}: missing field {field!r}")
+    return mat
+
+
+def _cls_indexes(mat: dict) -> np.ndarray:
+    return np.asarray(mat["cls_indexes"]).reshape(-1).astype(np.int64)
 
 
 def _full_area(points_cam: np.ndarray, K: np.ndarray, mask: np.ndarray, spacing: float) -> int:
@@ -111,17 +125,23 @@ def _full_area(points_cam: np.ndarray, K: np.ndarray, mask: np.ndarray, spacing:
     The silhouette is approximated from the posed model points: they are splatted at their pixels
     and closed with a disc as wide as the model's point spacing at the object's depth, which
     bridges the gaps between neighbouring surface points. Work is confined to the points' box.
+    As BOP's ``px_count_all`` (bop_toolkit ``calc_gt_info.py`` renders on a canvas of three
+    times the image's width and height, the image in its middle), the silhouette counts beyond
+    the image border, up to one image width and height on each side: a truncated object is
+    partly invisible.
     """
-    hw = mask.shape
+    h, w = mask.shape
+    visible = int(np.count_nonzero(mask))
     z = points_cam[:, 2]
     front = z > 1e-6
     if not front.any():
-        return int(mask.sum())
+        return visible
     uvw = points_cam[front] @ K.T
-    uv = np.round(uvw[:, :2] / uvw[:, 2:]).astype(np.int64)
-    uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < hw[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < hw[0])]
+    uv = np.round(uvw[:, :2] / uvw[:, 2:])
+    uv = uv[(uv[:, 0] >= -w) & (uv[:, 0] < 2 * w) & (uv[:, 1] >= -h) & (uv[:, 1] < 2 * h)]
     if len(uv) == 0:
-        return int(mask.sum())
+        return visible
+    uv = uv.astype(np.int64)
     radius = max(1, int(np.ceil(spacing * K[0, 0] / np.median(z[front]))))
     (x0, y0), (x1, y1) = uv.min(0), uv.max(0)
     pad = 2 * radius + 1
@@ -129,8 +149,39 @@ def _full_area(points_cam: np.ndarray, K: np.ndarray, mask: np.ndarray, spacing:
     canvas[uv[:, 1] - y0 + pad, uv[:, 0] - x0 + pad] = 1
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     sil = cv2.morphologyEx(canvas, cv2.MORPH_CLOSE, disc)[pad:-pad, pad:-pad].astype(bool)
-    overlap = np.count_nonzero(sil & mask[y0 : y1 + 1, x0 : x1 + 1])
-    return int(np.count_nonzero(sil) + np.count_nonzero(mask) - overlap)
+    # The visible mask overlaps the silhouette only inside the image.
+    u0, v0, u1, v1 = max(x0, 0), max(y0, 0), min(x1, w - 1), min(y1, h - 1)
+    overlap = 0
+    if u0 <= u1 and v0 <= v1:
+        inside = sil[v0 - y0 : v1 - y0 + 1, u0 - x0 : u1 - x0 + 1]
+        overlap = np.count_nonzero(inside & mask[v0 : v1 + 1, u0 : u1 + 1])
+    return int(np.count_nonzero(sil) + visible - overlap)
+
+
+def _check_units(path: pathlib.Path, diameter_m: float) -> None:
+    """points.xyz is in metres: a model wider than :data:`MAX_DIAMETER_M` is in another unit."""
+    if diameter_m > MAX_DIAMETER_M:
+        raise DatasetError(
+            f"{path}: the model points span {diameter_m:.4g} m (diameter), over "
+            f"{MAX_DIAMETER_M:g} m: YCB-Video points.xyz are in metres, and these look like "
+            f"millimetres (read as mm the object would span {diameter_m / 1000:.4g} m); divide "
+            "them by 1000"
+        )
+
+
+def _check_distance(
+    meta_path: pathlib.Path, j: int, t: np.ndarray, diameter_m: float, points_path: pathlib.Path
+) -> None:
+    """A pose must put the model's origin farther from the camera than a quarter of the object's
+    diameter (nearer, the camera would sit inside the object), as BOP's ``cam_t_m2c`` check."""
+    distance = float(np.linalg.norm(t))
+    if distance < 0.25 * diameter_m:
+        raise DatasetError(
+            f"{meta_path}: field 'poses' entry {j} puts the object {distance:.4g} m from the "
+            f"camera, less than a quarter of its diameter ({diameter_m:.4g} m, {points_path}): "
+            "poses and points.xyz are both in metres in YCB-Video (model points in millimetres "
+            "read 1000 times too large)"
+        )
 
 
 def _point_spacing(points: np.ndarray) -> float:
@@ -154,7 +205,8 @@ class YCBVideo:
     ``box="full"``. ``visib_fract`` = visible pixels / pixels of the object's full silhouette,
     where the silhouette is the posed points.xyz splatted and closed over the point spacing
     (YCB-Video ships no visibility; within a few percent of a mesh silhouette, see the tests).
-    Objects with no visible pixel are not targets.
+    As BOP's visib_fract, the silhouette counts beyond the image border (see :func:`_full_area`),
+    so a truncated object is partly invisible. Objects with no visible pixel are not targets.
 
     Args:
       root: the YCB_Video_Dataset folder.
@@ -221,6 +273,7 @@ class YCBVideo:
         self._num_model_points = num_model_points
         self._points: list[np.ndarray] | None = None
         self._spacing: list[float] | None = None
+        self._diameters: list[float] | None = None
         self._models: dict | None = None
 
     def __len__(self) -> int:
@@ -231,10 +284,19 @@ class YCBVideo:
         """The ``"VVVV/FFFFFF"`` id of every record, in order."""
         return list(self._frames)
 
+    def _points_path(self, c: int) -> pathlib.Path:
+        return self.root / "models" / self.class_names[c] / "points.xyz"
+
     def _load_points(self) -> list[np.ndarray]:
+        """Every class's points.xyz (metres: :func:`_check_units`), their spacing and diameter."""
         if self._points is None:
-            pts = [read_points(self.root / "models" / n / "points.xyz") for n in self.class_names]
+            pts, diameters = [], []
+            for c in range(len(self.class_names)):
+                pts.append(read_points(self._points_path(c)))
+                diameters.append(diameter(pts[-1]))
+                _check_units(self._points_path(c), diameters[-1])
             self._spacing = [_point_spacing(p) for p in pts]
+            self._diameters = diameters
             self._points = pts
         return self._points
 
@@ -249,11 +311,72 @@ class YCBVideo:
                 point_sets=pts,
                 meshes=[None] * len(pts),
                 symmetric=[n in sym for n in self.class_names],
-                diameters=[diameter(p) for p in pts],
+                diameters=self._diameters,
                 num_points=self._num_model_points,
                 seed=self._model_seed,
             )
         return self._models
+
+    def _class_index(self, cls: int, j: int, meta_path: pathlib.Path) -> int:
+        """The 0-based class of ``cls_indexes`` entry ``j`` (1-based, a line of classes.txt)."""
+        if not 1 <= cls <= len(self.class_names):
+            raise DatasetError(
+                f"{meta_path}: field 'cls_indexes' entry {j} is {cls}, expected "
+                f"1..{len(self.class_names)} (classes.txt)"
+            )
+        return int(cls) - 1
+
+    def _targets(
+        self, meta: dict, label: np.ndarray, meta_path: pathlib.Path
+    ) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
+        """``(j, mask, points_cam, visib_fract)`` of each target object ``j`` of a frame."""
+        points = self._load_points()
+        assert self._spacing is not None and self._diameters is not None
+        targets = []
+        for j, cls in enumerate(meta["cls_indexes"]):
+            c = self._class_index(cls, j, meta_path)
+            R, t = meta["poses"][j][:, :3], meta["poses"][j][:, 3]
+            _check_distance(meta_path, j, t, self._diameters[c], self._points_path(c))
+            mask = label == cls
+            visible = np.count_nonzero(mask)
+            if visible == 0:
+                continue
+            cam = points[c] @ R.T + t
+            frac = visible / _full_area(cam, meta["K"], mask, self._spacing[c])
+            if frac < self.min_visib_fract:
+                continue
+            targets.append((j, mask, cam, frac))
+        return targets
+
+    def target_count(self) -> int:
+        """Target objects over every record (``sum(len(ds[i]["labels"]))``), without decoding
+        the colour or depth images.
+
+        YCB-Video stores no per-object visibility, so this reads every frame's ``-label.png``
+        (whether an object has a visible pixel) and the ``cls_indexes`` of its ``-meta.mat``
+        (stored before the vertmap: 0.2 ms of the file's ~4 ms): ~1.7 ms a frame on the
+        sample, ~3 minutes per 100,000 frames with the files in the page cache (a record takes
+        ~20 ms). With ``min_visib_fract > 0`` it also reads the poses and model points and
+        computes each visible object's ``visib_fract`` as the records do: ~8 ms a frame.
+
+        Raises:
+          DatasetError: as reading the records would, for a missing or malformed -meta.mat or
+            -label.png, or a ``cls_indexes`` entry outside classes.txt (with
+            ``min_visib_fract > 0`` also for the other meta fields and the model points).
+        """
+        count = 0
+        for frame in self._frames:
+            base = self._data / frame
+            meta_path = pathlib.Path(f"{base}-meta.mat")
+            label = io.read_label_png(f"{base}-label.png", shape=None, what="label")
+            if self.min_visib_fract > 0:
+                count += len(self._targets(read_meta(meta_path), label, meta_path))
+                continue
+            # Every visible object is a target: its visib_fract is > 0.
+            for j, cls in enumerate(_cls_indexes(_load_mat(meta_path, ("cls_indexes",)))):
+                self._class_index(cls, j, meta_path)
+                count += bool((label == cls).any())
+        return count
 
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
@@ -267,35 +390,19 @@ class YCBVideo:
         depth = io.read_uint16_png(f"{base}-depth.png", scale=1.0 / meta["factor_depth"], shape=hw)
         label = io.read_label_png(f"{base}-label.png", shape=hw, what="label")
         K = meta["K"]
-        points = self._load_points()
-        assert self._spacing is not None
 
         labels, Rs, ts, boxes, masks, fracs = [], [], [], [], [], []
-        for j, cls in enumerate(meta["cls_indexes"]):
-            if not 1 <= cls <= len(self.class_names):
-                raise DatasetError(
-                    f"{meta_path}: field 'cls_indexes' entry {j} is {cls}, expected "
-                    f"1..{len(self.class_names)} (classes.txt)"
-                )
-            mask = label == cls
-            cols, rows = np.flatnonzero(mask.any(0)), np.flatnonzero(mask.any(1))
-            if len(cols) == 0:
-                continue
-            R, t = meta["poses"][j][:, :3], meta["poses"][j][:, 3]
-            cam = points[cls - 1] @ R.T + t
-            visible = np.count_nonzero(mask)
-            frac = visible / _full_area(cam, K, mask, self._spacing[cls - 1])
-            if frac < self.min_visib_fract:
-                continue
+        for j, mask, cam, frac in self._targets(meta, label, meta_path):
             if self.box == "visible":
+                cols, rows = np.flatnonzero(mask.any(0)), np.flatnonzero(mask.any(1))
                 boxes.append([cols[0], rows[0], cols[-1], rows[-1]])
             else:
                 uvw = cam @ K.T
                 uv = uvw[:, :2] / uvw[:, 2:]
                 boxes.append([*uv.min(0), *uv.max(0)])
-            labels.append(cls - 1)
-            Rs.append(R)
-            ts.append(t)
+            labels.append(meta["cls_indexes"][j] - 1)
+            Rs.append(meta["poses"][j][:, :3])
+            ts.append(meta["poses"][j][:, 3])
             masks.append(mask)
             fracs.append(frac)
         n = len(labels)
