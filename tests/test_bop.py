@@ -18,7 +18,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from transpose_jax.data import synthetic
-from transpose_jax.data.bop import BOPDataset, read_targets
+from transpose_jax.data.bop import BOPDataset, _ball_extent, read_targets
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.models import diameter, load_mesh
 
@@ -243,14 +243,14 @@ def test_selection_options(bop_root, tmp_path):
     assert np.all(full["boxes"][:, :2] <= vis["boxes"][:, :2])
     assert np.all(full["boxes"][:, 2:] >= vis["boxes"][:, 2:])
     assert (full["boxes"][0] != vis["boxes"][0]).any()  # the occluded can's amodal box is larger
-    with pytest.raises(ValueError, match="box='amodal'"):
+    with pytest.raises(DatasetError, match=r"box='amodal' \(config\.data\.box\): expected one"):
         BOPDataset(bop_root, "test", box="amodal")
     # The symmetric objects named instead of models_info.json's (the can's continuous symmetry).
     chosen = BOPDataset(bop_root, "test", symmetric_obj_ids=[2]).models["symmetric"]
     np.testing.assert_array_equal(chosen, [False, True])
     with pytest.raises(DatasetError, match=r"symmetric obj_ids \[7\] requested but absent"):
         BOPDataset(bop_root, "test", symmetric_obj_ids=[2, 7])
-    with pytest.raises(ValueError, match="class_names='can': a list of names"):
+    with pytest.raises(DatasetError, match=r"class_names\) = 'can' is not a file: give a list"):
         BOPDataset(bop_root, "test", class_names="can")
 
 
@@ -526,3 +526,172 @@ def test_bad_cam_K_is_refused(broken, cam_K, match):
         + match,
     ):
         BOPDataset(broken, "test")[2]
+
+
+# ---- annotations checked against each other and against the depth ----------------------------
+
+
+def _write_targets(path: pathlib.Path, entries: list[tuple]) -> pathlib.Path:
+    keys = ("scene_id", "im_id", "obj_id", "inst_count")
+    path.write_text(json.dumps([dict(zip(keys, e, strict=False)) for e in entries]))
+    return path
+
+
+def test_targets_file_selects_its_objects(broken, tmp_path):
+    """BOP's targets list (scene_id, im_id, obj_id, inst_count): in that image only those
+    objects, each's inst_count most visible instances. It used to select the images alone."""
+
+    def second_box(d: dict) -> None:  # image 0 gets a second, half-hidden cracker box (gt 2)
+        d["0"].append(dict(d["0"][1], visib_fract=0.5))
+
+    _edit(_scene(broken, "gt"), lambda d: d["0"].append(d["0"][1]))
+    _edit(_scene(broken, "gt_info"), second_box)
+    masks = broken / "test" / "000001" / "mask_visib"
+    shutil.copy(masks / "000000_000001.png", masks / "000000_000002.png")
+    for entries, labels, fracs in [
+        ([(1, 0, 1, 1)], [0], [0.53]),  # the can only
+        ([(1, 0, 2, 1)], [1], [1.0]),  # the more visible box
+        ([(1, 0, 2, 2), (1, 0, 1, 5)], [0, 1, 1], [0.53, 1.0, 0.5]),  # all, in gt order
+        ([(1, 0, 2)], [1, 1], [1.0, 0.5]),  # no inst_count: every instance
+        ([(1, 0)], [0, 1, 1], [0.53, 1.0, 0.5]),  # no obj_id: every object
+    ]:
+        ds = BOPDataset(broken, "test", image_ids=_write_targets(tmp_path / "t.json", entries))
+        r = ds[0]
+        assert ds.image_ids == [(1, 0)] and ds.target_count() == len(labels)
+        np.testing.assert_array_equal(r["labels"], labels)
+        np.testing.assert_allclose(r["visib_fract"], fracs, atol=0.01)
+    # (scene, image) pairs keep every object of their images, as before.
+    pairs = BOPDataset(broken, "test", image_ids=[(1, 0), (1, 2)])
+    np.testing.assert_array_equal(pairs[0]["labels"], [0, 1, 1])
+    for entries, match in [
+        (
+            [(1, 0, 2, 1), (1, 0, 2, 1)],
+            r"entry 1 repeats \(scene_id, im_id, obj_id\) = \(1, 0, 2\)",
+        ),
+        ([(1, 0, 2, 0)], r"entry 0 field 'inst_count' is 0, expected an integer ≥ 1"),
+        ([(1, 0, 9, 1)], r"\(scene_id, im_id\) = \(1, 0\) lists obj_id 9, absent from"),
+    ]:
+        with pytest.raises(DatasetError, match=r"t\.json: " + match):
+            BOPDataset(broken, "test", image_ids=_write_targets(tmp_path / "t.json", entries))
+
+
+def test_class_names_mistakes_name_the_option(bop_root, tmp_path):
+    """``data.class_names=('a',)`` for two obj_ids was a bare ValueError; a path was refused
+    although the README names classes.json as a source of names: it is read now."""
+    with pytest.raises(
+        DatasetError,
+        match=r"class_names \(config\.data\.class_names\) has 1 names for the 2 obj_ids \[1, 2\]",
+    ):
+        BOPDataset(bop_root, "test", class_names=("a",))
+    names = tmp_path / "classes.json"
+    names.write_text(json.dumps({"1": "can", "2": "cracker"}))
+    assert BOPDataset(bop_root, "test", class_names=str(names)).class_names == ["can", "cracker"]
+    assert BOPDataset(bop_root, "test", obj_ids=[2], class_names=names).class_names == ["cracker"]
+    with pytest.raises(DatasetError, match=r"class_names\) = '.*nope\.json' is not a file"):
+        BOPDataset(bop_root, "test", class_names=str(tmp_path / "nope.json"))
+    names.write_text(json.dumps(["can", "cracker"]))
+    with pytest.raises(DatasetError, match=r"classes\.json: expected an object"):
+        BOPDataset(bop_root, "test", class_names=names)
+    with pytest.raises(
+        DatasetError, match=r"config\.data\.obj_ids: entry 1 field 'obj_ids' is 'b'"
+    ):
+        BOPDataset(bop_root, "test", obj_ids=[1, "b"])
+    with pytest.raises(DatasetError, match=r"obj_ids \(config\.data\.obj_ids\) = \[2, 2\] names"):
+        BOPDataset(bop_root, "test", obj_ids=[2, 2])
+
+
+@pytest.mark.parametrize("masks", [True, False])
+def test_wrong_depth_scale_is_refused(broken, masks):
+    """depth_scale 1 where 0.1 is right read every depth 10 times too far, silently."""
+    _edit(_scene(broken, "camera"), lambda d: d["0"].update(depth_scale=1.0))
+    region = "visible masks" if masks else r"visible boxes \(bbox_visib\)"
+    with pytest.raises(
+        DatasetError,
+        match=r"000001/scene_camera\.json: image 0 field 'depth_scale' = 1 disagrees with the "
+        rf"poses: the median depth inside the objects' {region} is (9\.\d+|10\.\d), 9\.\d+ times "
+        r"their distance.* about 0\.1\d* would agree",
+    ):
+        BOPDataset(broken, "test", masks=masks)[0]
+    _edit(_scene(broken, "camera"), lambda d: d["0"].update(depth_scale=0.01))
+    with pytest.raises(DatasetError, match=r"'depth_scale' = 0\.01 .* is 0\.09\d+, 0\.09\d+"):
+        BOPDataset(broken, "test", masks=masks)[0]
+
+
+def test_depth_check_needs_every_object_to_disagree(broken, ds):
+    """Depth that misses one object (here the can's, 5 times too far) or has no valid value on
+    it passes while another object agrees; the right depth_scale passes every record."""
+    path = broken / "test" / "000001" / "depth" / "000000.png"
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    can, box = ds[0]["masks"]
+    far = raw.copy()
+    far[can] *= 5
+    cv2.imwrite(str(path), far)
+    np.testing.assert_array_equal(BOPDataset(broken, "test")[0]["labels"], [0, 1])
+    cv2.imwrite(str(path), np.where(can, 0, raw).astype(np.uint16))
+    assert BOPDataset(broken, "test")[0]["depth"][can].max() == 0
+    far[box] = np.minimum(far[box].astype(np.int64) * 5, 65535)
+    cv2.imwrite(str(path), far)
+    with pytest.raises(DatasetError, match=r"'depth_scale' = 0\.1 disagrees .* is [45]\.\d+, "):
+        BOPDataset(broken, "test")[0]
+
+
+def test_inconsistent_annotations_are_refused(broken):
+    """A visib_fract in percent, boxes written as [x1, y1, x2, y2] and a blank mask_visib PNG
+    of a visible object were all read without a word."""
+    info = json.loads(_scene(broken, "gt_info").read_text())
+    _edit(_scene(broken, "gt_info"), lambda d: d["0"][0].update(visib_fract=53.1))
+    with pytest.raises(
+        DatasetError,
+        match=r"scene_gt_info\.json: image 0, gt 0 field 'visib_fract' is 53\.1, expected a "
+        r"fraction in \[0, 1\]",
+    ):
+        BOPDataset(broken, "test", masks=False).target_count()
+
+    def xyxy(field: str):
+        x, y, w, h = info["0"][0][field]  # the can: [50, 44, 19, 40] visible, [50, 44, 35, 41]
+        return lambda d: d.update({"0": [dict(info["0"][0], **{field: [x, y, x + w, y + h]}),
+                                         info["0"][1]]})  # fmt: skip
+
+    _edit(_scene(broken, "gt_info"), xyxy("bbox_visib"))
+    with pytest.raises(
+        DatasetError,
+        match=r"image 0, gt 0 field 'bbox_visib' = \[50\.0, 44\.0, 69\.0, 84\.0\] spans x "
+        r"50\.\.119, y 44\.\.128, outside the 160x120 \(WxH\) image",
+    ):
+        BOPDataset(broken, "test", masks=False)[0]
+    # bbox_obj may pass the image's border (a truncated object), not the object's reach.
+    _edit(_scene(broken, "gt_info"), xyxy("bbox_obj"))
+    with pytest.raises(
+        DatasetError,
+        match=r"image 0, gt 0 field 'bbox_obj' = \[50\.0, 44\.0, 85\.0, 85\.0\] spans x 50\.\.135, "
+        r"y 44\.\.129, beyond where the object can appear",
+    ):
+        BOPDataset(broken, "test", box="full")[0]
+    assert len(BOPDataset(broken, "test")[0]["labels"]) == 2  # box="visible" reads no bbox_obj
+    mask = broken / "test" / "000001" / "mask_visib" / "000002_000000.png"
+    cv2.imwrite(str(mask), np.zeros((H, W), np.uint8))
+    with pytest.raises(
+        DatasetError,
+        match=r"mask_visib/000002_000000\.png: the mask_visib PNG has no visible pixel, but .*"
+        r"image 2, gt 0 gives visib_fract 1, bbox_visib \[65\.0, 25\.0, 26\.0, 60\.0\], "
+        r"px_count_visib 1155",
+    ):
+        BOPDataset(broken, "test")[2]
+
+
+def test_ball_extent_bounds_the_projected_ball():
+    """The box check's bound is the projection of the ball itself: sampled on its surface,
+    off-axis, the ball's image reaches each bound and never passes it (with skew, the bound
+    still holds, a little wider)."""
+    rng = np.random.default_rng(0)
+    normal = rng.normal(size=(100000, 3))
+    sphere = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    skewed = K + np.array([[0, 3.0, 0], [0, 0, 0], [0, 0, 0]])
+    for camera, centre in [(K, [0, 0, 1.0]), (K, [0.5, -0.3, 0.9]), (skewed, [-0.8, 0.6, 1.5])]:
+        uvw = (centre + 0.2 * sphere) @ camera.T
+        uv = uvw[:, :2] / uvw[:, 2:]
+        bound = _ball_extent(camera, np.asarray(centre), 0.2)
+        assert np.all(uv.min(0) >= bound[:2] - 1e-9) and np.all(uv.max(0) <= bound[2:] + 1e-9)
+        if camera is K:
+            np.testing.assert_allclose(np.r_[uv.min(0), uv.max(0)], bound, rtol=0, atol=0.2)
+    assert _ball_extent(K, np.array([0.0, 0.0, 0.1]), 0.2) is None  # the camera inside

@@ -113,7 +113,7 @@ def default_config() -> ml_collections.ConfigDict:
         scenes=None,  # bop: scene ids every split reads (splits of one folder; else 'folder:0-43')
         image_ids=None,  # bop: the test split's (scene, image) pairs or a BOP targets JSON
         obj_ids=None,  # bop: object ids in class order
-        class_names=None,  # bop/ycbv: class names (ycbv: a list or a classes.txt path)
+        class_names=None,  # bop/ycbv: a list, or a classes.json (bop) / classes.txt (ycbv) path
         box="visible",  # visible | full: which 2D box the patch head learns
         symmetric="ycbv",  # ycbv reader: the protocol's 5 symmetric classes | bop: the toolkit's 8
         symmetric_obj_ids=None,  # bop: obj ids scored and trained as symmetric (None: models_info)
@@ -298,7 +298,7 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: v is None or _ints(v),
     ),
     "data.class_names": (
-        "None, a list of names or (ycbv) a classes.txt path",
+        "None, a list of names or the path of a classes.json (bop) or classes.txt (ycbv)",
         lambda v: (
             v is None
             or isinstance(v, str)

@@ -12,6 +12,7 @@ Layout (Hodaň et al., BOP: Benchmark for 6D Object Pose Estimation, https://bop
                                                                [x, y, w, h], "visib_fract"}]}
     root/<split>/<scene:06d>/rgb/<im:06d>.png|jpg, depth/<im:06d>.png (uint16; × depth_scale = mm),
                               mask_visib/<im:06d>_<gt:06d>.png
+    root/test_targets_bop19.json        [{"scene_id", "im_id", "obj_id", "inst_count"}] (optional)
 
 Everything comes out in metres, as the records of DESIGN.md (see :class:`BOPDataset`).
 """
@@ -32,26 +33,83 @@ from transpose_jax.data.models import load_mesh, make_models
 ROTATION_TOLERANCE = 1e-3
 #: The three per-scene files, each an object keyed by image id.
 SCENE_FILES = ("camera", "gt", "gt_info")
+#: Largest ``visib_fract`` accepted: a fraction, with 1 % of slack for writers that estimate the
+#: full silhouette's area (BOP's own is ``px_count_visib / px_count_all`` ≤ 1).
+VISIB_FRACT_MAX = 1.01
+#: Pixels a box may overhang the image or the object's possible extent: boxes spanning pixel
+#: indices (x + w ≤ W − 1 in the BOP toolkit) or exclusive ends (x + w ≤ W), and rounding.
+BOX_MARGIN = 2.0
+#: Factor by which the depth inside an object's visible region may miss the object's depth range
+#: ``[t_z − diameter, t_z + diameter]`` before it counts as disagreeing (a wrong ``depth_scale``
+#: is off by a power of ten: 10 or 1000).
+DEPTH_TOLERANCE = 3.0
+#: Fewest valid depth pixels inside an object's visible region for it to take part in the check.
+MIN_DEPTH_PIXELS = 20
+
+
+def read_target_objects(path: PathLike) -> dict[tuple[int, int], dict[int, int | None] | None]:
+    """The images and objects of a BOP targets file (``test_targets_bop19.json``).
+
+    BOP lists ``{"scene_id", "im_id", "obj_id", "inst_count"}``: in image ``(scene_id, im_id)``
+    the targets are the ``inst_count`` instances of ``obj_id`` that are at least 10 % visible,
+    i.e. its ``inst_count`` most visible ones. An entry without ``obj_id`` (a plain
+    ``{"scene_id", "im_id"}`` list) selects every object of its image, and one without
+    ``inst_count`` every instance of its ``obj_id``.
+
+    Returns:
+      ``{(scene_id, im_id): {obj_id: inst_count, …}}``, the value None for an image whose every
+      object is selected and the count None for every instance of that obj_id.
+    Raises:
+      DatasetError: not a list of objects; a missing or non-integer scene_id / im_id; a
+        non-integer obj_id, an inst_count that is not an integer ≥ 1; the same (scene_id, im_id,
+        obj_id) in two entries.
+    """
+    data = io.read_json(path)
+    if not isinstance(data, list):
+        raise DatasetError(
+            f"{path}: expected a list of {{scene_id, im_id, obj_id, inst_count}} objects"
+        )
+    listed: dict[tuple[int, int], dict[int, int | None]] = {}
+    whole: set[tuple[int, int]] = set()
+    first: dict[tuple[int, int, int], int] = {}
+    for i, e in enumerate(data):
+        where = f"entry {i}"
+
+        def field(key: str, e: Any = e, where: str = where) -> int:
+            value = io.require(e, key, file=path, where=where)
+            return io.as_int(value, file=path, field=key, where=where)
+
+        pair = (field("scene_id"), field("im_id"))
+        objects = listed.setdefault(pair, {})
+        if "obj_id" not in e:
+            whole.add(pair)
+            continue
+        obj_id = field("obj_id")
+        count = field("inst_count") if "inst_count" in e else None
+        if count is not None and count < 1:
+            raise DatasetError(
+                f"{path}: {where} field 'inst_count' is {count}, expected an integer ≥ 1 (the "
+                "number of target instances of obj_id in the image)"
+            )
+        if (*pair, obj_id) in first:
+            raise DatasetError(
+                f"{path}: {where} repeats (scene_id, im_id, obj_id) = {(*pair, obj_id)} of entry "
+                f"{first[(*pair, obj_id)]}; BOP lists each object of an image once, with its "
+                "inst_count"
+            )
+        first[(*pair, obj_id)] = i
+        objects[obj_id] = count
+    return {pair: None if pair in whole else objects for pair, objects in listed.items()}
 
 
 def read_targets(path: PathLike) -> list[tuple[int, int]]:
-    """Image ids of a BOP targets file (``test_targets_bop19.json``: ``[{"scene_id", "im_id"}]``).
+    """Image ids of a BOP targets file (``[{"scene_id", "im_id", …}]``; see
+    :func:`read_target_objects`).
 
     Returns:
       Sorted unique ``(scene_id, im_id)`` pairs.
     """
-    data = io.read_json(path)
-    if not isinstance(data, list):
-        raise DatasetError(f"{path}: expected a list of {{scene_id, im_id}} objects")
-    pairs = {
-        tuple(
-            io.as_int(io.require(e, k, file=path, where=f"entry {i}"), file=path, field=k,
-                      where=f"entry {i}")
-            for k in ("scene_id", "im_id")
-        )
-        for i, e in enumerate(data)
-    }  # fmt: skip
-    return sorted(pairs)
+    return sorted(read_target_objects(path))
 
 
 def _image_pairs(image_ids: Iterable[Any]) -> set[tuple[int, int]]:
@@ -81,6 +139,22 @@ def _image_pairs(image_ids: Iterable[Any]) -> set[tuple[int, int]]:
             )
         pairs.add(pair)
     return pairs
+
+
+def _ids(values: Any, key: str) -> list[int]:
+    """The integer ids of the argument ``key`` (``scenes``, ``obj_ids``, …; ``config.data.<key>``).
+
+    Raises:
+      DatasetError: not a list, or an entry that is not an integer, naming ``config.data.<key>``.
+    """
+    if isinstance(values, str | bytes) or not isinstance(values, Iterable):
+        raise DatasetError(
+            f"{key} (config.data.{key}) = {values!r}: expected a list of integer ids"
+        )
+    return [
+        io.as_int(v, file=f"config.data.{key}", field=key, where=f"entry {n}")
+        for n, v in enumerate(values)
+    ]
 
 
 def _check_rotation(R: np.ndarray, *, file: PathLike, where: str) -> None:
@@ -126,6 +200,170 @@ def _check_units(
         )
 
 
+#: How the ``class_names`` argument is named in errors (its config key).
+CLASS_NAMES = "class_names (config.data.class_names)"
+
+
+def _read_class_names(path: pathlib.Path, obj_ids: Sequence[int]) -> list[str]:
+    """The names of ``obj_ids`` in a ``classes.json`` (``{"<obj_id>": name}``, as
+    :mod:`transpose_jax.data.synthetic` writes it); an obj_id it lacks is named ``obj_XXXXXX``."""
+    data = io.read_json(path)
+    if not isinstance(data, dict):
+        raise DatasetError(f'{path}: expected an object {{"<obj_id>": name}} (classes.json)')
+    names = io.int_keys(data, file=path, what="obj_id")
+    for o, name in names.items():
+        if not isinstance(name, str):
+            raise DatasetError(f"{path}: obj_id {o} has name {name!r}, expected a string")
+    return [names.get(o, f"obj_{o:06d}") for o in obj_ids]
+
+
+def _class_names(
+    class_names: Sequence[str] | PathLike | None, obj_ids: Sequence[int], root: pathlib.Path
+) -> list[str]:
+    """The ``class_names`` argument as one name per obj_id: a list as given, the path of a
+    classes.json, or (None) ``root/classes.json`` when present, else ``obj_XXXXXX``.
+
+    Raises:
+      DatasetError: naming ``config.data.class_names``: a path that is not a file, entries that
+        are not strings, a number of names other than the number of obj_ids; a malformed
+        classes.json, naming it.
+    """
+    if class_names is None:
+        path = root / "classes.json"
+        if path.is_file():
+            return _read_class_names(path, obj_ids)
+        return [f"obj_{o:06d}" for o in obj_ids]
+    if isinstance(class_names, str | pathlib.Path):
+        if not pathlib.Path(class_names).is_file():
+            raise DatasetError(
+                f"{CLASS_NAMES} = {str(class_names)!r} is not a file: give a list of names, one "
+                'per obj_id, or the path of a classes.json ({"<obj_id>": name, ...})'
+            )
+        return _read_class_names(pathlib.Path(class_names), obj_ids)
+    names = list(class_names) if isinstance(class_names, Iterable) else [class_names]
+    for n, name in enumerate(names):
+        if not isinstance(name, str):
+            raise DatasetError(f"{CLASS_NAMES}: entry {n} is {name!r}, expected a string")
+    if len(names) != len(obj_ids):
+        raise DatasetError(
+            f"{CLASS_NAMES} has {len(names)} names for the {len(obj_ids)} obj_ids {list(obj_ids)} "
+            "(config.data.obj_ids; default every obj_id of models_info.json): give one name per "
+            'obj_id in that order, or the path of a classes.json ({"<obj_id>": name, ...})'
+        )
+    return names
+
+
+def _check_in_image(bbox: np.ndarray, hw: tuple[int, int], *, file: PathLike, where: str) -> None:
+    """``bbox_visib`` ``[x, y, w, h]`` spans visible pixels, so it lies inside the image (to
+    :data:`BOX_MARGIN`); a box written as ``[x1, y1, x2, y2]`` usually reaches past its
+    right or bottom edge. (``bbox_obj`` may pass the border: a truncated object's amodal box.)"""
+    x, y, w, h = bbox
+    height, width = hw
+    m = BOX_MARGIN
+    if x < -m or y < -m or x + w > width + m or y + h > height + m:
+        raise DatasetError(
+            f"{file}: {where} field 'bbox_visib' = {np.round(bbox, 3).tolist()} spans x "
+            f"{x:g}..{x + w:g}, y {y:g}..{y + h:g}, outside the {width}x{height} (WxH) image: "
+            "bbox_visib is [x, y, w, h] of the visible pixels in BOP (a box written as "
+            "[x1, y1, x2, y2] reads too large)"
+        )
+
+
+def _ball_extent(K: np.ndarray, t: np.ndarray, radius: float) -> np.ndarray | None:
+    """Pixel bounds ``[u_min, v_min, u_max, v_max]`` of the image of the ball of ``radius``
+    around ``t`` (camera frame), or None where the ball reaches the camera's plane (unbounded).
+
+    The extreme ``x / z`` over the ball are those of its section through the y axis, a disc
+    seen at angle ``φ = atan2(x, z)`` and half-width ``α = asin(radius / |(x, z)|)``, so
+    ``x / z ∈ [tan(φ − α), tan(φ + α)]``; likewise ``y / z``, then through ``K`` (skew too)."""
+    ranges = []
+    for c in (0, 1):
+        distance = float(np.hypot(t[c], t[2]))
+        if distance <= radius:
+            return None
+        phi, alpha = float(np.arctan2(t[c], t[2])), float(np.arcsin(radius / distance))
+        if abs(phi) + alpha >= 0.5 * np.pi - 1e-6:
+            return None
+        ranges.append((np.tan(phi - alpha), np.tan(phi + alpha)))
+    (a0, a1), (b0, b1) = ranges
+    (fx, skew, cx), (_, fy, cy) = K[0], K[1]
+    return np.array([
+        fx * a0 + min(skew * b0, skew * b1) + cx, fy * b0 + cy,
+        fx * a1 + max(skew * b0, skew * b1) + cx, fy * b1 + cy,
+    ])  # fmt: skip
+
+
+def _check_box_reach(
+    bbox: np.ndarray, field: str, K: np.ndarray, t_mm: np.ndarray, diameter_mm: float, *,
+    file: PathLike, where: str,
+) -> None:  # fmt: skip
+    """The object's box (``bbox_visib`` or the amodal ``bbox_obj``) lies inside the image of
+    the ball of its diameter around ``cam_t_m2c``: every surface point is within a diameter of
+    the model's origin where that lies inside the object (BOP models are centred on their
+    bounding box). A box written as ``[x1, y1, x2, y2]`` reads ``x1 + x2`` as its right edge
+    (``y1 + y2`` its bottom), which passes that bound unless the object is near the image's
+    left (top) edge; the amodal ``bbox_obj`` may pass the image's border, not this bound."""
+    reach = _ball_extent(K, t_mm, diameter_mm)
+    if reach is None:
+        return
+    x, y, w, h = bbox
+    m = BOX_MARGIN
+    if x < reach[0] - m or y < reach[1] - m or x + w > reach[2] + m or y + h > reach[3] + m:
+        u0, v0, u1, v1 = np.round(reach, 1).tolist()
+        raise DatasetError(
+            f"{file}: {where} field {field!r} = {np.round(bbox, 3).tolist()} spans x "
+            f"{x:g}..{x + w:g}, y {y:g}..{y + h:g}, beyond where the object can appear (x "
+            f"{u0:g}..{u1:g}, y {v0:g}..{v1:g}: the image of a ball of its diameter, "
+            f"{diameter_mm:.4g} mm, around cam_t_m2c): {field} is [x, y, w, h] in BOP (a box "
+            "written as [x1, y1, x2, y2] reads too large)"
+        )
+
+
+def _depth_agrees(z: np.ndarray, t_z: float, diameter: float, min_fraction: float) -> bool | None:
+    """Whether at least ``min_fraction`` of the valid depths ``z`` (m) of an object's visible
+    region lie in its depth range ``[t_z − d, t_z + d]`` widened by :data:`DEPTH_TOLERANCE`;
+    None (no evidence) for fewer than :data:`MIN_DEPTH_PIXELS` valid depths."""
+    z = z[z > 0]
+    if z.size < MIN_DEPTH_PIXELS or t_z <= 0:
+        return None
+    low = max(t_z - diameter, 0.0) / DEPTH_TOLERANCE
+    high = (t_z + diameter) * DEPTH_TOLERANCE
+    return np.count_nonzero((z >= low) & (z <= high)) >= min_fraction * z.size
+
+
+def _check_depth_scale(
+    samples: Sequence[tuple[np.ndarray, float, float]], depth_scale: float, in_masks: bool, *,
+    file: PathLike, where: str,
+) -> None:  # fmt: skip
+    """The depth PNG, times ``depth_scale``, must put the image's objects about where their
+    poses do. ``samples``: per target, its depths inside its visible region (m; 0 = invalid,
+    left out), its ``t_z`` and its diameter (m). Refused when every object with enough valid
+    depth disagrees (:func:`_depth_agrees`): fewer than half of the depths inside its visible
+    mask (``in_masks``), or fewer than 10 % of those inside its ``bbox_visib`` (masks unread:
+    background and occluders may fill most of the box), lie in its depth range widened by
+    :data:`DEPTH_TOLERANCE`. One object that agrees passes the image, so occlusions, holes in
+    the depth and hidden objects do not false-alarm; a wrong ``depth_scale`` (1 for 0.1)
+    moves every object's depth alike. The error gives each object's median depth / t_z."""
+    ratios = []
+    for z, t_z, diameter in samples:
+        agrees = _depth_agrees(z, t_z, diameter, 0.5 if in_masks else 0.1)
+        if agrees:
+            return
+        if agrees is not None:
+            ratios.append(float(np.median(z[z > 0])) / t_z)
+    if ratios:
+        region = "visible masks" if in_masks else "visible boxes (bbox_visib)"
+        raise DatasetError(
+            f"{file}: {where} field 'depth_scale' = {depth_scale:g} disagrees with the poses: "
+            f"the median depth inside the objects' {region} is "
+            f"{', '.join(f'{r:.3g}' for r in ratios)} times their distance (cam_t_m2c z; "
+            f"expected about 1 for at least one of the {len(ratios)} objects with valid depth): "
+            "depth_scale is mm per depth PNG unit (0.1 in BOP's YCB-V, 1 in LM); about "
+            f"{depth_scale / float(np.median(ratios)):.3g} would agree (or the depth PNG is not "
+            "this image's)"
+        )
+
+
 class BOPDataset:
     """A BOP split as a sequence of records.
 
@@ -137,19 +375,30 @@ class BOPDataset:
 
     An object is a target when its ``obj_id`` is one of ``obj_ids``, its visib_fract is at least
     ``min_visib_fract`` and it has a visible pixel (BOP writes ``bbox_visib = -1`` for fully
-    hidden objects, which are never targets). An image with no objects is a valid record.
+    hidden objects, which are never targets); with a BOP targets file as ``image_ids``, also when
+    the file lists its obj_id for its image, and as one of that obj_id's ``inst_count`` most
+    visible instances there (:func:`read_target_objects`). An image with no objects is a valid
+    record.
+
+    Reading a record checks its annotations against each other, cheaply: ``visib_fract`` is a
+    fraction; ``bbox_visib`` lies inside the image, and the record's box (``bbox_visib`` or
+    ``bbox_obj``) inside the image of the ball of the object's diameter around ``cam_t_m2c``
+    (both catch boxes written as ``[x1, y1, x2, y2]``); a target's mask_visib PNG is not blank;
+    and the depth PNG times ``depth_scale`` agrees with the poses for at least one object
+    (:func:`_check_depth_scale`: a ``depth_scale`` of 1 for 0.1 puts every object 10 times off).
 
     Args:
       root: the dataset folder (holding ``models/`` and the split folders).
       split: split folder name: ``test``, ``train_pbr``, ``train_real``, ``val``, …
       scenes: scene ids to read (default: every numeric folder of the split).
-      image_ids: ``(scene_id, im_id)`` pairs, or the path of a BOP targets JSON, to restrict to.
+      image_ids: ``(scene_id, im_id)`` pairs, or the path of a BOP targets JSON, to restrict to;
+        pairs keep every target of their images, a targets JSON only its listed objects.
       min_visib_fract: smallest visible fraction of a target object.
       obj_ids: BOP object ids in class order (class ``c`` is ``obj_ids[c]``); default: every id
         in models_info.json, ascending. Objects of other ids are not targets.
-      class_names: names aligned with ``obj_ids``; default from ``root/classes.json``
-        (``{"<obj_id>": name}``, written by :mod:`transpose_jax.data.synthetic`) when present,
-        else ``obj_XXXXXX``.
+      class_names: names aligned with ``obj_ids``, or the path of a ``classes.json``
+        (``{"<obj_id>": name}``, written by :mod:`transpose_jax.data.synthetic`); default
+        ``root/classes.json`` when present. An obj_id without a name is ``obj_XXXXXX``.
       symmetric_obj_ids: the object ids trained and scored as symmetric (``models["symmetric"]``);
         default: those with ``symmetries_discrete`` or ``symmetries_continuous`` in
         models_info.json.
@@ -162,12 +411,17 @@ class BOPDataset:
     Raises:
       DatasetError: a missing folder or file, a malformed models_info.json (a key that is not an
         obj_id), a scene JSON keyed by other than image ids, an image id in one of a scene's
-        three JSON files but not in the others, ``image_ids`` that are not (scene, image) pairs;
-        per record, a missing/corrupt image, a depth PNG of the wrong dtype or size, a scene
-        JSON missing a field or with a non-numeric one (obj_id, visib_fract, depth_scale,
-        diameter), ``cam_K`` not a camera matrix (:func:`io.check_camera_matrix`),
-        ``cam_R_m2c`` not a rotation, ``cam_t_m2c`` nearer than a quarter of the object's
-        diameter (metres, not mm), an obj_id absent from models_info.json.
+        three JSON files but not in the others, ``image_ids`` that are not (scene, image) pairs
+        or a malformed targets file, ``class_names`` of another length than ``obj_ids`` or a path
+        that is not a classes.json, ``box`` not one of :data:`io.BOX_SOURCES`, non-integer or
+        repeated ``obj_ids``; per record, a missing/corrupt image, a depth PNG of the wrong
+        dtype or size, a scene JSON missing a field or with a non-numeric one (obj_id,
+        visib_fract, depth_scale, diameter), ``cam_K`` not a camera matrix
+        (:func:`io.check_camera_matrix`), ``cam_R_m2c`` not a rotation, ``cam_t_m2c`` nearer
+        than a quarter of the object's diameter (metres, not mm), an obj_id absent from
+        models_info.json, ``visib_fract`` outside [0, 1], a box outside the image or the
+        object's reach, a blank mask_visib PNG of a target, a ``depth_scale`` that puts every
+        object's depth a factor of 3 or more off its pose.
     """
 
     def __init__(
@@ -190,10 +444,12 @@ class BOPDataset:
         self.root = pathlib.Path(root)
         self.split = split
         if box not in BOX_SOURCES:
-            raise ValueError(f"box={box!r}: expected one of {BOX_SOURCES}")
+            raise DatasetError(f"box={box!r} (config.data.box): expected one of {BOX_SOURCES}")
         self.box = box
         self.read_masks = bool(masks)
-        self.min_visib_fract = float(min_visib_fract)
+        self.min_visib_fract = io.as_float(
+            min_visib_fract, file="config.data.min_visib_fract", field="min_visib_fract"
+        )
         self._models_dir = self.root / models_dir
         self._info_path = self._models_dir / "models_info.json"
         info = io.read_json(self._info_path)
@@ -201,29 +457,24 @@ class BOPDataset:
             raise DatasetError(f"{self._info_path}: expected an object keyed by obj_id")
         self._info = io.int_keys(info, file=self._info_path, what="obj_id")
         self._diameters_mm: dict[int, float] = {}
-        self.obj_ids = sorted(self._info) if obj_ids is None else [int(o) for o in obj_ids]
+        self.obj_ids = sorted(self._info) if obj_ids is None else _ids(obj_ids, "obj_ids")
+        if len(set(self.obj_ids)) != len(self.obj_ids):
+            raise DatasetError(
+                f"obj_ids (config.data.obj_ids) = {self.obj_ids} names an obj_id twice; each is "
+                "one class"
+            )
         for o in self.obj_ids:
             if o not in self._info:
                 raise DatasetError(f"{self._info_path}: obj_id {o} requested but absent")
         self._symmetric_ids = (
-            None if symmetric_obj_ids is None else {int(o) for o in symmetric_obj_ids}
+            None if symmetric_obj_ids is None else set(_ids(symmetric_obj_ids, "symmetric_obj_ids"))
         )
         if self._symmetric_ids is not None and not self._symmetric_ids <= set(self._info):
             absent = sorted(self._symmetric_ids - set(self._info))
             raise DatasetError(
                 f"{self._info_path}: symmetric obj_ids {absent} requested but absent"
             )
-        if isinstance(class_names, str):
-            raise ValueError(f"class_names={class_names!r}: a list of names, one per obj_id")
-        if class_names is None:
-            names_path = self.root / "classes.json"
-            names = io.read_json(names_path) if names_path.is_file() else {}
-            class_names = [str(names.get(str(o), f"obj_{o:06d}")) for o in self.obj_ids]
-        if len(class_names) != len(self.obj_ids):
-            raise ValueError(
-                f"class_names has {len(class_names)} names for {len(self.obj_ids)} obj_ids"
-            )
-        self.class_names = list(class_names)
+        self.class_names = _class_names(class_names, self.obj_ids, self.root)
         self._class_of = {o: c for c, o in enumerate(self.obj_ids)}
         self._num_model_points = int(num_model_points)
         self._model_seed = int(model_seed)
@@ -235,11 +486,21 @@ class BOPDataset:
         if scenes is None:
             scene_ids = sorted(int(p.name) for p in split_dir.iterdir() if p.name.isdigit())
         else:
-            scene_ids = sorted({int(s) for s in scenes})
+            scene_ids = sorted(set(_ids(scenes, "scenes")))
         wanted = None
+        # (scene_id, im_id) -> {obj_id: inst_count or None (all)}, or None (every object)
+        self._listed: dict[tuple[int, int], dict[int, int | None] | None] = {}
         if image_ids is not None:
             if isinstance(image_ids, str | pathlib.Path):
-                wanted = set(read_targets(image_ids))
+                self._listed = read_target_objects(image_ids)
+                wanted = set(self._listed)
+                for pair, objects in self._listed.items():
+                    absent = sorted(set(objects or ()) - set(self._info))
+                    if absent:
+                        raise DatasetError(
+                            f"{image_ids}: (scene_id, im_id) = {pair} lists obj_id {absent[0]}, "
+                            f"absent from {self._info_path}: a targets file of another dataset?"
+                        )
             else:
                 wanted = _image_pairs(image_ids)
         self._scenes: dict[int, dict] = {}
@@ -363,6 +624,12 @@ class BOPDataset:
             io.require(info, "visib_fract", file=files["gt_info"], where=where),
             file=files["gt_info"], field="visib_fract", where=where,
         )  # fmt: skip
+        if not 0.0 <= frac <= VISIB_FRACT_MAX:
+            raise DatasetError(
+                f"{files['gt_info']}: {where} field 'visib_fract' is {frac:g}, expected a fraction "
+                "in [0, 1] (visible / whole silhouette's pixels; a percentage reads 100 times too "
+                "large)"
+            )
         bbox = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=where)
         if frac < self.min_visib_fract or frac <= 0 or bbox[2] < 0 or bbox[3] < 0:
             return None
@@ -375,12 +642,26 @@ class BOPDataset:
           DatasetError: as reading the records would, for a malformed obj_id, visib_fract or
             bbox_visib.
         """
-        count = 0
-        for s, im in self._index:
-            files = self._scenes[s]["files"]
-            for k, (gt, info) in enumerate(zip(*self._annotations(s, im), strict=True)):
-                count += self._target(gt, info, files, f"image {im}, gt {k}") is not None
-        return count
+        return sum(len(self._selected(s, im)) for s, im in self._index)
+
+    def _selected(self, s: int, im: int) -> list[tuple[int, int, float]]:
+        """``(gt index, obj_id, visib_fract)`` of the targets of image ``im`` of scene ``s``:
+        :meth:`_target`'s, then, for an image of a BOP targets file, only its listed obj_ids,
+        each's ``inst_count`` most visible instances (all of them if fewer)."""
+        files = self._scenes[s]["files"]
+        found = []
+        for k, (gt, info) in enumerate(zip(*self._annotations(s, im), strict=True)):
+            target = self._target(gt, info, files, f"image {im}, gt {k}")
+            if target is not None:
+                found.append((k, *target))
+        listed = self._listed.get((s, im))
+        if listed is None:
+            return found
+        keep = set()
+        for obj_id, count in listed.items():
+            instances = sorted((e for e in found if e[1] == obj_id), key=lambda e: -e[2])
+            keep.update(k for k, _, _ in instances[:count])  # stable: ties keep the gt order
+        return [e for e in found if e[0] in keep]
 
     def _annotations(self, s: int, im: int) -> tuple[list, list]:
         """Image ``im`` of scene ``s``: its scene_gt and scene_gt_info lists, checked alike."""
@@ -413,6 +694,7 @@ class BOPDataset:
                 "(mm per depth PNG unit)"
             )
         gts, infos = self._annotations(s, im)
+        selected = self._selected(s, im)
 
         image = io.read_rgb(self._image_path(scene, im))
         hw = image.shape[:2]
@@ -421,26 +703,49 @@ class BOPDataset:
         )
 
         labels, Rs, ts, boxes, masks, fracs = [], [], [], [], [], []
-        for k, (gt, info) in enumerate(zip(gts, infos, strict=True)):
-            w = f"{where}, gt {k}"
-            target = self._target(gt, info, files, w)
-            if target is None:
-                continue
-            obj_id, frac = target
+        depth_samples = []  # (depths in the visible region, t_z, diameter) for the depth check
+        for k, obj_id, frac in selected:
+            gt, info, w = gts[k], infos[k], f"{where}, gt {k}"
             R = io.require_array(gt, "cam_R_m2c", (3, 3), file=files["gt"], where=w)
             _check_rotation(R, file=files["gt"], where=w)
             t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w)
-            _check_translation(t, self._diameter_mm(obj_id), file=files["gt"], where=w)
+            diameter_mm = self._diameter_mm(obj_id)
+            _check_translation(t, diameter_mm, file=files["gt"], where=w)
+            visib = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=w)
+            _check_in_image(visib, hw, file=files["gt_info"], where=w)
             field = "bbox_visib" if self.box == "visible" else "bbox_obj"
-            x, y, bw, bh = io.require_array(info, field, (4,), file=files["gt_info"], where=w)
+            box = visib if field == "bbox_visib" else io.require_array(
+                info, field, (4,), file=files["gt_info"], where=w
+            )  # fmt: skip
+            _check_box_reach(box, field, K, t, diameter_mm, file=files["gt_info"], where=w)
             if self.read_masks:
                 mask_path = scene["dir"] / "mask_visib" / f"{im:06d}_{k:06d}.png"
-                masks.append(io.read_label_png(mask_path, shape=hw, what="mask_visib") > 0)
+                mask = io.read_label_png(mask_path, shape=hw, what="mask_visib") > 0
+                if not mask.any():  # a target has a visible pixel (bbox_visib, visib_fract)
+                    count = info.get("px_count_visib")
+                    raise DatasetError(
+                        f"{mask_path}: the mask_visib PNG has no visible pixel, but "
+                        f"{files['gt_info']} {w} gives visib_fract {frac:.3g}, bbox_visib "
+                        f"{np.round(visib, 3).tolist()}"
+                        + ("" if count is None else f", px_count_visib {count}")
+                        + ": a blank mask (BOP's are 255 on the object's visible pixels)"
+                    )
+                masks.append(mask)
+                region = depth[mask]
+            else:  # the visible box: the object's pixels and some background or occluders
+                x, y, bw, bh = visib
+                rows = slice(max(int(y), 0), int(np.ceil(y + bh)) + 1)
+                region = depth[rows, max(int(x), 0) : int(np.ceil(x + bw)) + 1].ravel()
+            depth_samples.append((region, t[2] / 1000.0, diameter_mm / 1000.0))
             labels.append(self._class_of[obj_id])
             Rs.append(R)
             ts.append(t / 1000.0)
+            x, y, bw, bh = box
             boxes.append([x, y, x + bw, y + bh])
             fracs.append(frac)
+        _check_depth_scale(
+            depth_samples, depth_scale, self.read_masks, file=files["camera"], where=where
+        )
         n = len(labels)
         record = dict(
             id=f"{self.split}/{s:06d}/{im:06d}",
