@@ -158,8 +158,8 @@ def _calibration(
         log.info(
             "refinement from %s: w1 %s, depth offset (m) %s",
             path,
-            np.round(w1, 3).tolist(),
-            np.round(offset, 4).tolist(),
+            np.round(w1.astype(np.float64), 3).tolist(),
+            np.round(offset.astype(np.float64), 4).tolist(),
         )
         return w1, offset
     w = float(config.refine.w1)
