@@ -338,21 +338,6 @@ def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
     assert not (tmp_path / "run").exists()
 
 
-def test_the_calibration_sees_every_validation_object():
-    """Validation batches are full ones; the refinement's calibration also gets the last, short
-    batch, filled up with padding targets, so every object of the split is counted once."""
-    config = load_config(REPO / "configs" / "tiny.py", OVERRIDES)  # batch 2
-    val = BoxesDataset(n=5, seed=1)
-    objects = sum(len(val[i]["labels"]) for i in range(len(val)))
-    full = list(train_lib._val_batches(config, val, None))
-    every = list(train_lib._val_batches(config, val, None, pad=True))
-    assert len(full) == 2 and len(every) == 3
-    assert {len(b["id"]) for b in every} == {2}
-    assert sum(int(b["valid"].sum()) for b in every) == objects
-    assert sum(int(b["valid"].sum()) for b in full) == objects - len(val[4]["labels"])
-    assert not every[-1]["valid"][1].any() and every[-1]["id"] == [every[-1]["id"][0]] * 2
-
-
 def test_weights_for_a_network_the_stage_does_not_train_are_refused(tmp_path):
     overrides = (*OVERRIDES, "train.stage=detector", "train.init_depth=weights/resnet18")
     config = load_config(REPO / "configs" / "tiny.py", overrides)
@@ -412,24 +397,6 @@ def test_zero_steps_need_every_network_given(tmp_path):
         train_lib.train(config, tmp_path / "run", datasets=boxes_data())
     assert "config.train.init_depth is empty" in str(info.value)
     assert not (tmp_path / "run").exists()
-
-
-@pytest.mark.parametrize("stage, mode", [("both", "fit"), ("detector", "fit"), ("depth", "crop")])
-def test_validation_resizes_as_the_evaluation_does(monkeypatch, stage, mode):
-    """data.resize_mode=crop trains on crops; validation and the refinement's calibration score
-    objects on fit images, as bin/evaluate does (a crop would cut objects away unscored), and a
-    depth network's run keeps its crop."""
-    seen, original = {}, pipeline.build_loader
-
-    def build_loader(dataset, data_cfg, *, train, **overrides):
-        seen.update(overrides)
-        return original(dataset, data_cfg, train=train, **overrides)
-
-    monkeypatch.setattr(pipeline, "build_loader", build_loader)
-    overrides = (*OVERRIDES, f"train.stage={stage}", "data.resize_mode=crop")
-    config = load_config(REPO / "configs" / "tiny.py", overrides)
-    batches = list(train_lib._val_batches(config, BoxesDataset(n=4), None, pad=True))
-    assert len(batches) == 4 // config.data.batch_size and seen["resize_mode"] == mode
 
 
 def test_bin_train_refuses_a_bad_config_in_one_line(tmp_path):
@@ -626,35 +593,6 @@ def test_tensorboard_without_a_writer_names_the_flag():
         tensorboard_writer("unused")
 
 
-def test_validation_gives_each_instance_of_a_class_its_own_query():
-    # Two apples (class 0) in one image; query 0 sits on the second, query 1 on the first, query 2
-    # predicts class 1. Validation must pair them as bin/evaluate does, each apple its own query.
-    eye = np.broadcast_to(np.eye(3, dtype=np.float32), (1, 3, 3, 3))
-    logits = np.full((1, 3, 3), -5.0, np.float32)
-    logits[0, 0, 0], logits[0, 1, 0], logits[0, 2, 1] = 5.0, 4.0, 5.0
-    out = {
-        "logits": jnp.asarray(logits),
-        "R": jnp.asarray(eye),
-        "t": jnp.asarray([[[0.5, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.3, 1.0]]], jnp.float32),
-    }
-    batch = {
-        "labels": jnp.asarray([[0, 0, 0]]),
-        "valid": jnp.asarray([[True, True, False]]),
-        "R": jnp.asarray(eye),
-        "t": jnp.asarray([[[0.0, 0.0, 1.0], [0.5, 0.0, 1.0], [0.0, 0.0, 1.0]]], jnp.float32),
-    }
-    points = np.random.default_rng(0).uniform(-0.03, 0.03, (2, 20, 3)).astype(np.float32)
-    models = {
-        "points": jnp.asarray(points),
-        "diameter": jnp.asarray([0.08, 0.08]),
-        "symmetric": jnp.asarray([False, False]),
-    }
-    errors = jax.jit(train_lib._pose_errors)(out, batch, models)
-    np.testing.assert_array_equal(errors["_best"][0, :2], [1, 0])
-    np.testing.assert_allclose(errors["add"][0, :2], 0.0, atol=1e-6)
-    assert errors["hit"][0].tolist() == [True, True, False]
-
-
 def test_converted_weights_of_another_shape_are_refused_before_the_run_folder(tiny, tmp_path):
     """A ResNet-18 of width 64 into tiny's width-8 depth network: ``train`` raises a ConfigError
     naming the flag, the tensor, both shapes and what to change, before the run folder is made
@@ -702,45 +640,3 @@ def test_resuming_past_a_damaged_newest_checkpoint(tiny, tmp_path, caplog):
     ck.close()
     assert int(state.step) == 10 and meta["step"] == 10
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
-
-
-def test_calibration_fits_the_weight_for_the_configs_fusion():
-    """calibrate_refinement fits w1 for the fusion it will serve and records it: with t1 exact
-    in depth and off across the image, and t2 the other way round, eq. 14 on the whole vector
-    mixes them, while the depth fusion takes t1's depth whole (w1 = 1)."""
-    rng = np.random.default_rng(0)
-    gt = rng.normal(size=(40, 3)) * 0.05 + [0.0, 0.0, 0.6]
-    t1 = gt + np.c_[rng.normal(size=(40, 2)) * 0.02, np.zeros(40)]
-    t2 = gt + np.c_[np.zeros((40, 2)), rng.normal(size=40) * 0.02]
-    per_item = {"t1": t1[None], "t1_valid": np.ones((1, 40), bool), "t2": t2[None],
-                "t_gt": gt[None], "labels": np.zeros((1, 40), np.int32),
-                "valid": np.ones((1, 40), bool), "hit": np.ones((1, 40), bool)}  # fmt: skip
-
-    def calibrate(fusion):
-        return train_lib.calibrate_refinement(
-            lambda *_: ({}, per_item), None, iter([{}]), {}, train_lib.make_mesh(),
-            num_classes=1, per_class=False, w1=-1.0, fusion=fusion,
-        )  # fmt: skip
-
-    whole, depth = calibrate("translation"), calibrate("depth")
-    assert (whole["fusion"], depth["fusion"]) == ("translation", "depth")
-    assert 0.2 < whole["w1"] < 0.8
-    assert depth["w1"] == pytest.approx(1.0)
-    assert depth["depth_offset"] == pytest.approx(whole["depth_offset"])
-
-
-def test_a_calibration_without_a_detection_says_so(caplog):
-    """No validation object detected (an undertrained run): t2 alone, no offset, and a warning
-    that says why, not a silent w1 = 0."""
-    per_item = {"t1": np.zeros((1, 4, 3)), "t1_valid": np.zeros((1, 4), bool),
-                "t2": np.zeros((1, 4, 3)), "t_gt": np.zeros((1, 4, 3)),
-                "labels": np.zeros((1, 4), np.int32), "valid": np.ones((1, 4), bool),
-                "hit": np.zeros((1, 4), bool)}  # fmt: skip
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
-        out = train_lib.calibrate_refinement(
-            lambda *_: ({}, per_item), None, iter([{}]), {}, train_lib.make_mesh(),
-            num_classes=1, per_class=False, w1=-1.0,
-        )  # fmt: skip
-    assert out["w1"] == 0.0 and out["depth_offset"] == 0.0 and out["objects"] == 0
-    assert "none of the 4 validation objects was detected" in caplog.text
-    assert "w1 = 0 (t2 alone)" in caplog.text

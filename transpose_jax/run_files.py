@@ -2,7 +2,7 @@
 
 ``checkpoints/`` (the networks, :mod:`transpose_jax.checkpoint`), ``calibration.json`` (the
 refinement's fusion weight w1 of eq. 14 and its depth offset per class, written by
-``train.calibrate_refinement``) and ``models.json`` (class names, diameters, symmetries and
+``validation.calibrate_refinement``) and ``models.json`` (class names, diameters, symmetries and
 model bounding boxes, so that a run predicts without its dataset). ``bin/evaluate``,
 ``bin/predict`` and ``config.train.init_<network>`` read them through here; a damaged or missing
 file is named with the command that writes it again.

@@ -1,4 +1,4 @@
-"""Training: the train state, the jitted train / eval steps, and the loop behind ``bin/train``.
+"""Training: the train state, the jitted train step, and the loop behind ``bin/train``.
 
 ``bin/train --config FILE --workdir DIR [--config.KEY=VALUE ...]`` trains the networks of
 ``config.train.stage`` and writes everything under ``DIR``: ``checkpoints/``, ``metrics.jsonl``,
@@ -31,7 +31,8 @@ which ``bin/evaluate`` and ``bin/predict`` read like any other.
 A fresh network without pretrained weights (``config.train.init_<network>``) gets its frozen
 batch-norm statistics from one training batch (``config.train.calibrate_bn``). Every
 ``eval_every`` steps the validation loss, ADD-S / ADD AUC, <0.1d accuracy and depth errors of
-``eval_batches`` batches are logged. A non-finite loss or gradient stops the run naming the step
+``eval_batches`` batches are logged (:mod:`transpose_jax.validation`, which also calibrates the
+refinement). A non-finite loss or gradient stops the run naming the step
 and the terms, before anything of that step is saved. bfloat16 compute: ``model.dtype`` and
 ``depth.dtype`` (parameters, losses and the optimiser stay float32).
 
@@ -385,126 +386,6 @@ def make_train_step(
     return task.compiled["train", mesh]
 
 
-def _pick_queries(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array]) -> jax.Array:
-    """The query scored for each ground-truth object: ``evaluate.pick_detections`` on the host
-    (``jax.pure_callback``), so validation pairs detections as ``bin/evaluate`` does — one
-    instance per class and image, several instances of a class shared out one query each by a
-    Hungarian assignment on ``‖t̂₂ − t‖``. Returns int32 ``[B, M]``, −1 for a miss or padding."""
-    from transpose_jax import evaluate
-
-    probs = jax.nn.softmax(out["logits"], axis=-1)[..., :-1]  # [B, Q, C], no-object dropped
-
-    def host(labels, valid, pred, scores, t_gt, t_pred):
-        picked = evaluate.pick_detections(labels, valid, pred, scores, t_gt, t_pred)
-        return picked.astype(np.int32)
-
-    return jax.pure_callback(
-        host,
-        jax.ShapeDtypeStruct(batch["labels"].shape, jnp.int32),
-        batch["labels"],
-        batch["valid"].astype(bool),
-        probs.argmax(-1),
-        probs.max(-1),
-        batch["t"],
-        out["t"],
-        vmap_method="sequential",
-    )
-
-
-def _pose_errors(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], models: Any):
-    """ADD and ADD-S of each ground-truth object, by the YCB-Video protocol of ``evaluate.py``:
-    the queries of :func:`_pick_queries`; a target no query is left for is a miss (``inf``).
-    Returns ``dict(add, add_s [B, M] m, valid [B, M], diameter [B, M], symmetric [B, M])``.
-    """
-    from transpose_jax import metrics
-
-    labels = batch["labels"]
-    picked = _pick_queries(out, batch)
-    hit = picked >= 0
-    best = jnp.maximum(picked, 0)
-    R = jnp.take_along_axis(out["R"], best[..., None, None], axis=1)
-    t = jnp.take_along_axis(out["t"], best[..., None], axis=1)
-    points = models["points"][labels]  # [B, M, P, 3]
-    errors = {
-        "add": metrics.add(batch["R"], batch["t"], R, t, points),
-        "add_s": metrics.add_s(batch["R"], batch["t"], R, t, points),
-    }
-    return dict(
-        **{k: jnp.where(hit, v, jnp.inf) for k, v in errors.items()},
-        valid=batch["valid"],
-        hit=hit,
-        diameter=models["diameter"][labels],
-        symmetric=models["symmetric"][labels],
-        _best=best,
-    )
-
-
-def _refinement_inputs(
-    outputs: Mapping[str, Any], batch: Mapping[str, jax.Array], best: jax.Array, task: Task
-) -> dict[str, jax.Array]:
-    """t1 (eq. 9–12, no depth offset) and t2 of each target's picked query, as ``predict.py``
-    computes them (boxes scaled to the real image region, depth map of the padded input)."""
-    from transpose_jax import boxes as box_ops
-    from transpose_jax import refine
-
-    out, depth = outputs["detector"], outputs["depth"]
-    h, w = batch["image"].shape[1:3]
-    boxes = jnp.take_along_axis(out["boxes"], best[..., None], axis=1)  # [B, M, 4] cxcywh
-    xyxy = box_ops.to_real_pixels(boxes, batch["mask"], (h, w))
-    t1, ok = jax.vmap(
-        lambda bx, d, k: refine.translation_from_depth(
-            bx, d, k, (h, w), window=task.refine_window, return_valid=True
-        )
-    )(xyxy, depth, batch["K"])
-    t2 = jnp.take_along_axis(out["t"], best[..., None], axis=1)
-    return dict(t1=t1, t1_valid=ok, t2=t2, t_gt=batch["t"], labels=batch["labels"])
-
-
-def _eval_step(task: Task, state: TrainState, batch: Mapping[str, jax.Array], models: Any):
-    rng = jax.random.wrap_key_data(state.rng)
-    _, metrics, outputs = forward_losses(
-        task, state.params, state.batch_stats, batch, models, rng, train=False
-    )
-    per_item = _pose_errors(outputs["detector"], batch, models) if "detector" in outputs else {}
-    if "detector" in outputs and "depth" in outputs:
-        per_item.update(_refinement_inputs(outputs, batch, per_item.pop("_best"), task))
-    per_item.pop("_best", None)
-    if "depth" in outputs:
-        from transpose_jax import metrics as metrics_lib
-
-        gt = batch["depth"]
-        pred = jax.image.resize(outputs["depth"], gt.shape, "bilinear")
-        errors = metrics_lib.depth_errors(
-            gt, pred, batch["mask"], max_depth=float(task.modules["depth"].max_depth)
-        )
-        per_item.update({f"depth_{k}": v for k, v in errors.items()})  # [B] per image
-    return metrics, per_item
-
-
-def make_eval_step(
-    config: ml_collections.ConfigDict,
-    *,
-    task: Task | None = None,
-    mesh: Mesh | None = None,
-) -> Callable[[TrainState, Any, Any], tuple[dict[str, jax.Array], dict[str, jax.Array]]]:
-    """The jitted ``eval(state, batch, models) -> (metrics, per_item)`` (no dropout).
-
-    ``metrics``: the losses of :func:`forward_losses`; ``per_item``: per-target ``add`` /
-    ``add_s`` (see :func:`_pose_errors`) and per-image ``depth_<error>`` (``metrics.depth_errors``
-    at the ground truth's resolution), for :func:`validate`.
-    """
-    task = task if task is not None else build_task(config)
-    mesh = mesh if mesh is not None else make_mesh()
-    if ("eval", mesh) not in task.compiled:
-        repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-        task.compiled["eval", mesh] = jax.jit(
-            lambda state, batch, models: _eval_step(task, state, batch, models),
-            in_shardings=(repl, data, repl),
-            out_shardings=(repl, repl),
-        )
-    return task.compiled["eval", mesh]
-
-
 def device_batch(batch: Mapping[str, Any], mesh: Mesh) -> dict[str, jax.Array]:
     """This process's numpy batch -> global arrays sharded on ``"data"`` (keys the steps use)."""
     sharding = NamedSharding(mesh, P("data"))
@@ -521,112 +402,6 @@ def device_models(models: Mapping[str, Any], mesh: Mesh) -> dict[str, jax.Array]
     return {
         k: jax.make_array_from_process_local_data(sharding, np.asarray(v), np.shape(v))
         for k, v in models.items()
-    }
-
-
-def validate(
-    eval_step: Callable,
-    state: TrainState,
-    batches: Iterator[Mapping[str, Any]],
-    models: Mapping[str, jax.Array],
-    mesh: Mesh,
-) -> dict[str, float]:
-    """Mean losses over ``batches``, and the accuracies of all their objects and images.
-
-    Returns the averaged loss metrics plus, for the detector, ``add_s_auc`` and ``add_auc``
-    (``metrics.pose_auc``: area under the accuracy–threshold curve up to 10 cm, %) and
-    ``accuracy_01d`` (% of objects with ADD(-S) — ADD-S for symmetric classes — below 10% of the
-    diameter), misses counted as failures; for the depth network the image means of
-    ``depth_abs_rel``, ``depth_rmse`` … and ``depth_a1`` … as percentages.
-    """
-    from transpose_jax import metrics as metrics_lib
-
-    sums: dict[str, float] = {}
-    items: dict[str, list[np.ndarray]] = {}
-    n = 0
-    for batch in batches:
-        metrics, per_item = jax.device_get(eval_step(state, device_batch(batch, mesh), models))
-        for k, v in metrics.items():
-            sums[k] = sums.get(k, 0.0) + float(v)
-        for k, v in per_item.items():
-            items.setdefault(k, []).append(np.asarray(v))
-        n += 1
-    if n == 0:
-        return {}
-    out = {k: v / n for k, v in sums.items()}
-    cat = {k: np.concatenate(v) for k, v in items.items()}
-    if "add" in cat:
-        valid = cat["valid"].astype(bool)
-        add, add_s = cat["add"][valid], cat["add_s"][valid]
-        if add.size:
-            out["add_s_auc"] = metrics_lib.pose_auc(add_s, max_threshold=0.1)
-            out["add_auc"] = metrics_lib.pose_auc(add, max_threshold=0.1)
-            add_or_s = np.where(cat["symmetric"][valid], add_s, add)
-            out["accuracy_01d"] = metrics_lib.accuracy_below(add_or_s, 0.1 * cat["diameter"][valid])
-    for k, v in cat.items():
-        if k.startswith("depth_") and np.isfinite(v).any():
-            scale = 100.0 if k[len("depth_") :] in ("a1", "a2", "a3") else 1.0
-            out[k] = float(scale * np.nanmean(v))
-    return out
-
-
-def calibrate_refinement(
-    eval_step: Callable,
-    state: TrainState,
-    batches: Iterator[Mapping[str, Any]],
-    models: Mapping[str, jax.Array],
-    mesh: Mesh,
-    *,
-    num_classes: int,
-    per_class: bool,
-    w1: float,
-    fusion: str = "translation",
-) -> dict[str, Any]:
-    """The refinement's calibration on validation batches (TransPose eq. 11–14, ``refine.py``).
-
-    For every detected ground-truth object (:func:`_pose_errors` pick): the surface-to-centre
-    ``depth_offset`` (``refine.calibrate_depth_offset``, median of ``t_z − t_z1``), then, with t1
-    shifted by it, the fusion weight ``w1`` of ``t = w1·t1 + (1 − w1)·t2``
-    (``refine.calibrate_weights``, least squares, for the ``fusion`` it will serve) unless
-    ``w1 >= 0`` fixes it. One value, or one per class with ``per_class``; the format
-    ``run_files.load_run`` reads from ``calibration.json``, which records the ``fusion``.
-    """
-    from transpose_jax import refine
-
-    keys = ("t1", "t1_valid", "t2", "t_gt", "labels", "valid", "hit")
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    for batch in batches:
-        _, per_item = jax.device_get(eval_step(state, device_batch(batch, mesh), models))
-        for k in keys:
-            v = np.asarray(per_item[k])
-            rows[k].append(v.reshape(-1, *v.shape[2:]))
-    cat = {k: np.concatenate(v) for k, v in rows.items()}
-    sel = cat["valid"].astype(bool) & cat["hit"].astype(bool)
-    t1, ok, t2, t_gt, labels = (cat[k][sel] for k in ("t1", "t1_valid", "t2", "t_gt", "labels"))
-    by_class = dict(labels=labels, num_classes=num_classes) if per_class else {}
-    if not ok.any():
-        log.warning(
-            "refinement calibration: none of the %d validation objects was detected with a depth "
-            "translation t1 (%d detected at all): %s and no depth offset. Train longer, or check "
-            "the validation split", int(cat["valid"].sum()), int(sel.sum()),
-            "w1 = 0 (t2 alone)" if w1 < 0 else f"w1 = {w1} (config.refine.w1)",
-        )  # fmt: skip
-    offset = refine.calibrate_depth_offset(t1[:, 2], t_gt, valid=ok, **by_class)
-    off = np.asarray(offset)[labels] if per_class else float(offset)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t1 = t1 * ((t1[:, 2] + off) / t1[:, 2])[:, None]  # t1 is linear in its depth
-    weight = (
-        refine.calibrate_weights(t1, t2, t_gt, valid=ok, fusion=fusion, **by_class)
-        if w1 < 0
-        else float(w1)
-    )
-    return {
-        "fusion": fusion,
-        "w1": np.asarray(weight).tolist(),
-        "depth_offset": np.asarray(offset).tolist(),
-        "objects": int(sel.sum()),
-        "objects_with_depth": int(ok.sum()),
-        "calibrated_w1": w1 < 0,
     }
 
 
@@ -740,29 +515,6 @@ def _warn_config_changes(
             "resuming with a config that differs from the checkpoint's in: %s",
             ", ".join(f"{k} ({old.get(k)!r} -> {new.get(k)!r})" for k in changed[:10]),
         )
-
-
-def _val_batches(
-    config: ml_collections.ConfigDict, dataset: Any, limit: int | None, *, pad: bool = False
-) -> Iterator[Mapping[str, Any]]:
-    """The first ``limit`` (None: all) batches of the validation split, in order: full ones, or
-    with ``pad`` (the refinement's calibration, which should see every object) the last one too,
-    filled up with padding targets (``pipeline.pad_batch``). Resized as ``bin/evaluate`` does
-    (``pipeline.scoring_resize_mode``: no object cut away by a crop)."""
-    from transpose_jax.data import pipeline
-
-    size = int(config.data.batch_size) // jax.process_count()
-    data_cfg = config.data.to_dict()
-    scores_objects = "detector" in stage_networks(config.train.stage)
-    loader = pipeline.build_loader(
-        dataset, data_cfg, train=False, batch_size=size, drop_remainder=not pad, prefetch=1,
-        resize_mode=pipeline.scoring_resize_mode(data_cfg, scores_objects),
-    )  # fmt: skip
-    with loader:
-        for i, batch in enumerate(loader):
-            if limit is not None and i >= limit:
-                break
-            yield pipeline.pad_batch(batch, size)[0] if pad else batch
 
 
 @dataclasses.dataclass
@@ -962,10 +714,12 @@ def _write_calibration(
     mesh: Mesh,
     path: pathlib.Path | None,
 ) -> None:
-    """Calibrate the refinement (eq. 11–14, :func:`calibrate_refinement`) on every object of
-    the validation split and write it to ``path`` (None: not this process's to write)."""
-    calibration = calibrate_refinement(
-        eval_step, state, _val_batches(config, val_ds, None, pad=True), models,
+    """Calibrate the refinement (eq. 11–14, ``validation.calibrate_refinement``) on every object
+    of the validation split and write it to ``path`` (None: not this process's to write)."""
+    from transpose_jax import validation  # it builds on this module's task and state
+
+    calibration = validation.calibrate_refinement(
+        eval_step, state, validation.val_batches(config, val_ds, None, pad=True), models,
         mesh, num_classes=int(config.model.num_classes),
         per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
         fusion=str(config.refine.fusion),
@@ -1004,6 +758,7 @@ def train(
         not split over the devices, a validation split smaller than one batch, a training or
         validation split without a target object (BOP layout).
     """
+    from transpose_jax import validation  # it builds on this module's task and state
     from transpose_jax.data import pipeline
 
     workdir = pathlib.Path(workdir)
@@ -1061,7 +816,7 @@ def train(
     if primary:  # after a successful restore: a refused resume leaves the run's own config
         write_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
     train_step = make_train_step(config, task=task, mesh=mesh)
-    eval_step = make_eval_step(config, task=task, mesh=mesh)
+    eval_step = validation.make_eval_step(config, task=task, mesh=mesh)
     monitor = Monitor(
         workdir,
         total_steps=steps,
@@ -1101,8 +856,8 @@ def train(
 
     def run_validation(step: int) -> None:
         t0 = time.perf_counter()
-        batches = _val_batches(config, datasets["val"], int(config.train.eval_batches))
-        row = validate(eval_step, state, batches, models, mesh)
+        batches = validation.val_batches(config, datasets["val"], int(config.train.eval_batches))
+        row = validation.validate(eval_step, state, batches, models, mesh)
         if row:
             monitor.write(step, "val", row)
             last["val"] = row
