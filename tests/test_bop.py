@@ -679,6 +679,28 @@ def test_inconsistent_annotations_are_refused(broken):
         BOPDataset(broken, "test")[2]
 
 
+def test_a_box_that_is_not_its_masks_extent_is_refused(broken):
+    """bbox_visib is calc_2d_bbox of mask_visib: one written +1 wide passes, one 4 px off (here
+    shifted right, inside the image and the object's reach, which the other checks let through)
+    is refused naming both; without masks it is not compared."""
+    info = json.loads(_scene(broken, "gt_info").read_text())
+    x, y, w, h = info["0"][0]["bbox_visib"]  # the can: [50, 44, 19, 40]
+
+    def with_box(box):
+        return lambda d: d.update({"0": [dict(info["0"][0], bbox_visib=box), info["0"][1]]})
+
+    _edit(_scene(broken, "gt_info"), with_box([x, y, w + 1, h + 1]))
+    assert len(BOPDataset(broken, "test")[0]["labels"]) == 2
+    _edit(_scene(broken, "gt_info"), with_box([x + 4, y, w, h]))
+    with pytest.raises(
+        DatasetError,
+        match=r"image 0, gt 0 field 'bbox_visib' = \[54\.0, 44\.0, 19\.0, 40\.0\] is not the "
+        r"extent of its mask .*mask_visib/000000_000000\.png, \[50, 44, 19, 40\]",
+    ):
+        BOPDataset(broken, "test")[0]
+    assert len(BOPDataset(broken, "test", masks=False)[0]["labels"]) == 2
+
+
 def test_ball_extent_bounds_the_projected_ball():
     """The box check's bound is the projection of the ball itself: sampled on its surface,
     off-axis, the ball's image reaches each bound and never passes it (with skew, the bound

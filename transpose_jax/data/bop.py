@@ -269,6 +269,25 @@ def _check_in_image(bbox: np.ndarray, hw: tuple[int, int], *, file: PathLike, wh
         )
 
 
+def _check_box_on_mask(
+    bbox: np.ndarray, mask: np.ndarray, mask_path: pathlib.Path, *, file: PathLike, where: str
+) -> None:
+    """``bbox_visib`` is the extent of ``mask_visib`` (bop_toolkit's ``calc_2d_bbox`` of the same
+    visible pixels: ``[x_min, y_min, x_max − x_min, y_max − y_min]``), to :data:`BOX_MARGIN`
+    (which admits the ``+ 1`` of other writers). It catches what the image and reach checks let
+    through: a box of another object or image, or one written as ``[x1, y1, x2, y2]`` near the
+    image's top-left corner."""
+    cols, rows = np.flatnonzero(mask.any(0)), np.flatnonzero(mask.any(1))
+    extent = np.array([cols[0], rows[0], cols[-1] - cols[0], rows[-1] - rows[0]], float)
+    if np.abs(np.asarray(bbox, float) - extent).max() > BOX_MARGIN:
+        raise DatasetError(
+            f"{file}: {where} field 'bbox_visib' = {np.round(bbox, 3).tolist()} is not the "
+            f"extent of its mask {mask_path}, {extent.astype(int).tolist()} ([x, y, w, h] of "
+            "its visible pixels, as bop_toolkit writes it): a box of another object or image, "
+            "or one written as [x1, y1, x2, y2]"
+        )
+
+
 def _ball_extent(K: np.ndarray, t: np.ndarray, radius: float) -> np.ndarray | None:
     """Pixel bounds ``[u_min, v_min, u_max, v_max]`` of the image of the ball of ``radius``
     around ``t`` (camera frame), or None where the ball reaches the camera's plane (unbounded).
@@ -383,9 +402,10 @@ class BOPDataset:
     Reading a record checks its annotations against each other, cheaply: ``visib_fract`` is a
     fraction; ``bbox_visib`` lies inside the image, and the record's box (``bbox_visib`` or
     ``bbox_obj``) inside the image of the ball of the object's diameter around ``cam_t_m2c``
-    (both catch boxes written as ``[x1, y1, x2, y2]``); a target's mask_visib PNG is not blank;
-    and the depth PNG times ``depth_scale`` agrees with the poses for at least one object
-    (:func:`_check_depth_scale`: a ``depth_scale`` of 1 for 0.1 puts every object 10 times off).
+    (both catch boxes written as ``[x1, y1, x2, y2]``); a target's mask_visib PNG is not blank,
+    and ``bbox_visib`` is its extent; and the depth PNG times ``depth_scale`` agrees with the
+    poses for at least one object (:func:`_check_depth_scale`: a ``depth_scale`` of 1 for 0.1
+    puts every object 10 times off).
 
     Args:
       root: the dataset folder (holding ``models/`` and the split folders).
@@ -420,8 +440,9 @@ class BOPDataset:
         (:func:`io.check_camera_matrix`), ``cam_R_m2c`` not a rotation, ``cam_t_m2c`` nearer
         than a quarter of the object's diameter (metres, not mm), an obj_id absent from
         models_info.json, ``visib_fract`` outside [0, 1], a box outside the image or the
-        object's reach, a blank mask_visib PNG of a target, a ``depth_scale`` that puts every
-        object's depth a factor of 3 or more off its pose.
+        object's reach, a blank mask_visib PNG of a target or a ``bbox_visib`` that is not its
+        extent, a ``depth_scale`` that puts every object's depth a factor of 3 or more off its
+        pose.
     """
 
     def __init__(
@@ -730,6 +751,7 @@ class BOPDataset:
                         + ("" if count is None else f", px_count_visib {count}")
                         + ": a blank mask (BOP's are 255 on the object's visible pixels)"
                     )
+                _check_box_on_mask(visib, mask, mask_path, file=files["gt_info"], where=w)
                 masks.append(mask)
                 region = depth[mask]
             else:  # the visible box: the object's pixels and some background or occluders
