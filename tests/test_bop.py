@@ -8,6 +8,7 @@ tests check the reader's conventions and unit conversions against an independent
 from __future__ import annotations
 
 import json
+import logging
 import pathlib
 import shutil
 
@@ -598,6 +599,22 @@ def test_class_names_mistakes_name_the_option(bop_root, tmp_path):
         BOPDataset(bop_root, "test", obj_ids=[1, "b"])
     with pytest.raises(DatasetError, match=r"obj_ids \(config\.data\.obj_ids\) = \[2, 2\] names"):
         BOPDataset(bop_root, "test", obj_ids=[2, 2])
+    with pytest.raises(
+        DatasetError, match=r"class_names\): obj_ids 1 and 2 are both named 'can': give each"
+    ):
+        BOPDataset(bop_root, "test", class_names=("can", "can"))
+    names.write_text(json.dumps({"1": "fruit", "2": "fruit"}))
+    with pytest.raises(DatasetError, match=r"classes\.json: obj_ids 1 and 2 are both named"):
+        BOPDataset(bop_root, "test", class_names=names)
+
+
+def test_a_classes_json_without_some_obj_ids_names_them(bop_root, tmp_path, caplog):
+    names = tmp_path / "classes.json"
+    names.write_text(json.dumps({"2": "cracker"}))
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.bop"):
+        ds = BOPDataset(bop_root, "test", class_names=names)
+    assert ds.class_names == ["obj_000001", "cracker"]
+    assert "classes.json names no class for obj_ids [1]: they are named obj_XXXXXX" in caplog.text
 
 
 @pytest.mark.parametrize("masks", [True, False])

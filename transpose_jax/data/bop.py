@@ -19,6 +19,7 @@ Everything comes out in metres, as the records of DESIGN.md (see :class:`BOPData
 
 from __future__ import annotations
 
+import logging
 import pathlib
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -28,6 +29,8 @@ import numpy as np
 from transpose_jax.data import io
 from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
 from transpose_jax.data.models import load_mesh, make_models
+
+log = logging.getLogger(__name__)
 
 #: Largest deviation of ``cam_R_m2c`` from a rotation (``|R Rᵀ − I|``, ``|det R − 1|``).
 ROTATION_TOLERANCE = 1e-3
@@ -206,7 +209,8 @@ CLASS_NAMES = "class_names (config.data.class_names)"
 
 def _read_class_names(path: pathlib.Path, obj_ids: Sequence[int]) -> list[str]:
     """The names of ``obj_ids`` in a ``classes.json`` (``{"<obj_id>": name}``, as
-    :mod:`transpose_jax.data.synthetic` writes it); an obj_id it lacks is named ``obj_XXXXXX``."""
+    :mod:`transpose_jax.data.synthetic` writes it); an obj_id it lacks is named ``obj_XXXXXX``,
+    with a warning that lists them."""
     data = io.read_json(path)
     if not isinstance(data, dict):
         raise DatasetError(f'{path}: expected an object {{"<obj_id>": name}} (classes.json)')
@@ -214,6 +218,9 @@ def _read_class_names(path: pathlib.Path, obj_ids: Sequence[int]) -> list[str]:
     for o, name in names.items():
         if not isinstance(name, str):
             raise DatasetError(f"{path}: obj_id {o} has name {name!r}, expected a string")
+    missing = [o for o in obj_ids if o not in names]
+    if missing:
+        log.warning("%s names no class for obj_ids %s: they are named obj_XXXXXX", path, missing)
     return [names.get(o, f"obj_{o:06d}") for o in obj_ids]
 
 
@@ -226,12 +233,12 @@ def _class_names(
     Raises:
       DatasetError: naming ``config.data.class_names``: a path that is not a file, entries that
         are not strings, a number of names other than the number of obj_ids; a malformed
-        classes.json, naming it.
+        classes.json, naming it; two obj_ids of one name, naming where the names came from.
     """
     if class_names is None:
         path = root / "classes.json"
         if path.is_file():
-            return _read_class_names(path, obj_ids)
+            return _unique(_read_class_names(path, obj_ids), obj_ids, str(path))
         return [f"obj_{o:06d}" for o in obj_ids]
     if isinstance(class_names, str | pathlib.Path):
         if not pathlib.Path(class_names).is_file():
@@ -239,7 +246,9 @@ def _class_names(
                 f"{CLASS_NAMES} = {str(class_names)!r} is not a file: give a list of names, one "
                 'per obj_id, or the path of a classes.json ({"<obj_id>": name, ...})'
             )
-        return _read_class_names(pathlib.Path(class_names), obj_ids)
+        return _unique(
+            _read_class_names(pathlib.Path(class_names), obj_ids), obj_ids, str(class_names)
+        )
     names = list(class_names) if isinstance(class_names, Iterable) else [class_names]
     for n, name in enumerate(names):
         if not isinstance(name, str):
@@ -250,6 +259,21 @@ def _class_names(
             "(config.data.obj_ids; default every obj_id of models_info.json): give one name per "
             'obj_id in that order, or the path of a classes.json ({"<obj_id>": name, ...})'
         )
+    return _unique(names, obj_ids, CLASS_NAMES)
+
+
+def _unique(names: list[str], obj_ids: Sequence[int], source: str) -> list[str]:
+    """``names`` if no two obj_ids share one (the per-class tables are keyed by name, where one
+    class's row would hide the other's, and ``bin/predict`` reports classes by name); else a
+    DatasetError naming ``source``."""
+    seen: dict[str, int] = {}
+    for o, name in zip(obj_ids, names, strict=True):
+        if name in seen:
+            raise DatasetError(
+                f"{source}: obj_ids {seen[name]} and {o} are both named {name!r}: give each "
+                "class a name of its own"
+            )
+        seen[name] = o
     return names
 
 
