@@ -357,6 +357,27 @@ def test_state_restore_resumes_exactly(records):
         other.restore(state)
 
 
+def test_process_0s_state_resumes_every_process_on_its_own_shard(records):
+    """A multi-host checkpoint holds process 0's loader state; process 1 resumes from it on its
+    own shard (it refused: "process_index=0 does not match"), and another process count is
+    refused."""
+
+    def loader(i, count=2):
+        return _loader(records, batch_size=1, train=True, seed=3, augment=False,
+                       process_index=i, process_count=count)  # fmt: skip
+
+    with loader(0) as first, loader(1) as second:
+        for _ in range(2):
+            next(first), next(second)
+        state = json.loads(json.dumps(first.state()))
+        expected = [next(second)["id"] for _ in range(3)]
+    with loader(1) as resumed:
+        resumed.restore(state)
+        assert [next(resumed)["id"] for _ in range(3)] == expected
+    with loader(0, count=3) as other, pytest.raises(ValueError, match="process_count=2"):
+        other.restore(state)
+
+
 def test_restore_rewinds_a_running_loader(records):
     with _loader(records, train=True, seed=2, augment=False) as loader:
         start = loader.state()

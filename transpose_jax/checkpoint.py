@@ -28,6 +28,7 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 
 from transpose_jax.config import ConfigError
 
@@ -202,17 +203,21 @@ class Checkpointer:
 
     def _set_aside(self, steps: list[int]) -> None:
         """Rename unreadable step folders ``<step>.damaged`` (orbax ignores them), so the run
-        can save those step numbers again; nothing is deleted."""
-        if self._read_only or not steps or jax.process_index() != 0:
+        can save those step numbers again; nothing is deleted. Process 0 renames (the folder is
+        shared between hosts); every process waits for it, then lists the steps anew."""
+        if self._read_only or not steps:
             return
-        for step in steps:
-            folder = self.directory / str(step)
-            target = folder.with_name(f"{step}.damaged")
-            n = 1
-            while target.exists():
-                target, n = folder.with_name(f"{step}.damaged-{n}"), n + 1
-            folder.rename(target)
-            log.warning("checkpoint step %d moved aside to %s", step, target)
+        if jax.process_index() == 0:
+            for step in steps:
+                folder = self.directory / str(step)
+                target = folder.with_name(f"{step}.damaged")
+                n = 1
+                while target.exists():
+                    target, n = folder.with_name(f"{step}.damaged-{n}"), n + 1
+                folder.rename(target)
+                log.warning("checkpoint step %d moved aside to %s", step, target)
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices(f"checkpoint steps {steps} set aside")
         self._manager.reload()
 
     def _check_shapes(self, step: int, abstract: Any) -> None:

@@ -688,8 +688,8 @@ def _start_or_resume(
         except ValueError as e:
             raise config_lib.ConfigError(
                 f"cannot resume {ckpt.directory}: {e}. The run was saved reading other data "
-                "(config.data.batch_size, config.data.seed or the training split's images "
-                "differ); restore them, or train into a new --workdir"
+                "(config.data.batch_size, config.data.seed, the training split's images or the "
+                "number of processes differ); restore them, or train into a new --workdir"
             ) from None
         saved_train = meta.get("config", {}).get("train", {})
         for name in networks:

@@ -651,20 +651,24 @@ class Loader:
 
     # ---- resume ------------------------------------------------------------------------------
     def state(self) -> dict[str, int]:
-        """JSON-serialisable position: the next batch is batch ``batch`` of epoch ``epoch``."""
+        """JSON-serialisable position: the next batch is batch ``batch`` of epoch ``epoch``.
+
+        The same on every process of a multi-host run (they step together through shards of
+        one permutation), so the state process 0 saves resumes each process on its own shard;
+        it holds ``process_count``, not this process's index."""
         return dict(
             epoch=self._epoch,
             batch=self._batch,
             seed=self.seed,
             num_records=len(self.dataset),
             batch_size=self.batch_size,
-            process_index=self.process_index,
             process_count=self.process_count,
         )
 
     def restore(self, state: Mapping[str, int]) -> None:
-        """Resume at ``state`` (from :meth:`state`); the same settings are required."""
-        for key in ("seed", "num_records", "batch_size", "process_index", "process_count"):
+        """Resume at ``state`` (from :meth:`state`, of any process of the run); the same
+        settings are required."""
+        for key in ("seed", "num_records", "batch_size", "process_count"):
             mine = self.state()[key]
             if key not in state or int(state[key]) != mine:
                 raise ValueError(

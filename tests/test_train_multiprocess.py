@@ -1,0 +1,89 @@
+"""``bin/train`` on two processes: ``jax.distributed`` on localhost, one CPU device each, their
+collectives over gloo, one shared ``--workdir`` — the README's multi-host command on one machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import pytest
+from tiny_runs import REPO
+
+FLAGS = (
+    "--config.train.steps=10", "--config.train.checkpoint_every=5",
+    "--config.train.eval_every=5", "--config.train.log_every=5",
+)  # fmt: skip
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _train_on_two_processes(workdir: pathlib.Path, data_root: pathlib.Path) -> list[str]:
+    """Run the tiny config on processes 0 and 1 and return their logs; both must exit 0."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env["XLA_FLAGS"] = " ".join(  # one device per process
+        f for f in env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f
+    )
+    address = f"localhost:{_free_port()}"
+    command = [sys.executable, str(REPO / "bin" / "train"), "--config",
+               str(REPO / "configs" / "tiny.py"), "--workdir", str(workdir),
+               "--coordinator-address", address, "--num-processes", "2",
+               f"--config.data.root={data_root}", *FLAGS]  # fmt: skip
+    pipes = dict(stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    procs = [subprocess.Popen([*command, "--process-id", str(i)], **pipes) for i in range(2)]
+    logs = []
+    try:
+        for proc in procs:
+            logs.append(proc.communicate(timeout=420)[1])
+    finally:
+        for proc in procs:
+            if proc.poll() is None:  # one process failed and the other waits for it
+                proc.kill()
+                proc.communicate()
+    for i, (proc, log) in enumerate(zip(procs, logs, strict=True)):
+        assert proc.returncode == 0, f"process {i} exited {proc.returncode}:\n{log[-4000:]}"
+    return logs
+
+
+def _rows(workdir: pathlib.Path, step: int) -> dict[str, dict]:
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return {r["split"]: r for r in rows if r["step"] == step}
+
+
+@pytest.mark.slow
+def test_two_processes_train_and_resume_past_a_damaged_step(tmp_path):
+    """Two processes train 10 steps; the newest checkpoint is then damaged and the same command
+    resumes both from step 5, sets step 10 aside and reaches the same step-10 losses. Before the
+    fixes, each process's loader refused process 0's saved position ("loader state
+    process_index=0 does not match this loader's 1"), and process 1 re-saving step 10 hit orbax's
+    StepAlreadyExistsError, not having seen process 0 set the damaged folder aside; in both cases
+    the other process hung."""
+    workdir, data_root = tmp_path / "run", tmp_path / "fruit_tiny"
+    logs = _train_on_two_processes(workdir, data_root)
+    assert all("on 2 device(s)" in log for log in logs)
+    straight = _rows(workdir, 10)
+    assert set(straight) == {"train", "val"}
+    assert (workdir / "calibration.json").is_file()
+
+    for p in (workdir / "checkpoints" / "10" / "state").rglob("*"):
+        if p.is_file() and p.parent.name == "d":
+            p.write_bytes(b"\0" * p.stat().st_size)
+    (workdir / "calibration.json").unlink()
+    logs = _train_on_two_processes(workdir, data_root)
+    assert "checkpoint step 10 moved aside" in logs[0]
+    assert all("resumed from" in log and "at step 5 of 10" in log for log in logs)
+    assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["10", "10.damaged", "5"]
+    resumed = _rows(workdir, 10)
+    for split in ("train", "val"):
+        for key in ("loss", "detection", "depth"):
+            want = pytest.approx(straight[split][key], rel=1e-5)
+            assert resumed[split][key] == want, (split, key)
+    assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
