@@ -1,7 +1,7 @@
 """bin/train --config configs/tiny.py --workdir runs/tiny  (about 1 minute on 2 CPU cores)
 
 The smallest configuration that exercises every part: the test suite's model. A ResNet-18 at 1/8
-width, a 1 + 1 layer transformer of width 32, 64x64 images of synthetic fruit.
+width, a 1 + 2 layer transformer of width 32, 64x64 images of synthetic fruit.
 """
 
 from transpose_jax.config import default_config

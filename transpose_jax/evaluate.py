@@ -5,10 +5,11 @@
 takes the highest-scoring detection of its class in the image (PoseCNN / YCB-Video protocol; a
 class never predicted in the image is a miss with an infinite error). For each object it computes
 ADD, ADD-S (exact nearest point), the rotation and translation errors, once with the regressed
-translation t2 ("unrefined") and once with the refined t = w1·t1 + (1 − w1)·t2 ("refined",
-eq. 14). Per class and over all objects it reports the AUC up to 10 cm of ADD, ADD-S and ADD(-S)
-(ADD-S for the symmetric classes) and the accuracy below 0.1 × diameter. The depth network is
-scored on the ground-truth depth with the Eigen errors (Table I).
+translation t2 ("unrefined") and once with the refined t ("refined": eq. 14's
+t = w1·t1 + (1 − w1)·t2, or with ``refine.fusion="depth"`` the fused depth on t1's pixel ray).
+Per class and over all objects it reports the AUC up to 10 cm of ADD, ADD-S and ADD(-S) (ADD-S
+for the symmetric classes) and the accuracy below 0.1 × diameter. The depth network is scored on
+the ground-truth depth with the Eigen errors (Table I).
 
 Everything goes to ``RUN/eval_<split>/``: ``results.json`` (keys ``refined`` / ``unrefined`` ->
 ``classes`` / ``class_mean`` / ``pooled`` with ``add_auc``, ``add_s_auc``, ``add_or_add_s_auc``,

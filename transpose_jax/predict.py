@@ -5,6 +5,7 @@ Estimation Network (§III-B) and the refinement module (§III-C, eq. 9–14) int
 
     image ─► detector ─► logits, boxes, R, t2 ─┐
           └► depth network ─► depth map ───────┴► refinement: t = w1·t1 + (1 − w1)·t2
+                                                    (or the depths alone: refine.fusion)
 
 Per image it returns every query (fixed shapes, sorted by score): the class, its score, the box in
 pixels, R, the quaternion (w, x, y, z), the refined t, and t1 / t2. Where the depth at a patch is

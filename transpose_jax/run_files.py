@@ -1,11 +1,11 @@
 """What a training run's folder holds for inference, read and written.
 
 ``checkpoints/`` (the networks, :mod:`transpose_jax.checkpoint`), ``calibration.json`` (the
-refinement's fusion weight w1 of eq. 14 and its depth offset per class, written by
-``validation.calibrate_refinement``) and ``models.json`` (class names, diameters, symmetries and
-model bounding boxes, so that a run predicts without its dataset). ``bin/evaluate``,
-``bin/predict`` and ``config.train.init_<network>`` read them through here; a damaged or missing
-file is named with the command that writes it again.
+refinement's fusion weight w1 of eq. 14, or of the depths alone, ``refine.fusion``, and its depth
+offset per class, written by ``validation.calibrate_refinement``) and ``models.json`` (class names,
+diameters, symmetries and model bounding boxes, so that a run predicts without its dataset).
+``bin/evaluate``, ``bin/predict`` and ``config.train.init_<network>`` read them through here; a
+damaged or missing file is named with the command that writes it again.
 """
 
 from __future__ import annotations

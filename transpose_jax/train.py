@@ -19,8 +19,8 @@ Stages (``config.train.stage``):
   disjoint, AdamW is per-parameter and clipping is per network (:mod:`transpose_jax.optim`), so
   each network gets the same updates it would get alone on the same batches: one pass over the
   data instead of two, one compile, no alternation schedule to tune. At the end the refinement
-  (eq. 9–14: the depth offset of t_z1 and the fusion weight w1 of ``t = w1·t1 + (1 − w1)·t2``) is
-  calibrated on the validation split.
+  (eq. 9–14: the depth offset of t_z1 and the fusion weight w1 of ``t = w1·t1 + (1 − w1)·t2``,
+  or of the depths alone with ``refine.fusion="depth"``) is calibrated on the validation split.
 
 ``config.train.init_<network>`` starts a network from converted weights (``bin/convert-weights``)
 or from another training run's folder (:mod:`transpose_jax.pretrained`). With ``train.steps=0``

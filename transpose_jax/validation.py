@@ -8,7 +8,8 @@
 - :func:`validate`: their means over the validation batches, ADD-S / ADD AUC up to 10 cm and
   <0.1d accuracy, logged every ``config.train.eval_every`` steps.
 - :func:`calibrate_refinement`: the depth offset of t_z1 and the fusion weight w1 of TransPose
-  eq. 14 on every validation object, written to ``calibration.json`` at the end of a run.
+  eq. 14 (or of the depths alone, ``refine.fusion="depth"``) on every validation object, written
+  to ``calibration.json`` at the end of a run.
 - :func:`val_batches`: the validation split, resized as ``bin/evaluate`` resizes it.
 """
 
