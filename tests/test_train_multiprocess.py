@@ -7,9 +7,12 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
+import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 from tiny_runs import REPO
@@ -26,8 +29,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _train_on_two_processes(workdir: pathlib.Path, data_root: pathlib.Path) -> list[str]:
-    """Run the tiny config on processes 0 and 1 and return their logs; both must exit 0."""
+def _start(workdir: pathlib.Path, data_root: pathlib.Path, *flags: str) -> list[subprocess.Popen]:
+    """Start the tiny config on processes 0 and 1 (``flags`` after :data:`FLAGS`)."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     env["XLA_FLAGS"] = " ".join(  # one device per process
         f for f in env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f
@@ -36,9 +39,13 @@ def _train_on_two_processes(workdir: pathlib.Path, data_root: pathlib.Path) -> l
     command = [sys.executable, str(REPO / "bin" / "train"), "--config",
                str(REPO / "configs" / "tiny.py"), "--workdir", str(workdir),
                "--coordinator-address", address, "--num-processes", "2",
-               f"--config.data.root={data_root}", *FLAGS]  # fmt: skip
+               f"--config.data.root={data_root}", *FLAGS, *flags]  # fmt: skip
     pipes = dict(stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
-    procs = [subprocess.Popen([*command, "--process-id", str(i)], **pipes) for i in range(2)]
+    return [subprocess.Popen([*command, "--process-id", str(i)], **pipes) for i in range(2)]
+
+
+def _finish(procs: list[subprocess.Popen], status: int = 0) -> list[str]:
+    """Both processes' logs, once both exit with ``status``; a hang fails at the timeout."""
     logs = []
     try:
         for proc in procs:
@@ -49,23 +56,33 @@ def _train_on_two_processes(workdir: pathlib.Path, data_root: pathlib.Path) -> l
                 proc.kill()
                 proc.communicate()
     for i, (proc, log) in enumerate(zip(procs, logs, strict=True)):
-        assert proc.returncode == 0, f"process {i} exited {proc.returncode}:\n{log[-4000:]}"
+        assert proc.returncode == status, f"process {i} exited {proc.returncode}:\n{log[-4000:]}"
     return logs
 
 
+def _train_on_two_processes(workdir: pathlib.Path, data_root: pathlib.Path) -> list[str]:
+    """Run the tiny config on processes 0 and 1 and return their logs; both must exit 0."""
+    return _finish(_start(workdir, data_root))
+
+
+def _all_rows(workdir: pathlib.Path) -> list[dict]:
+    path = workdir / "metrics.jsonl"
+    lines = path.read_text().splitlines() if path.is_file() else []
+    return [json.loads(line) for line in lines if line.endswith("}")]
+
+
 def _rows(workdir: pathlib.Path, step: int) -> dict[str, dict]:
-    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-    return {r["split"]: r for r in rows if r["step"] == step}
+    return {r["split"]: r for r in _all_rows(workdir) if r["step"] == step}
 
 
 @pytest.mark.slow
-def test_two_processes_train_and_resume_past_a_damaged_step(tmp_path):
+def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_path):
     """Two processes train 10 steps; the newest checkpoint is then damaged and the same command
     resumes both from step 5, sets step 10 aside and reaches the same step-10 losses. Before the
     fixes, each process's loader refused process 0's saved position ("loader state
     process_index=0 does not match this loader's 1"), and process 1 re-saving step 10 hit orbax's
     StepAlreadyExistsError, not having seen process 0 set the damaged folder aside; in both cases
-    the other process hung."""
+    the other process hung. Then a SIGINT to one process stops both at the same step, saved."""
     workdir, data_root = tmp_path / "run", tmp_path / "fruit_tiny"
     logs = _train_on_two_processes(workdir, data_root)
     assert all("on 2 device(s)" in log for log in logs)
@@ -87,3 +104,17 @@ def test_two_processes_train_and_resume_past_a_damaged_step(tmp_path):
             want = pytest.approx(straight[split][key], rel=1e-5)
             assert resumed[split][key] == want, (split, key)
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
+
+    # SIGINT to process 1 alone, as a scheduler's signals reach hosts at different steps: both
+    # stop at one step and save it (process 1 alone used to stop, and both hung).
+    procs = _start(workdir, data_root, "--config.train.steps=400")
+    deadline = time.monotonic() + 300
+    while not any(r["step"] >= 15 for r in _all_rows(workdir)) and time.monotonic() < deadline:
+        assert all(p.poll() is None for p in procs), "a process exited before step 15"
+        time.sleep(0.2)
+    procs[1].send_signal(signal.SIGINT)
+    logs = _finish(procs, status=130)
+    stops = [re.findall(r"interrupted at step (\d+)", log) for log in logs]
+    assert stops[0] == stops[1] and len(stops[0]) == 1, stops
+    saved = [int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()]
+    assert 15 <= max(saved) == int(stops[0][0]) < 400

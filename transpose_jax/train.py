@@ -64,6 +64,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -441,7 +442,7 @@ def calibrate_batch_stats(
 
 class _Interrupt:
     """Ctrl-C (SIGINT) or SIGTERM (what Slurm and Kubernetes send before a kill) sets a flag the
-    loop checks after each step; a second one aborts."""
+    loop checks after each step (:meth:`agreed`); a second one aborts."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -460,6 +461,15 @@ class _Interrupt:
         self.requested = True
         log.warning("%s: saving a checkpoint after this step (again to abort)",
                     signal.Signals(signum).name)  # fmt: skip
+
+    def agreed(self) -> bool:
+        """Whether any process was asked to stop. A signal reaches the processes of a multi-host
+        run at different steps, and one that stopped alone would wait in the checkpoint's
+        collective save while the others wait in the next step's: so they compare flags after
+        every step (a one-integer all-gather) and stop together at the same step."""
+        if jax.process_count() == 1:
+            return self.requested
+        return bool(multihost_utils.process_allgather(np.int32(self.requested)).any())
 
     def __exit__(self, *exc: object) -> None:
         for s, previous in self._previous.items():
@@ -888,7 +898,7 @@ def train(
                     t1 = time.perf_counter()
                     monitor.plot()
                     monitor.exclude(time.perf_counter() - t1)
-                if interrupt.requested and step != steps:
+                if step != steps and interrupt.agreed():
                     resolve()
                     if saved_step != step:
                         save(step)
