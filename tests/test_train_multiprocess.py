@@ -5,6 +5,7 @@ collectives over gloo, one shared ``--workdir`` — the README's multi-host comm
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pathlib
 import re
@@ -118,3 +119,21 @@ def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_pa
     assert stops[0] == stops[1] and len(stops[0]) == 1, stops
     saved = [int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()]
     assert 15 <= max(saved) == int(stops[0][0]) < 400
+
+
+def test_an_error_on_one_of_several_processes_saves_nothing(monkeypatch, caplog):
+    """The after-error save is collective: on one process of several it would wait for processes
+    that are in the next step, so it is skipped with a line naming the newest checkpoint."""
+    from transpose_jax import train as train_lib
+
+    calls = []
+    monkeypatch.setattr(train_lib.jax, "process_count", lambda: 2)
+    monkeypatch.setattr(train_lib.jax, "process_index", lambda: 1)
+    with caplog.at_level(logging.ERROR, logger="transpose_jax.train"):
+        train_lib._save_after_failure(
+            OSError("unreadable image"), lambda: calls.append("resolve"), calls.append,
+            state=None, saved_step=500, ckpt=None,
+        )  # fmt: skip
+    assert calls == []
+    assert "OSError on process 1: no checkpoint saved after it" in caplog.text
+    assert "the newest is step 500" in caplog.text

@@ -6,7 +6,8 @@
 networks train, ``calibration.json``. Running the same command again resumes from the newest
 checkpoint, with the data position and the rng, so an interrupted run (Ctrl-C or SIGTERM saves
 first) ends with the same parameters as an uninterrupted one. An error inside the loop (an
-unreadable image, a full disk) saves the last finished step before it propagates; the final step
+unreadable image, a full disk) saves the last finished step before it propagates (one process
+only: a multi-host run keeps its newest periodic checkpoint); the final step
 is saved before the refinement's calibration, and a rerun of a run without ``calibration.json``
 only calibrates.
 
@@ -956,7 +957,16 @@ def _save_after_failure(
     """On an error inside the loop (a loader or disk failure, a bug in a custom term), save the
     last good state if it is newer than the newest checkpoint, so a rerun resumes from there.
     Nothing is saved if that state's metrics are not finite or its buffers were donated to the
-    step that failed; the original error is raised either way."""
+    step that failed; the original error is raised either way.
+
+    A multi-host run saves nothing here: the save is collective, and an error of one process
+    (an unreadable image of its shard) leaves the others in the next step's collectives, so the
+    save would hang them all; the run resumes from its newest periodic checkpoint instead."""
+    if jax.process_count() > 1:
+        log.error("%s on process %d: no checkpoint saved after it (a save needs every process); "
+                  "the newest is step %d", type(error).__name__, jax.process_index(),
+                  saved_step)  # fmt: skip
+        return
     try:
         resolve()  # the last dispatched step's metrics must be finite before it is saved
         done = int(jax.device_get(state.step))
