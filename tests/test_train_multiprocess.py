@@ -83,7 +83,7 @@ def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_pa
     fixes, each process's loader refused process 0's saved position ("loader state
     process_index=0 does not match this loader's 1"), and process 1 re-saving step 10 hit orbax's
     StepAlreadyExistsError, not having seen process 0 set the damaged folder aside; in both cases
-    the other process hung. Then a SIGINT to one process stops both at the same step, saved."""
+    the other process hung. Then a SIGINT to one process stops both at the same log step, saved."""
     workdir, data_root = tmp_path / "run", tmp_path / "fruit_tiny"
     logs = _train_on_two_processes(workdir, data_root)
     assert all("on 2 device(s)" in log for log in logs)
@@ -119,6 +119,7 @@ def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_pa
     assert stops[0] == stops[1] and len(stops[0]) == 1, stops
     saved = [int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()]
     assert 15 <= max(saved) == int(stops[0][0]) < 400
+    assert int(stops[0][0]) % 5 == 0  # the processes agree at the log steps (log_every=5)
 
 
 def test_an_error_on_one_of_several_processes_saves_nothing(monkeypatch, caplog):

@@ -463,13 +463,18 @@ class _Interrupt:
         log.warning("%s: saving a checkpoint after this step (again to abort)",
                     signal.Signals(signum).name)  # fmt: skip
 
-    def agreed(self) -> bool:
-        """Whether any process was asked to stop. A signal reaches the processes of a multi-host
-        run at different steps, and one that stopped alone would wait in the checkpoint's
-        collective save while the others wait in the next step's: so they compare flags after
-        every step (a one-integer all-gather) and stop together at the same step."""
+    def agreed(self, step: int, log_every: int) -> bool:
+        """Whether to stop after ``step``: one process was asked to, after any step.
+
+        A signal reaches the processes of a multi-host run at different steps, and one that
+        stopped alone would wait in the checkpoint's collective save while the others wait in
+        the next step's. So they compare flags (a one-integer all-gather) at the log steps
+        (``train.log_every``), where the loop waits for the step's metrics anyway, and stop
+        together there; an all-gather after every step would stall each step's dispatch."""
         if jax.process_count() == 1:
             return self.requested
+        if step % log_every:
+            return False
         return bool(multihost_utils.process_allgather(np.int32(self.requested)).any())
 
     def __exit__(self, *exc: object) -> None:
@@ -899,7 +904,7 @@ def train(
                     t1 = time.perf_counter()
                     monitor.plot()
                     monitor.exclude(time.perf_counter() - t1)
-                if step != steps and interrupt.agreed():
+                if step != steps and interrupt.agreed(step, every["log_every"]):
                     resolve()
                     if saved_step != step:
                         save(step)
