@@ -122,6 +122,41 @@ def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_pa
     assert int(stops[0][0]) % 5 == 0  # the processes agree at the log steps (log_every=5)
 
 
+@pytest.mark.slow
+def test_an_unreadable_image_on_one_process_stops_both_at_once(tmp_path):
+    """One process meets a corrupt image in its shard of a batch and exits at once (status 2,
+    naming the file); the other, blocked in that step's collectives, then fails and exits (1).
+    Before, the first waited at JAX's at-exit shutdown barrier for the other, and the other in
+    its collectives for it, for 5 minutes: the communicate timeout of 150 s fails that."""
+    from transpose_jax.config import load_config
+    from transpose_jax.data.pipeline import build_dataset
+
+    workdir, data_root = tmp_path / "run", tmp_path / "fruit_tiny"
+    config = load_config(str(REPO / "configs" / "tiny.py"), [f"data.root={data_root}"])
+    build_dataset(config.data, "train")  # renders the dataset
+    images = sorted((data_root / "train").glob("*/rgb/*.png"))
+    bad = images[len(images) // 2]  # read in the first epoch, not in the first batch
+    bad.write_bytes(b"not a png")
+    procs = _start(workdir, data_root, "--config.train.steps=400")
+    logs = [""] * 2
+    try:
+        logs = [proc.communicate(timeout=150)[1] for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:  # waiting for the failed one: the defect this test is about
+                proc.kill()
+                proc.communicate()
+    failed = [i for i, log in enumerate(logs) if f"{bad}: cannot decode the image" in log]
+    assert len(failed) == 1, [log[-2000:] for log in logs]
+    (i,) = failed
+    assert procs[i].returncode == 2, logs[i][-2000:]
+    assert "Traceback" not in logs[i]  # a dataset error is one line, as on one host
+    # the other's collective fails when the first exits ("Connection closed by peer", gloo)
+    assert procs[1 - i].returncode == 1, logs[1 - i][-2000:]
+    for j in (i, 1 - i):
+        assert f"process {j} of 2 stopped without the other processes" in logs[j]
+
+
 def test_an_error_on_one_of_several_processes_saves_nothing(monkeypatch, caplog):
     """The after-error save is collective: on one process of several it would wait for processes
     that are in the next step, so it is skipped with a line naming the newest checkpoint."""

@@ -7,9 +7,9 @@ networks train, ``calibration.json``. Running the same command again resumes fro
 checkpoint, with the data position and the rng, so an interrupted run (Ctrl-C or SIGTERM saves
 first) ends with the same parameters as an uninterrupted one. An error inside the loop (an
 unreadable image, a full disk) saves the last finished step before it propagates (one process
-only: a multi-host run keeps its newest periodic checkpoint); the final step
-is saved before the refinement's calibration, and a rerun of a run without ``calibration.json``
-only calibrates.
+only: a multi-host run keeps its newest periodic checkpoint, and the failed process exits at
+once, so the others stop too); the final step is saved before the refinement's calibration,
+and a rerun of a run without ``calibration.json`` only calibrates.
 
 Stages (``config.train.stage``):
 
@@ -51,12 +51,15 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import pathlib
 import signal
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import flax
 import flax.linen as nn
@@ -89,6 +92,9 @@ DEVICE_KEYS = ("image", "mask", "K", "depth", "labels", "boxes", "R", "t", "vali
 #: Batch keys the detection loss reads (the last four for the ``coords`` term, where present).
 TARGET_KEYS = ("labels", "boxes", "R", "t", "valid", "obj_map", "depth", "K", "mask")
 EXIT_INTERRUPTED = 130
+
+
+_ALONE = "stopped without the other processes"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -928,8 +934,10 @@ def train(
         monitor.plot()
         final_step = int(jax.device_get(state.step))
     except Exception as error:
-        if not isinstance(error, NonFiniteLossError):
+        if not isinstance(error, NonFiniteLossError):  # that loss is global: all stop at once
             _save_after_failure(error, resolve, save, state, saved_step, ckpt)
+            if jax.process_count() > 1:  # the others may be in this step's collectives
+                error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
         raise
     finally:
         loader.close()
@@ -1043,9 +1051,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     logs.setup_logging(args.verbosity)
     try:
         result = train(config, args.workdir)
-    except NonFiniteLossError as e:
-        log.error("%s", e)
-        return 1
-    except config_lib.USER_ERRORS as e:
-        parser.error(str(e))
+    except Exception as e:
+        if any(_ALONE in note for note in getattr(e, "__notes__", ())):
+            _exit_alone(e, parser.prog)
+        if isinstance(e, NonFiniteLossError):
+            log.error("%s", e)
+            return 1
+        if isinstance(e, config_lib.USER_ERRORS):
+            parser.error(str(e))
+        raise
     return EXIT_INTERRUPTED if result["status"] == "interrupted" else 0
+
+
+def _exit_alone(error: Exception, prog: str) -> NoReturn:
+    """Exit one process of a multi-host run that failed without the others (exit status 2 for a
+    dataset or config error, else 1), skipping JAX's at-exit shutdown barrier. There it would
+    wait for the others, blocked in the step's collectives, and they for it, until the barrier's
+    timeout (``shutdown_timeout_seconds``: 5 minutes, measured on two local processes). Exiting
+    closes its connections instead: over gloo the others' collectives fail at once ("Connection
+    closed by peer") and they exit the same way; other collectives' failure detection is not
+    measured here."""
+    if isinstance(error, config_lib.USER_ERRORS):
+        print(f"{prog}: error: {error}", *error.__notes__, sep="\n", file=sys.stderr)
+        status = 2
+    else:
+        traceback.print_exception(error)
+        status = 1
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
