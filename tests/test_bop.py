@@ -734,3 +734,49 @@ def test_ball_extent_bounds_the_projected_ball():
         if camera is K:
             np.testing.assert_allclose(np.r_[uv.min(0), uv.max(0)], bound, rtol=0, atol=0.2)
     assert _ball_extent(K, np.array([0.0, 0.0, 0.1]), 0.2) is None  # the camera inside
+
+
+def _write_minimal_bop(root: pathlib.Path, **scene: object) -> pathlib.Path:
+    """A one-image BOP ``test`` split of JSON files only (no model or image files), with the
+    scene files' entries for image 0 replaced by ``scene`` (``gt=...``, ``gt_info=...``)."""
+    (root / "models").mkdir(parents=True)
+    (root / "models" / "models_info.json").write_text(json.dumps({"1": {"diameter": 100.0}}))
+    sdir = root / "test" / "000001"
+    sdir.mkdir(parents=True)
+    entries = dict(
+        camera=dict(cam_K=K.ravel().tolist(), depth_scale=DEPTH_SCALE),
+        gt=[dict(obj_id=1, cam_R_m2c=np.eye(3).ravel().tolist(), cam_t_m2c=[0, 0, 800])],
+        gt_info=[dict(bbox_visib=[10, 10, 20, 20], bbox_obj=[10, 10, 20, 20], visib_fract=1.0)],
+    )
+    for name, entry in {**entries, **scene}.items():
+        (sdir / f"scene_{name}.json").write_text(json.dumps({"0": entry}))
+    return root
+
+
+@pytest.mark.parametrize("name", ["gt", "gt_info"])
+@pytest.mark.parametrize(
+    "entry, found", [(None, "null"), (3, "a number"), ({"obj_id": 1}, "an object")]
+)
+def test_scene_entry_that_is_not_a_list_is_refused(tmp_path, name, entry, found):
+    """A null, number or object for an image crashed in len() or gave a false length message."""
+    root = _write_minimal_bop(tmp_path / "bop", **{name: entry})
+    ds = BOPDataset(root, "test")
+    match = rf"000001/scene_{name}\.json: image 0 is {found}, expected a list of objects"
+    with pytest.raises(DatasetError, match=match):
+        ds.target_count()
+    with pytest.raises(DatasetError, match=match):
+        ds[0]
+
+
+def test_non_finite_mesh_vertex_is_refused(tmp_path):
+    """A NaN vertex passed load_mesh (NaN areas count as non-zero) into NaN model points."""
+    path = tmp_path / "obj_000001.ply"
+    header = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+              "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+              "end_header\n")  # fmt: skip
+    path.write_text(header + "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    assert load_mesh(path)[0].shape == (3, 3)
+    path.write_text(header + "0 0 0\n1 0 0\nnan 1 0\n3 0 1 2\n")
+    with pytest.raises(DatasetError, match=r"obj_000001\.ply: 1 of 3 model vertices have "
+                       r"non-finite coordinates, first row 2"):  # fmt: skip
+        load_mesh(path)

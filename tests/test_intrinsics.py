@@ -3,6 +3,7 @@
 import json
 import logging
 
+import cv2
 import numpy as np
 import pytest
 
@@ -138,3 +139,60 @@ def test_zero_distortion_coefficients_are_accepted(tmp_path):
     zeros = "\ndistortion_coefficients:\n  data: [0.0, 0.0, 0.0, 0.0, 0.0]\n"
     path.write_text("camera_matrix:\n  data: " + str(K.reshape(-1).tolist()) + zeros)
     np.testing.assert_allclose(intrinsics.load_intrinsics(path), K, rtol=1e-6)
+
+
+def _opencv_yaml(path, *, distortion=(0.0,) * 5, width=64, height=48):
+    """A calibration file as OpenCV's calibration sample writes it, with cv2.FileStorage."""
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    storage.write("calibration_time", "Mon Jan  1 00:00:00 2024")
+    storage.write("image_width", width)
+    storage.write("image_height", height)
+    storage.write("camera_matrix", K.astype(np.float64))
+    storage.write("distortion_coefficients", np.asarray(distortion, np.float64).reshape(-1, 1))
+    storage.write("avg_reprojection_error", 0.25)
+    storage.release()
+    return path
+
+
+def test_opencv_filestorage_yaml(tmp_path):
+    """cv::FileStorage YAML (!!opencv-matrix, %YAML:1.0) failed in yaml.safe_load."""
+    path = _opencv_yaml(tmp_path / "calib.yml")
+    assert "!!opencv-matrix" in path.read_text()
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path, image_hw=(48, 64)), K, rtol=1e-6)
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"for 64x48 images \(fields image_width, "
+                       r"image_height\), the image is 128x96"):  # fmt: skip
+        intrinsics.load_intrinsics(path, image_hw=(96, 128))
+    path = _opencv_yaml(tmp_path / "distorted.yml", distortion=[0.1, -0.05, 0, 0, 0])
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"field distortion_coefficients holds "
+                       r"non-zero lens distortion"):  # fmt: skip
+        intrinsics.load_intrinsics(path)
+    old = tmp_path / "old.yaml"  # OpenCV 3's header
+    matrix = f"   rows: 3\n   cols: 3\n   dt: d\n   data: {K.ravel().tolist()}\n"
+    old.write_text("%YAML:1.0\nimage_width: 64\nimage_height: 48\ncamera_matrix: !!opencv-matrix\n"
+                   + matrix)  # fmt: skip
+    np.testing.assert_allclose(intrinsics.load_intrinsics(old, image_hw=(48, 64)), K, rtol=1e-6)
+    old.write_text("%YAML:1.0\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   data: [1, 2,\n")
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"old\.yaml: cannot parse \(.*Parsing"):
+        intrinsics.load_intrinsics(old)
+
+
+@pytest.mark.parametrize("width", ["640px", None, 64.5, True])
+def test_declared_image_size_must_be_an_integer(tmp_path, width):
+    """int(d[field]) raised a bare ValueError / TypeError naming neither file nor field."""
+    path = _intrinsics(tmp_path, {"K": K.tolist(), "width": width, "height": 48})
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"cam\.json: field 'width' is .*, "
+                       r"expected an integer"):  # fmt: skip
+        intrinsics.load_intrinsics(path, image_hw=(48, 64))
+    path = _intrinsics(tmp_path, {"3": {"cam_K": K.ravel().tolist(), "width": width,
+                                        "height": 48}})  # fmt: skip
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"field '3\.width' is"):
+        intrinsics.load_intrinsics(path, 3, image_hw=(48, 64))
+
+
+@pytest.mark.parametrize("cx, warned", [(63.9, False), (64.0, True), (-0.1, True)])
+def test_principal_point_on_the_far_border_warns(tmp_path, caplog, cx, warned):
+    """The bounds were 0 <= cx <= W: cx = W, a column past the image, was not even warned."""
+    path = _intrinsics(tmp_path, {"fx": 100.0, "fy": 100.0, "cx": cx, "cy": 23.5})
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.intrinsics"):
+        intrinsics.load_intrinsics(path, image_hw=(48, 64))
+    assert ("lies outside the 64x48 image" in caplog.text) == warned

@@ -12,7 +12,7 @@ import scipy.io
 import trimesh
 
 from transpose_jax.data.io import DatasetError
-from transpose_jax.data.models import load_mesh
+from transpose_jax.data.models import load_mesh, read_points
 from transpose_jax.data.ycbv import SYMMETRIC_SETS, YCBVideo, read_frame_list, read_meta
 
 # Published YCB-Video camera 1 (videos 0000-0059), PoseCNN / DenseFusion.
@@ -375,3 +375,74 @@ def test_target_count_reads_labels_and_cls_indexes_only(broken):
     scipy.io.savemat(_meta(broken), {**good, "cls_indexes": np.array([[3], [6], [9], [40]])})
     with pytest.raises(DatasetError, match=r"000001-meta\.mat: field 'cls_indexes' entry 3 is 40"):
         YCBVideo(broken).target_count()
+
+
+def _write_meta(path: pathlib.Path, **fields) -> pathlib.Path:
+    """A synthetic two-object -meta.mat (identity rotations, 1 m ahead), ``fields`` replaced."""
+    poses = np.zeros((3, 4, 2))
+    poses[:, :3] = np.eye(3)[..., None]
+    poses[2, 3] = 1.0
+    meta = dict(poses=poses, cls_indexes=np.array([[1.0], [2.0]]), intrinsic_matrix=K_CAMERA1,
+                factor_depth=np.array([[10000.0]]))  # fmt: skip
+    scipy.io.savemat(path, {**meta, **fields})
+    return path
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_non_finite_pose_is_refused(tmp_path, value):
+    """A NaN pose passed the shape check and became NaN boxes with visib_fract 1.0."""
+    path = _write_meta(tmp_path / "000001-meta.mat")
+    np.testing.assert_array_equal(read_meta(path)["cls_indexes"], [1, 2])
+    assert read_meta(path)["poses"].shape == (2, 3, 4)
+    poses = scipy.io.loadmat(path)["poses"]
+    poses[0, 3, 1] = value
+    _write_meta(path, poses=poses)
+    with pytest.raises(DatasetError, match=r"000001-meta\.mat: entry 1 field 'poses' has "
+                       r"non-finite values"):  # fmt: skip
+        read_meta(path)
+
+
+@pytest.mark.parametrize(
+    "R, match",
+    [
+        (2 * np.eye(3), r"not a rotation matrix: max \|R Rᵀ - I\| = 3"),
+        (np.diag([1.0, 1.0, -1.0]), r"not a rotation matrix \(a reflection: det -1\)"),
+    ],
+)
+def test_non_rotation_pose_is_refused(tmp_path, R, match):
+    path = _write_meta(tmp_path / "000001-meta.mat")
+    poses = scipy.io.loadmat(path)["poses"]
+    poses[:, :3, 1] = R
+    _write_meta(path, poses=poses)
+    with pytest.raises(DatasetError, match=r"000001-meta\.mat: entry 1 field 'poses' is " + match
+                       + r".*R = poses\[:, :3, 1\]"):  # fmt: skip
+        read_meta(path)
+
+
+@pytest.mark.parametrize("value, shown", [(2.5, "2.5"), (np.nan, "nan")])
+def test_non_integer_cls_indexes_are_refused(tmp_path, value, shown):
+    """``.astype(np.int64)`` truncated 2.5 to class 2 without a word."""
+    path = _write_meta(tmp_path / "000001-meta.mat", cls_indexes=np.array([[1.0], [value]]))
+    with pytest.raises(DatasetError, match=rf"000001-meta\.mat: entry 1 field 'cls_indexes' is "
+                       rf"{shown}, expected an integer"):  # fmt: skip
+        read_meta(path)
+
+
+def test_non_finite_model_points_are_refused(tmp_path):
+    """np.loadtxt reads "nan": the diameter became NaN and cKDTree failed naming no file."""
+    path = tmp_path / "points.xyz"
+    path.write_text("0.0 0.0 0.0\n0.1 nan 0.0\n0.0 0.1 inf\n")
+    with pytest.raises(DatasetError, match=r"points\.xyz: 2 of 3 points have non-finite "
+                       r"coordinates, first row 1 \(0-based\) = \[0\.1, nan, 0\.0\]"):  # fmt: skip
+        read_points(path)
+
+
+def test_non_finite_points_xyz_names_the_file(broken):
+    path = broken / "models" / "011_banana" / "points.xyz"
+    points = np.loadtxt(path)
+    path.unlink()
+    points[5, 2] = np.nan
+    np.savetxt(path, points)
+    with pytest.raises(DatasetError, match=r"011_banana/points\.xyz: 1 of \d+ points have "
+                       r"non-finite coordinates, first row 5"):  # fmt: skip
+        _ = YCBVideo(broken).models

@@ -1,9 +1,11 @@
 """Camera intrinsics files: the ``[3, 3]`` matrix K of ``bin/predict --intrinsics FILE``.
 
-JSON or YAML: a top-level ``K`` / ``cam_K``, ``fx, fy, cx, cy``, a ROS ``camera_info`` or OpenCV
-YAML, or a BOP ``scene_camera.json`` / ``camera.json``. The pipeline is a pinhole camera (the
-back-projection of eq. 11–13 uses K alone), so non-zero lens distortion beside K is refused, and
-a matrix declared for another image size does not pass.
+JSON or YAML: a top-level ``K`` / ``cam_K``, ``fx, fy, cx, cy``, a ROS ``camera_info`` YAML, an
+OpenCV ``cv::FileStorage`` YAML (``%YAML:1.0`` or ``!!opencv-matrix``: ``camera_matrix``,
+``distortion_coefficients``, ``image_width`` / ``image_height``, as OpenCV's calibration sample
+writes them; read with ``cv2.FileStorage``), or a BOP ``scene_camera.json`` / ``camera.json``. The
+pipeline is a pinhole camera (the back-projection of eq. 11–13 uses K alone), so non-zero lens
+distortion beside K is refused, and a matrix declared for another image size does not pass.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import pathlib
 from collections.abc import Mapping
 from typing import Any
 
+import cv2
 import numpy as np
 
 from transpose_jax.data import io
@@ -108,25 +111,61 @@ SIZE_FIELDS = (("width", "height"), ("image_width", "image_height"))
 
 
 def _check_size(
-    K: np.ndarray, d: Any, path: pathlib.Path, image_hw: tuple[int, int] | None
+    K: np.ndarray, d: Any, path: pathlib.Path, image_hw: tuple[int, int] | None, where: str = ""
 ) -> np.ndarray:
     """``K`` if it fits an image of ``image_hw`` (H, W): the size the file declares beside it
-    (BOP ``camera.json``'s ``width, height``, ROS ``image_width, image_height``) must be the
-    image's, and the principal point must lie inside the image."""
+    (BOP ``camera.json``'s ``width, height``, ROS / OpenCV ``image_width, image_height``; integers)
+    must be the image's. A principal point outside ``[0, W) x [0, H)`` only logs a warning (a
+    crop's K may have one).
+
+    Raises:
+      IntrinsicsError: a declared size that is not an integer, or not the image's.
+    """
     if image_hw is None:
         return K
     h, w = (int(x) for x in image_hw)
     for fw, fh in SIZE_FIELDS:
-        if isinstance(d, Mapping) and fw in d and fh in d and (int(d[fw]), int(d[fh])) != (w, h):
+        if not (isinstance(d, Mapping) and fw in d and fh in d):
+            continue
+        try:
+            size = [io.as_int(d[f], file=path, field=where + f) for f in (fw, fh)]
+        except DatasetError as e:
+            raise IntrinsicsError(str(e)) from None
+        if size != [w, h]:
             raise IntrinsicsError(
-                f"{path}: the camera matrix is for {d[fw]}x{d[fh]} images (fields {fw}, {fh}), "
-                f"the image is {w}x{h}; give the intrinsics of this resolution"
+                f"{path}: the camera matrix is for {size[0]}x{size[1]} images (fields "
+                f"{where}{fw}, {where}{fh}), the image is {w}x{h}; give the intrinsics of this "
+                "resolution"
             )
-    if not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+    if not (0 <= K[0, 2] < w and 0 <= K[1, 2] < h):
         log.warning("%s: the principal point (%g, %g) lies outside the %dx%d image: a camera "
                     "matrix for another resolution? (a crop of the image may be one)",
                     path, K[0, 2], K[1, 2], w, h)  # fmt: skip
     return K
+
+
+def _read_opencv(path: pathlib.Path) -> Any:
+    """An OpenCV ``cv::FileStorage`` file as plain values: maps as dicts (an ``!!opencv-matrix``
+    as ``{rows, cols, dt, data}``, the ROS layout), sequences as lists, numbers, strings."""
+
+    def value(node: cv2.FileNode) -> Any:
+        if node.isMap():
+            return {k: value(node.getNode(k)) for k in node.keys()}
+        if node.isSeq():
+            return [value(node.at(i)) for i in range(node.size())]
+        if node.isInt():
+            return int(node.real())
+        if node.isReal():
+            return node.real()
+        return node.string() if node.isString() else None
+
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    if not storage.isOpened():
+        raise ValueError("cv2.FileStorage cannot open it (its top level must be a map)")
+    try:
+        return value(storage.root())
+    finally:
+        storage.release()
 
 
 def load_intrinsics(
@@ -135,28 +174,33 @@ def load_intrinsics(
     """Read a ``[3, 3]`` camera matrix from JSON or YAML.
 
     Accepted: a top-level ``K`` / ``cam_K`` (9 numbers, row-major, or 3x3), ``fx, fy, cx, cy``,
-    a ROS ``camera_info`` YAML (``camera_matrix: {data: [...]}``), or a BOP ``scene_camera.json``
+    a ROS ``camera_info`` YAML (``camera_matrix: {data: [...]}``), an OpenCV ``cv::FileStorage``
+    YAML (``camera_matrix: !!opencv-matrix``), or a BOP ``scene_camera.json``
     (``{"<im_id>": {"cam_K": [...]}}``: the entry of ``image_id``, or its only entry). With
-    ``image_hw`` (H, W) the matrix must fit that image (:data:`SIZE_FIELDS`, principal point).
+    ``image_hw`` (H, W) the file's declared size (:data:`SIZE_FIELDS`) must be that image's; a
+    principal point outside ``[0, W) x [0, H)`` logs a warning.
 
     Raises:
       IntrinsicsError: naming the file and the missing or malformed field (a matrix that is no
         camera matrix, e.g. a transposed one), non-zero distortion coefficients beside it
-        (:data:`DISTORTION_FIELDS`: the images must be undistorted first), or a size mismatch.
+        (:data:`DISTORTION_FIELDS`: the images must be undistorted first), or a declared size
+        that is not an integer or not the image's.
     """
     path = pathlib.Path(path)
     if not path.is_file():
         raise IntrinsicsError(f"intrinsics file not found: {path}")
     text = path.read_text()
     try:
-        if path.suffix.lower() in (".yaml", ".yml"):
+        if text.startswith("%YAML:") or "!!opencv-matrix" in text:  # PyYAML reads neither
+            data = _read_opencv(path)
+        elif path.suffix.lower() in (".yaml", ".yml"):
             import yaml
 
             data = yaml.safe_load(text)
         else:
             data = json.loads(text)
-    except Exception as e:
-        raise IntrinsicsError(f"{path}: cannot parse ({e})") from None
+    except Exception as e:  # cv2 raises SystemError with the cv2.error as its cause
+        raise IntrinsicsError(f"{path}: cannot parse ({e.__cause__ or e})") from None
     K = _from_mapping(data, path)
     if K is not None:
         return _check_size(K, data, path, image_hw)
@@ -177,7 +221,7 @@ def load_intrinsics(
             raise IntrinsicsError(f"{path}: no entry for image id {key}")
         K = _from_mapping(data[key], path, f"{key}.")
         if K is not None:
-            return _check_size(K, data[key], path, image_hw)
+            return _check_size(K, data[key], path, image_hw, f"{key}.")
         raise IntrinsicsError(f"{path}: entry {key} has no field 'cam_K'")
     raise IntrinsicsError(
         f"{path}: no camera matrix found (expected a field K, cam_K, camera_matrix or fx/fy/cx/cy)"

@@ -160,17 +160,26 @@ def _ids(values: Any, key: str) -> list[int]:
     ]
 
 
-def _check_rotation(R: np.ndarray, *, file: PathLike, where: str) -> None:
-    """``cam_R_m2c`` must be a rotation: ``R Rᵀ = I`` and ``det R = +1`` to 1e-3, which JSON's
-    decimal rounding of a true rotation stays well inside (BOP writes ≥ 8 significant digits)."""
+def check_rotation(
+    R: np.ndarray,
+    *,
+    file: PathLike,
+    where: str,
+    field: str = "cam_R_m2c",
+    layout: str = "9 numbers, row-major",
+) -> None:
+    """``R`` (``[3, 3]``, finite: BOP ``cam_R_m2c``, YCB-Video ``poses``) must be a rotation:
+    ``R Rᵀ = I`` and ``det R = +1`` to 1e-3, which JSON's decimal rounding of a true rotation
+    stays well inside (BOP writes ≥ 8 significant digits). ``layout`` (how the file stores ``R``)
+    ends the message."""
     orthogonality = float(np.abs(R @ R.T - np.eye(3)).max())
     det = float(np.linalg.det(R))
     if orthogonality > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
         hint = " (a reflection: det -1)" if abs(det + 1.0) <= ROTATION_TOLERANCE else ""
         raise DatasetError(
-            f"{file}: {where} field 'cam_R_m2c' is not a rotation matrix{hint}: "
+            f"{file}: {where} field {field!r} is not a rotation matrix{hint}: "
             f"max |R Rᵀ - I| = {orthogonality:.3g}, det R = {det:.6g} (expected 0 and 1 within "
-            f"{ROTATION_TOLERANCE:g}; 9 numbers, row-major)"
+            f"{ROTATION_TOLERANCE:g}; {layout})"
         )
 
 
@@ -712,7 +721,15 @@ class BOPDataset:
         """Image ``im`` of scene ``s``: its scene_gt and scene_gt_info lists, checked alike."""
         scene = self._scenes[s]
         gts, infos = scene["gt"][im], scene["gt_info"][im]
-        if not isinstance(gts, list) or not isinstance(infos, list) or len(gts) != len(infos):
+        for name, value in (("gt", gts), ("gt_info", infos)):
+            if not isinstance(value, list):
+                found = {dict: "an object", str: "a string", bool: "a boolean",
+                         type(None): "null"}.get(type(value), "a number")  # fmt: skip
+                raise DatasetError(
+                    f"{scene['files'][name]}: image {im} is {found}, expected a list of objects "
+                    "(one per annotated object; [] for an image without objects)"
+                )
+        if len(gts) != len(infos):
             raise DatasetError(
                 f"{scene['files']['gt_info']}: image {im} has {len(infos)} entries but "
                 f"{scene['files']['gt']} has {len(gts)}; they must be lists of the same length"
@@ -752,7 +769,7 @@ class BOPDataset:
         for k, obj_id, frac in selected:
             gt, info, w = gts[k], infos[k], f"{where}, gt {k}"
             R = io.require_array(gt, "cam_R_m2c", (3, 3), file=files["gt"], where=w)
-            _check_rotation(R, file=files["gt"], where=w)
+            check_rotation(R, file=files["gt"], where=w)
             t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w)
             diameter_mm = self._diameter_mm(obj_id)
             _check_translation(t, diameter_mm, file=files["gt"], where=w)

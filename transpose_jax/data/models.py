@@ -27,6 +27,16 @@ from transpose_jax.data.io import DatasetError, PathLike
 Mesh = tuple[np.ndarray, np.ndarray]
 
 
+def _check_finite(points: np.ndarray, path: pathlib.Path, what: str) -> None:
+    """Refuse a ``nan`` or ``inf`` coordinate in ``points [N, 3]`` read from ``path``."""
+    bad = np.flatnonzero(~np.isfinite(points).all(axis=1))
+    if bad.size:
+        raise DatasetError(
+            f"{path}: {bad.size} of {len(points)} {what} have non-finite coordinates, first "
+            f"row {bad[0]} (0-based) = {points[bad[0]].tolist()}"
+        )
+
+
 def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
     """Read a triangle mesh (PLY/OBJ/STL) as ``(vertices float32 [V, 3], faces int32 [F, 3])``.
 
@@ -34,7 +44,8 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
       path: the mesh file.
       scale: multiplies the vertices (BOP models are in millimetres: pass 0.001 for metres).
     Raises:
-      DatasetError: the file is missing, unreadable or holds no triangles of non-zero area.
+      DatasetError: the file is missing, unreadable, has a non-finite vertex or holds no
+        triangles of non-zero area.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -47,6 +58,7 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise DatasetError(f"{path}: model has no triangle faces")
+    _check_finite(vertices, path, "model vertices")
     tri = vertices[faces]
     if not np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1).any():
         raise DatasetError(f"{path}: every triangle of the model has zero area")
@@ -54,7 +66,12 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
 
 
 def read_points(path: PathLike) -> np.ndarray:
-    """Read a whitespace-separated ``x y z`` point file (YCB-Video ``points.xyz``) -> ``[N, 3]``."""
+    """Read a whitespace-separated ``x y z`` point file (YCB-Video ``points.xyz``) -> ``[N, 3]``.
+
+    Raises:
+      DatasetError: the file is missing, malformed, not three columns, empty, or holds a
+        non-finite coordinate (``nan`` / ``inf``, which ``np.loadtxt`` reads as numbers).
+    """
     path = pathlib.Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: point file not found")
@@ -64,6 +81,7 @@ def read_points(path: PathLike) -> np.ndarray:
         raise DatasetError(f"{path}: malformed point file ({e})") from None
     if points.shape[1] != 3 or len(points) == 0:
         raise DatasetError(f"{path}: point file has shape {points.shape}, expected [N, 3]")
+    _check_finite(points, path, "points")
     return points.astype(np.float32)
 
 

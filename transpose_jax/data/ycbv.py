@@ -28,6 +28,7 @@ import numpy as np
 import scipy.io
 
 from transpose_jax.data import io
+from transpose_jax.data.bop import check_rotation
 from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
 from transpose_jax.data.models import diameter, make_models, read_points
 
@@ -75,12 +76,14 @@ def read_meta(path: PathLike) -> dict[str, np.ndarray]:
     """Load and validate a ``-meta.mat``: poses [n, 3, 4], cls_indexes [n] (1-based), K, factor.
 
     Raises:
-      DatasetError: missing/malformed file, a missing field, fields of the wrong shape, or an
+      DatasetError: missing/malformed file, a missing field, fields of the wrong shape, a
+        ``cls_indexes`` entry that is not an integer, a pose with non-finite values or whose
+        ``poses[:, :3, j]`` is no rotation (:func:`bop.check_rotation`), or an
         ``intrinsic_matrix`` that is no camera matrix (:func:`io.check_camera_matrix`).
     """
     path = pathlib.Path(path)
     mat = _load_mat(path, _META_FIELDS)
-    cls = _cls_indexes(mat)
+    cls = _cls_indexes(mat, path)
     n = cls.size
     poses = np.asarray(mat["poses"], dtype=np.float64)
     if poses.ndim == 2 and n == 1:
@@ -90,13 +93,17 @@ def read_meta(path: PathLike) -> dict[str, np.ndarray]:
             f"{path}: field 'poses' has shape {poses.shape}, expected (3, 4, {n}) for "
             f"{n} cls_indexes"
         )
+    poses = np.moveaxis(poses, -1, 0)
+    for j, pose in enumerate(poses):
+        io.as_array(pose, (3, 4), file=path, field="poses", where=f"entry {j}")  # finite
+        check_rotation(pose[:, :3], file=path, where=f"entry {j}", field="poses",
+                       layout=f"R = poses[:, :3, {j}]")  # fmt: skip
     K = io.as_array(mat["intrinsic_matrix"], (3, 3), file=path, field="intrinsic_matrix")
     K = io.check_camera_matrix(K, file=path, field="intrinsic_matrix")
     factor = io.as_array(mat["factor_depth"], (1,), file=path, field="factor_depth")[0]
     if factor <= 0:
         raise DatasetError(f"{path}: field 'factor_depth' is {factor}, expected > 0")
-    return dict(poses=np.moveaxis(poses, -1, 0), cls_indexes=cls, K=K,
-                factor_depth=factor)  # fmt: skip
+    return dict(poses=poses, cls_indexes=cls, K=K, factor_depth=factor)
 
 
 def _load_mat(path: pathlib.Path, fields: Sequence[str]) -> dict:
@@ -115,8 +122,12 @@ def _load_mat(path: pathlib.Path, fields: Sequence[str]) -> dict:
     return mat
 
 
-def _cls_indexes(mat: dict) -> np.ndarray:
-    return np.asarray(mat["cls_indexes"]).reshape(-1).astype(np.int64)
+def _cls_indexes(mat: dict, path: pathlib.Path) -> np.ndarray:
+    """``cls_indexes`` as ``int64 [n]``: integers, stored as doubles by MATLAB (not truncated)."""
+    values = np.asarray(mat["cls_indexes"]).reshape(-1).tolist()
+    ints = [io.as_int(v, file=path, field="cls_indexes", where=f"entry {j}")
+            for j, v in enumerate(values)]  # fmt: skip
+    return np.array(ints, dtype=np.int64).reshape(len(ints))
 
 
 def _full_area(points_cam: np.ndarray, K: np.ndarray, mask: np.ndarray, spacing: float) -> int:
@@ -373,7 +384,8 @@ class YCBVideo:
                 count += len(self._targets(read_meta(meta_path), label, meta_path))
                 continue
             # Every visible object is a target: its visib_fract is > 0.
-            for j, cls in enumerate(_cls_indexes(_load_mat(meta_path, ("cls_indexes",)))):
+            cls_indexes = _cls_indexes(_load_mat(meta_path, ("cls_indexes",)), meta_path)
+            for j, cls in enumerate(cls_indexes):
                 self._class_index(cls, j, meta_path)
                 count += bool((label == cls).any())
         return count
