@@ -179,6 +179,20 @@ def test_resize_image_content_and_depth():
     )
 
 
+def test_resized_depth_and_object_map_sample_the_pixel_centres():
+    """Depth and the object map take the source pixel under each output pixel's centre,
+    u = (u' + ½)/s − ½, the mapping of the image and K: a 12-wide ramp to 4 reads pixels 1, 4, 7
+    and 10 (OpenCV's INTER_NEAREST read 0, 3, 6, 9: half a source pixel off)."""
+    rec = _record(5, n=1, hw=(12, 12))
+    rec["depth"] = np.tile(np.arange(1, 13, dtype=np.float32), (12, 1))
+    rec["masks"] = np.zeros((1, 12, 12), bool)
+    rec["masks"][0, :, 4:] = True
+    rec["boxes"] = np.array([[4.0, 0.0, 12.0, 12.0]])
+    out, _ = resize(rec, (4, 4), "fit", object_map=True)
+    np.testing.assert_array_equal(out["depth"], np.tile([2.0, 5.0, 8.0, 11.0], (4, 1)))
+    np.testing.assert_array_equal(out["obj_map"], np.tile([-1, 0, 0, 0], (4, 1)))
+
+
 def test_example_normalisation_padding_and_boxes(records):
     rec = records[2]  # 3 objects
     ex = make_example(rec, image_size=(60, 80), max_objects=5)

@@ -252,9 +252,10 @@ def resize(
     if (nh, nw) != (h, w):
         interp = cv2.INTER_AREA if nh < h else cv2.INTER_LINEAR
         image = cv2.resize(image, (nw, nh), interpolation=interp)
-        depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
+        # nearest sampling at the pixel centres, as the image and K map: (u + ½)·s − ½
+        depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST_EXACT)
         if objects is not None:
-            objects = cv2.resize(objects, (nw, nh), interpolation=cv2.INTER_NEAREST)
+            objects = cv2.resize(objects, (nw, nh), interpolation=cv2.INTER_NEAREST_EXACT)
     rh, rw = min(nh - oy, H), min(nw - ox, W)
     out_image = np.zeros((H, W, 3), np.uint8)
     out_depth = np.zeros((H, W), np.float32)
