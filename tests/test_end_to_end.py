@@ -82,6 +82,8 @@ def test_evaluation_writes_tables_plots_and_results(run):
     assert set(saved["depth"]) == set(evaluate.DEPTH_METRICS)
     assert saved["counts"]["images"] == 4 and saved["counts"]["objects"] > 0
     assert saved["counts"]["depth_images"] == 4
+    # ADD / ADD-S over the BOP reader's 2,048 surface points, not the losses' data.num_points=64
+    assert saved["counts"]["model_points"] == 2048
     assert results["counts"] == saved["counts"]
     for name in (
         "tables.md",
@@ -194,3 +196,33 @@ def test_evaluation_scores_the_ground_truth_eval_min_visib_fract_keeps(run, tmp_
         assert results["counts"]["min_visib_fract"] == (0.9 if key == "eval" else 0.0)
     with pytest.raises(config_lib.ConfigError, match=r"--max-images=0: must be ≥ 1"):
         evaluate.evaluate(config, workdir, split="test", max_images=0)
+
+
+@pytest.mark.slow
+def test_a_non_finite_prediction_stops_the_evaluation_naming_the_image(run, tmp_path, monkeypatch):
+    """A NaN in the depth map is not scored as a bad image (or left out as one without depth in
+    range): bin/evaluate stops with exit status 1 and names the image and what is not finite."""
+    import jax.numpy as jnp
+
+    config, workdir = run
+    make = predict.make_predict_fn
+
+    def nan_depth(*args, **kwargs):
+        fn = make(*args, **kwargs)
+
+        def broken(*inputs):
+            out = dict(fn(*inputs))
+            out["depth"] = out["depth"].at[1, 2, 3].set(jnp.nan)  # the batch's second image
+            return out
+
+        return broken
+
+    monkeypatch.setattr(predict, "make_predict_fn", nan_depth)
+    with pytest.raises(evaluate.NonFinitePredictionError, match=r"depth at 1 pixels") as error:
+        evaluate.evaluate(config, workdir, split="test", max_images=2, out_dir=tmp_path)
+    from transpose_jax.data import pipeline
+
+    second = pipeline.build_dataset(config.data.to_dict(), "test")[1]["id"]
+    assert str(error.value).startswith(f"image {second}: the prediction is not finite")
+    argv = ["--workdir", str(workdir), "--max-images", "2", "--out", str(tmp_path / "cli")]
+    assert evaluate.main(argv) == 1

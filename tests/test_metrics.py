@@ -310,6 +310,23 @@ def test_depth_errors_empty_image_is_nan_and_bad_shapes_raise():
         metrics.depth_errors(np.ones((4, 4)), np.ones((4, 4)), crop="kitti")
 
 
+def test_depth_errors_of_a_non_finite_prediction_are_all_nan():
+    """A NaN or inf predicted at a valid pixel makes every error NaN, the δ accuracies too (NaN <
+    1.25 would count as a miss, and the clip would make inf max_depth), so an average over
+    images leaves that image out of every column alike. Outside the valid pixels it is ignored."""
+    gt = np.full((2, 3, 3), 2.0, np.float32)
+    gt[:, 0, 0] = 0.0  # invalid
+    pred = np.full_like(gt, 2.2)
+    pred[0, 1, 1] = np.nan
+    pred[1, 2, 2] = np.inf
+    got = metrics.depth_errors(gt, pred)
+    assert all(np.isnan(np.asarray(v)).all() for v in got.values())
+    pred[0, 1, 1] = pred[1, 2, 2] = 2.2
+    pred[:, 0, 0] = np.nan
+    got = metrics.depth_errors(gt, pred)
+    assert float(got["abs_rel"][0]) == pytest.approx(0.1) and float(got["a1"][1]) == 1.0
+
+
 def test_ycbv_ground_truth_scores_perfectly_and_known_offset(shared_data):
     sio = pytest.importorskip("scipy.io")
     root = shared_data / "ycbv_carlocolizzi"

@@ -77,6 +77,11 @@ def test_validation_gives_each_instance_of_a_class_its_own_query():
     np.testing.assert_array_equal(errors["_best"][0, :2], [1, 0])
     np.testing.assert_allclose(errors["add"][0, :2], 0.0, atol=1e-6)
     assert errors["hit"][0].tolist() == [True, True, False]
+    # eval.score_threshold between the two apples' scores (0.99991, 0.99975), as bin/evaluate
+    # applies it: query 1 is dropped and the first apple, its match, becomes a miss
+    errors = jax.jit(lambda *a: validation._pose_errors(*a, min_score=0.9998))(out, batch, models)
+    assert errors["hit"][0].tolist() == [False, True, False]
+    assert np.isinf(errors["add"][0, 0]) and float(errors["add"][0, 1]) < 1e-6
 
 
 def test_calibration_fits_the_weight_for_the_configs_fusion():

@@ -171,6 +171,9 @@ def default_config() -> ml_collections.ConfigDict:
         depth_crop=None,  # Table I over a KITTI crop of the real image: None | garg | eigen
         batch_size=8,
         num_plot_frames=20,
+        # model points of ADD / ADD-S; 0: the dataset's own (all 2,620 of a YCB-Video
+        # points.xyz, as its toolbox scores; a BOP reader's 2,048 surface points)
+        num_points=0,
     )
     return c
 
@@ -325,6 +328,10 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: _number(v) and 0 <= v <= 1,
     ),
     "eval.num_plot_frames": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "eval.num_points": (
+        "an int ≥ 0 (model points of ADD / ADD-S; 0: the dataset's own)",
+        lambda v: _ints([v]) and v >= 0,
+    ),
     "eval.min_visib_fract": (
         "a fraction in [0, 1] (0 scores every ground-truth object)",
         lambda v: _number(v) and 0 <= v <= 1,

@@ -4,7 +4,8 @@
 (:func:`predict.make_predict_fn`) over the split in batches and, for every ground-truth object,
 takes the highest-scoring detection of its class in the image (PoseCNN / YCB-Video protocol; a
 class never predicted in the image is a miss with an infinite error). For each object it computes
-ADD, ADD-S (exact nearest point), the rotation and translation errors, once with the regressed
+ADD, ADD-S (exact nearest point; over the dataset's own model points, ``eval.num_points``), the
+rotation and translation errors, once with the regressed
 translation t2 ("unrefined") and once with the refined t ("refined": eq. 14's
 t = w1·t1 + (1 − w1)·t2, or with ``refine.fusion="depth"`` the fused depth on t1's pixel ray).
 Per class and over all objects it reports the AUC up to 10 cm of ADD, ADD-S and ADD(-S) (ADD-S
@@ -46,6 +47,10 @@ INTERVAL_METRICS = ("add_auc", "add_s_auc")
 #: Ground-truth objects per image the evaluation holds (more is an error naming the image).
 EVAL_MAX_OBJECTS = 64
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+
+
+class NonFinitePredictionError(RuntimeError):
+    """A network predicted NaN or inf for an image being scored; evaluation stops naming it."""
 
 
 # ------------------------------------------------------------------------------ the protocol
@@ -293,9 +298,11 @@ def evaluate(
         pipeline.check_classes(dataset.models, int(config.model.num_classes), split)
     if max_images is not None and max_images < len(dataset):
         dataset = _Subset(dataset, max_images)
-    models = pipeline.model_arrays(
-        dataset.models, int(data_cfg["num_points"]), int(data_cfg["seed"])
-    )
+    # ADD and ADD-S over the dataset's own model points (YCB-Video: all of points.xyz, as its
+    # toolbox scores), not the data.num_points subset of the losses
+    own = np.shape(dataset.models["points"])[1] if has_detector else data_cfg["num_points"]
+    num_points = int(config.eval.num_points) or int(own)
+    models = pipeline.model_arrays(dataset.models, num_points, int(data_cfg["seed"]))
     models["names"] = list(dataset.models["names"])
     out_dir.mkdir(parents=True, exist_ok=True)
     fn = predict.make_predict_fn(
@@ -344,11 +351,16 @@ def evaluate(
     with loader:
         for batch in loader:
             batch, n = pipeline.pad_batch(batch, batch_size)
+            inputs = (variables, batch["image"], batch["K"], batch["mask"])
+            if n_images == 0:  # compile first: the frame rate and times leave the compile out
+                jax.block_until_ready(fn(*inputs))
+                start = time.perf_counter()
             t0 = time.perf_counter()
-            out = jax.device_get(fn(variables, batch["image"], batch["K"], batch["mask"]))
+            out = jax.device_get(fn(*inputs))
             per_image_s = (time.perf_counter() - t0) / n
             if has_detector:
                 pick = pick_batch(batch, out, float(config.eval.score_threshold))
+            _check_finite(batch, out, n, pick if has_detector else None)
             for b in range(n):
                 if has_detector:
                     _collect(rows, batch, out, pick, b, n_images + b, per_image_s)
@@ -366,8 +378,8 @@ def evaluate(
                     row = {k: float(errs[k]) for k in DEPTH_METRICS}
                     if all(math.isfinite(v) for v in row.values()):
                         depth_rows.append(row)
-                    else:  # ground truth only outside (min_depth, depth.max_depth)
-                        depth_skipped += 1
+                    else:  # ground truth only outside (min_depth, depth.max_depth): the
+                        depth_skipped += 1  # prediction is finite (_check_finite)
                 if len(samples) < int(config.eval.num_plot_frames):
                     samples.append(_sample(batch, out, b, pred_depth))
             n_images += n
@@ -396,6 +408,7 @@ def evaluate(
     results["counts"]["depth_images"] = len(depth_rows)
     if has_detector:
         results["counts"]["min_visib_fract"] = data_cfg["min_visib_fract"]
+        results["counts"]["model_points"] = num_points
     _write_all(out_dir, results, rows_np, models, samples, dataset, split)
     log.info("evaluation of %d images (%.1f frames/s) written to %s", n_images, fps, out_dir)
     return results
@@ -421,6 +434,26 @@ class _Subset:
         if not 0 <= i < self._n:
             raise IndexError(i)
         return self._dataset[i]
+
+
+def _check_finite(batch, out, n: int, pick: np.ndarray | None) -> None:
+    """Raise :class:`NonFinitePredictionError` naming the first of the batch's ``n`` images whose
+    depth map (any pixel) or scored detections (rotation, t, t1 or t2) hold NaN or inf."""
+    for b in range(n):
+        bad = []
+        if "depth" in out and not np.isfinite(out["depth"][b]).all():
+            bad.append(f"depth at {int((~np.isfinite(out['depth'][b])).sum())} pixels")
+        if pick is not None:
+            for q in np.unique(pick[b][pick[b] >= 0]):
+                keys = [k for k in ("R", "t", "t2", "t1") if not np.isfinite(out[k][b, q]).all()]
+                if keys:
+                    bad.append(f"{', '.join(keys)} of query {q}")
+        if bad:
+            raise NonFinitePredictionError(
+                f"image {batch['id'][b]}: the prediction is not finite ({'; '.join(bad)}): "
+                "such a model cannot be scored (converted weights that do not fit, or a "
+                "model.dtype / depth.dtype of bfloat16 that overflows?)"
+            )
 
 
 def _collect(rows, batch, out, pick, b, image_index, per_image_s) -> None:
@@ -663,7 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``bin/evaluate``: score a run on a split and write its tables and plots; the exit code
-    (0, or 2 with a one-line error naming the flag, file or field)."""
+    (0; 1 for a non-finite prediction, naming the image; 2 with a one-line error naming the
+    flag, file or field)."""
     from transpose_jax import config as config_lib
     from transpose_jax import logs
 
@@ -676,4 +710,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except config_lib.USER_ERRORS as e:
         parser.error(str(e))
+    except NonFinitePredictionError as e:
+        log.error("%s", e)
+        return 1
     return 0

@@ -486,8 +486,9 @@ def depth_errors(
       crop: None, ``"garg"`` or ``"eigen"`` (fractions in :data:`DEPTH_CROPS`).
     Returns:
       dict of ``[...]`` arrays ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``, ``a2``,
-      ``a3`` (δ as fractions in [0, 1]); NaN for an image without a valid pixel. Average over
-      images for a dataset figure, as the KITTI protocol does.
+      ``a3`` (δ as fractions in [0, 1]); every one NaN for an image without a valid pixel or
+      with a NaN or inf prediction at one (not clipped into range). Average over images for a
+      dataset figure, as the KITTI protocol does.
     """
     gt, pred = jnp.asarray(gt, jnp.float32), jnp.asarray(pred, jnp.float32)
     if gt.shape != pred.shape or gt.ndim < 2:
@@ -507,11 +508,12 @@ def depth_errors(
         valid = valid & mask
     if crop is not None:
         valid = valid & jnp.asarray(_crop_mask(gt.shape[-2:], crop))
+    broken = jnp.any(valid & ~jnp.isfinite(pred), axis=(-2, -1))  # before the clip hides inf
     pred = jnp.clip(pred, min_depth, max_depth)
     safe_gt = jnp.where(valid, gt, 1.0)
     safe_pred = jnp.where(valid, pred, 1.0)
     count = jnp.sum(valid, axis=(-2, -1))
-    n = jnp.where(count > 0, count, jnp.nan).astype(jnp.float32)
+    n = jnp.where((count > 0) & ~broken, count, jnp.nan).astype(jnp.float32)
 
     def mean(x):
         return jnp.sum(jnp.where(valid, x, 0.0), axis=(-2, -1)) / n

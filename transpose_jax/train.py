@@ -139,6 +139,9 @@ class Task:
     image_size: tuple[int, int]
     seed: int
     refine_window: int
+    #: ``config.eval.score_threshold``: validation's detections below it are misses, as in
+    #: ``bin/evaluate``.
+    score_threshold: float = 0.0
     #: the user's own loss terms by name (``losses.hungarian_loss``'s ``terms``), weighted in
     #: ``config.loss.weights`` like the built-in ones.
     terms: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
@@ -245,6 +248,7 @@ def build_task(
         image_size=image_size,
         seed=seed,
         refine_window=int(config.refine.window),
+        score_threshold=float(config.eval.score_threshold),
         terms=terms,
     )
 

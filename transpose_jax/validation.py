@@ -32,17 +32,20 @@ from transpose_jax.train import Task, TrainState
 log = logging.getLogger(__name__)
 
 
-def _pick_queries(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array]) -> jax.Array:
+def _pick_queries(
+    out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], min_score: float = 0.0
+) -> jax.Array:
     """The query scored for each ground-truth object: ``evaluate.pick_detections`` on the host
     (``jax.pure_callback``), so validation pairs detections as ``bin/evaluate`` does — one
     instance per class and image, several instances of a class shared out one query each by a
-    Hungarian assignment on ``‖t̂₂ − t‖``. Returns int32 ``[B, M]``, −1 for a miss or padding."""
+    Hungarian assignment on ``‖t̂₂ − t‖``, detections scoring below ``min_score`` left out.
+    Returns int32 ``[B, M]``, −1 for a miss or padding."""
     from transpose_jax import evaluate
 
     probs = jax.nn.softmax(out["logits"], axis=-1)[..., :-1]  # [B, Q, C], no-object dropped
 
     def host(labels, valid, pred, scores, t_gt, t_pred):
-        picked = evaluate.pick_detections(labels, valid, pred, scores, t_gt, t_pred)
+        picked = evaluate.pick_detections(labels, valid, pred, scores, t_gt, t_pred, min_score)
         return picked.astype(np.int32)
 
     return jax.pure_callback(
@@ -58,15 +61,22 @@ def _pick_queries(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array]) 
     )
 
 
-def _pose_errors(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], models: Any):
+def _pose_errors(
+    out: Mapping[str, jax.Array],
+    batch: Mapping[str, jax.Array],
+    models: Any,
+    min_score: float = 0.0,
+):
     """ADD and ADD-S of each ground-truth object, by the YCB-Video protocol of ``evaluate.py``:
-    the queries of :func:`_pick_queries`; a target no query is left for is a miss (``inf``).
+    the queries of :func:`_pick_queries` (``min_score``: ``eval.score_threshold``); a target no
+    query is left for is a miss (``inf``). The model points are the training's
+    ``data.num_points``, where ``bin/evaluate`` takes the dataset's own (``eval.num_points``).
     Returns ``dict(add, add_s [B, M] m, valid [B, M], diameter [B, M], symmetric [B, M])``.
     """
     from transpose_jax import metrics
 
     labels = batch["labels"]
-    picked = _pick_queries(out, batch)
+    picked = _pick_queries(out, batch, min_score)
     hit = picked >= 0
     best = jnp.maximum(picked, 0)
     R = jnp.take_along_axis(out["R"], best[..., None, None], axis=1)
@@ -112,7 +122,9 @@ def _eval_step(task: Task, state: TrainState, batch: Mapping[str, jax.Array], mo
     _, metrics, outputs = train_lib.forward_losses(
         task, state.params, state.batch_stats, batch, models, rng, train=False
     )
-    per_item = _pose_errors(outputs["detector"], batch, models) if "detector" in outputs else {}
+    per_item = {}
+    if "detector" in outputs:
+        per_item = _pose_errors(outputs["detector"], batch, models, task.score_threshold)
     if "detector" in outputs and "depth" in outputs:
         per_item.update(_refinement_inputs(outputs, batch, per_item.pop("_best"), task))
     per_item.pop("_best", None)
