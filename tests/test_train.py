@@ -189,6 +189,9 @@ def test_nan_in_a_batch_stops_and_keeps_last_checkpoint(tiny, tmp_path):
     ck.close()
     state, _ = _final_state(tmp_path / "nan", task, 5)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.params))
+    ds = NaNDataset(index=5, on_read=1, field="t")  # the first epoch: before the first save
+    with pytest.raises(train_lib.NonFiniteLossError, match="No checkpoint was saved yet in "):
+        train_lib.train(config, tmp_path / "fresh", task=task, datasets=boxes_data(ds))
 
 
 def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, caplog):
@@ -239,6 +242,28 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
     assert result["status"] == "done" and result["step"] == 20
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
     assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained again
+
+
+def test_a_failed_transfer_saves_the_data_position_of_the_saved_step(tiny, tmp_path, monkeypatch):
+    """The batch of step 7 fails on its way to the device (an out-of-memory transfer, say): the
+    state saved is step 6's, with the position after step 6's batch, so the rerun trains step 7
+    on that same batch. The position used to be taken when saving, one batch past the state."""
+    config, task = tiny
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.checkpoint_every=100"))
+    real, calls = train_lib.device_batch, []
+
+    def device_batch(batch, mesh):
+        calls.append(1)
+        if len(calls) == 7:
+            raise RuntimeError("RESOURCE_EXHAUSTED: out of memory while copying the batch")
+        return real(batch, mesh)
+
+    monkeypatch.setattr(train_lib, "device_batch", device_batch)
+    with pytest.raises(RuntimeError, match="RESOURCE_EXHAUSTED"):
+        train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
+    _, meta = _final_state(tmp_path / "run", task, 6)
+    # 8 records in batches of 2: steps 1-4 read epoch 0, steps 5 and 6 batches 0 and 1 of epoch 1
+    assert (meta["data"]["epoch"], meta["data"]["batch"]) == (1, 2)
 
 
 def test_own_loss_term_joins_training_by_name(tiny):

@@ -852,7 +852,8 @@ def train(
         enabled=primary,
     )
     last = {"train": {}, "val": {}}
-    saved_step = start
+    saved_step = start if ckpt.latest_step() is not None else None  # None: nothing saved yet
+    position = loader.state()  # the data position of `state`: saved with it
     pending: _Pending | None = None
 
     def resolve() -> None:
@@ -864,10 +865,12 @@ def train(
         if bad:
             hint = " (every loss term is finite; the gradients are not)" if bad == [
                 "grad_norm"] else ""  # fmt: skip
+            kept = (f"The newest checkpoint, step {saved_step} in {ckpt.directory}, is kept"
+                    if saved_step is not None else f"No checkpoint was saved yet in "
+                    f"{ckpt.directory}")  # fmt: skip
             raise NonFiniteLossError(
                 f"step {pending.step}: non-finite {', '.join(bad)}{hint} (batch {pending.ids}); "
-                f"stopped without saving this step. The newest checkpoint, step {saved_step} in "
-                f"{ckpt.directory}, is kept: lower config.optimizer.lr, raise "
+                f"stopped without saving this step. {kept}: lower config.optimizer.lr, raise "
                 f"config.optimizer.warmup_steps or check those images"
             )
         monitor.update(pending.step, host, data_wait_s=pending.wait_s)
@@ -875,7 +878,7 @@ def train(
 
     def save(step: int, extra: Mapping[str, Any] = ()) -> None:
         nonlocal saved_step
-        meta = {"step": step, "data": loader.state(), "config": json.loads(
+        meta = {"step": step, "data": position, "config": json.loads(
             config.to_json_best_effort()), **dict(extra)}  # fmt: skip
         ckpt.save(step, _host_copy(state), meta)
         saved_step = step
@@ -899,7 +902,8 @@ def train(
                 batch = next(it)
                 wait = time.perf_counter() - t0
                 state, metrics = train_step(state, device_batch(batch, mesh), models)
-                resolve()
+                position = loader.state()  # not before: a failed transfer or dispatch leaves
+                resolve()  # `state` at the step before, whose position is the one saved
                 pending = _Pending(step, metrics, wait, list(batch.get("id", [])))
                 if step % every["log_every"] == 0 or step == steps:
                     resolve()
@@ -968,7 +972,7 @@ def _save_after_failure(
     resolve: Callable[[], None],
     save: Callable[[int], None],
     state: TrainState,
-    saved_step: int,
+    saved_step: int | None,
     ckpt: Checkpointer,
 ) -> None:
     """On an error inside the loop (a loader or disk failure, a bug in a custom term), save the
@@ -978,23 +982,25 @@ def _save_after_failure(
 
     A multi-host run saves nothing here: the save is collective, and an error of one process
     (an unreadable image of its shard) leaves the others in the next step's collectives, so the
-    save would hang them all; the run resumes from its newest periodic checkpoint instead."""
+    save would hang them all; the run resumes from its newest periodic checkpoint instead.
+    ``saved_step``: the newest checkpoint's step, None if there is none."""
+    newest = "none yet" if saved_step is None else f"step {saved_step}"
     if jax.process_count() > 1:
         log.error("%s on process %d: no checkpoint saved after it (a save needs every process); "
-                  "the newest is step %d", type(error).__name__, jax.process_index(),
-                  saved_step)  # fmt: skip
+                  "the newest is %s", type(error).__name__, jax.process_index(),
+                  newest)  # fmt: skip
         return
     try:
         resolve()  # the last dispatched step's metrics must be finite before it is saved
         done = int(jax.device_get(state.step))
-        if done > saved_step:
+        if done > (saved_step or 0):
             save(done)
             ckpt.wait()
             log.error("%s at step %d: its state saved in %s; the same command resumes from it",
                       type(error).__name__, done, ckpt.directory)  # fmt: skip
     except Exception as e:  # never mask the original error
-        log.error("%s: no checkpoint saved after it (%s: %s); the newest is step %d",
-                  type(error).__name__, type(e).__name__, e, saved_step)  # fmt: skip
+        log.error("%s: no checkpoint saved after it (%s: %s); the newest is %s",
+                  type(error).__name__, type(e).__name__, e, newest)  # fmt: skip
 
 
 def _summary(row: Mapping[str, float]) -> str:
