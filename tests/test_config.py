@@ -95,7 +95,7 @@ def test_wrong_type_names_key_and_type():
         ("refine.window=4", r"config.refine.window=4: must be an odd number"),
         ("data.scenes=48", r"config.data.scenes=48: must be None or a list of scene ids"),
         ("data.image_size=(64,)", r"config.data.image_size=\(64,\): must be \(H, W\)"),
-        ("train.steps=True", r"config.train.steps=True: must be an int"),
+        ("train.steps=True", r"config.train.steps: expected int, got 'True' \(bool\)"),
         ("train.steps=-1", r"config.train.steps=-1: must be an int ≥ 1, or 0 to assemble"),
         ("train.keep_checkpoints=0", r"config.train.keep_checkpoints=0: must be an int ≥ 1"),
         ("refine.w1=1.5", r"config.refine.w1=1.5: must be a weight in \[0, 1\], or < 0"),
@@ -135,6 +135,70 @@ def test_values_the_defaults_cannot_type_are_checked_at_load(override, message, 
     with pytest.raises(cfg.ConfigError, match=message):
         cfg.load_run_config(run, [override])
     assert cfg.load_config(CONFIGS[0].parent / "tiny.py", ["data.scenes=[1, 2]"]).data.scenes
+
+
+def test_none_undoes_a_config_files_value_where_the_key_takes_none(capsys):
+    """README: configs/ycbv_paper.py reads the original layout with
+    ``--config.data.symmetric_obj_ids=None`` (through bin/train's parse_args). None is taken where
+    the key's check or choices accept it or its default is None, refused where its reader would
+    fail on it."""
+    parser = argparse.ArgumentParser(prog="train")
+    cfg.add_arguments(parser)
+    paper = str(CONFIGS[0].parent / "ycbv_paper.py")
+    argv = ["--config", paper, "--workdir", "w", "--config.data.dataset=ycbv",
+            "--config.data.symmetric_obj_ids=None"]  # fmt: skip
+    _, c = cfg.parse_args(parser, argv)
+    assert c.data.dataset == "ycbv" and c.data.symmetric_obj_ids is None
+    c = cfg.load_config(
+        CONFIGS[0].parent / "tiny.py",
+        ["data.class_names=classes.json", "data.class_names=None",  # VALUE_CHECKS takes None
+         "data.depth_source=png", "data.depth_source=None",  # CHOICES take None
+         "data.depth_root=/k", "data.depth_root=None"],  # default None
+    )  # fmt: skip
+    assert (c.data.class_names, c.data.depth_source, c.data.depth_root) == (None, None, None)
+    for override, message in (
+        ("optimizer.frozen_patterns=None", r"config.optimizer.frozen_patterns: expected tuple, "),
+        ("data.batch_size=None", r"config.data.batch_size: expected int, got None"),
+    ):
+        with pytest.raises(cfg.ConfigError, match=message):
+            cfg.load_config(CONFIGS[0].parent / "tiny.py", [override])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("data.seed=-1", r"config.data.seed=-1: must be an int ≥ 0"),
+        ("train.seed=-1", r"config.train.seed=-1: must be an int in \[0, 2\*\*63\)"),
+        ("train.seed=9223372036854775808", r"config.train.seed=9223372036854775808: must be"),
+        ("optimizer.lr=1e400", r"config.optimizer.lr=inf: must be a learning rate > 0, finite"),
+        ("optimizer.weight_decay=1e400", r"config.optimizer.weight_decay=inf: must be a number"),
+        ("optimizer.clip_norm=1e400", r"config.optimizer.clip_norm=inf: must be a gradient norm"),
+        ("optimizer.decay_factor=1e400", r"config.optimizer.decay_factor=inf: must be a number"),
+        ("optimizer.backbone_lr_mult=1e400", r"config.optimizer.backbone_lr_mult=inf: must be"),
+        ("data.rgb_noise=1e400", r"config.data.rgb_noise=inf: must be None or a number ≥ 0, fin"),
+        ("refine.w1=-1e400", r"config.refine.w1=-inf: must be a weight in \[0, 1\], or < 0 \(fin"),
+        ("data.augment.brightness=1e400", r"config.data.augment=\{'brightness': inf\}: must be"),
+        ("train.log_every=True", r"config.train.log_every: expected int, got 'True' \(bool\)"),
+        ("data.max_objects=False", r"config.data.max_objects: expected int, got 'False' \(bool"),
+    ],
+)
+def test_negative_seeds_infinities_and_bools_for_numbers_are_refused(override, message, tmp_path):
+    with pytest.raises(cfg.ConfigError, match=message):
+        cfg.load_config(CONFIGS[0].parent / "tiny.py", [override])
+    (tmp_path / "config.json").write_text(cfg.load_config(CONFIGS[0].parent / "tiny.py").to_json())
+    with pytest.raises(cfg.ConfigError, match=message):
+        cfg.load_run_config(tmp_path, [override])
+
+
+def test_prefetch_check_says_what_zero_does():
+    """The loader queues max(prefetch, num_threads, 1) batches: 0 is valid and queues one per
+    worker thread, which the check's description says."""
+    assert cfg.load_config(CONFIGS[0].parent / "tiny.py", ["data.prefetch=0"]).data.prefetch == 0
+    with pytest.raises(cfg.ConfigError, match=(
+        r"config.data.prefetch=-1: must be an int ≥ 0 \(the loader queues max\(prefetch, "
+        r"num_threads\) batches: up to num_threads, 0 included, one per worker thread\)"
+    )):  # fmt: skip
+        cfg.load_config(CONFIGS[0].parent / "tiny.py", ["data.prefetch=-1"])
 
 
 def test_augmentation_strengths_override_one_by_one(tmp_path):

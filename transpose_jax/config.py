@@ -26,6 +26,7 @@ import difflib
 import importlib.util
 import inspect
 import json
+import math
 import pathlib
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -96,7 +97,7 @@ def default_config() -> ml_collections.ConfigDict:
         images_per_scene=None,  # images per BOP scene folder
         rgb_noise=None,  # std of Gaussian RGB noise, 8-bit levels
         depth_noise=None,  # depth noise std at 1 m (m), growing with z²
-        seed=0,  # synthetic scenes and pipeline order
+        seed=0,  # synthetic scenes and pipeline order (an int ≥ 0)
         splits=("train", "val", "test"),  # split names for train / validation / test
         image_size=(120, 160),  # network input (H, W); images are resized and K updated
         max_objects=8,  # ground truth padded to this many objects per image
@@ -104,7 +105,9 @@ def default_config() -> ml_collections.ConfigDict:
         batch_size=8,
         augment=True,  # colour augmentation (training split only)
         min_visib_fract=0.0,  # drop GT objects less visible than this
-        prefetch=2,  # batches prepared ahead on background threads
+        # batches queued ahead on background threads: max(prefetch, num_threads), so a value up
+        # to num_threads (0 included) queues one batch per worker thread
+        prefetch=2,
         num_threads=2,  # loader worker threads (decoding and resizing release the GIL)
         resize_mode="fit",  # fit (keep aspect, pad) | crop (cover, centre crop; objects: fit)
         overflow="keep_most_visible",  # > max_objects: keep the most visible (warns) | error
@@ -139,7 +142,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.train = dict(
         stage="detector",  # detector | depth | both (both: one step on the summed losses)
         steps=1000,  # 0: assemble the init_* networks, calibrate the refinement, no training
-        seed=0,  # parameter init and dropout
+        seed=0,  # parameter init and dropout (an int in [0, 2**63))
         log_every=10,  # metrics.jsonl row (average of the interval) and progress bar
         eval_every=200,  # validation loss + ADD(-S) AUC on eval_batches val batches (0 = off)
         eval_batches=4,
@@ -254,13 +257,18 @@ def _number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
+def _finite(value: Any) -> bool:
+    """A number that is neither inf nor NaN (``1e400`` parses to inf)."""
+    return _number(value) and math.isfinite(value)
+
+
 def _augment(value: Any) -> bool:
     if isinstance(value, bool):
         return True
     from transpose_jax.data.pipeline import DEFAULT_AUGMENT
 
     return hasattr(value, "items") and all(
-        k in DEFAULT_AUGMENT and _number(v) and v >= 0 for k, v in value.items()
+        k in DEFAULT_AUGMENT and _finite(v) and v >= 0 for k, v in value.items()
     )
 
 
@@ -288,10 +296,14 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         "a fraction in [0, 1] (0.1 keeps the objects at least 10 % visible)",
         lambda v: _number(v) and 0 <= v <= 1,
     ),
-    "data.prefetch": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "data.prefetch": (
+        "an int ≥ 0 (the loader queues max(prefetch, num_threads) batches: up to num_threads, "
+        "0 included, one per worker thread)",
+        lambda v: _ints([v]) and v >= 0,
+    ),
     "data.num_threads": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
     "data.augment": (
-        "True, False, or strengths ≥ 0 named brightness, contrast, saturation, hue, noise",
+        "True, False, or strengths ≥ 0 (finite) named brightness, contrast, saturation, hue, noise",
         _augment,
     ),
     "data.scenes": ("None or a list of scene ids (ints)", lambda v: v is None or _ints(v)),
@@ -310,8 +322,17 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     ),
     "data.objects_per_image": ("None or (min, max): two ints", lambda v: v is None or _ints(v, 2)),
     "data.images_per_scene": ("None or an int ≥ 1", lambda v: v is None or (_ints([v]) and v >= 1)),
-    "data.rgb_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
-    "data.depth_noise": ("None or a number ≥ 0", lambda v: v is None or (_number(v) and v >= 0)),
+    "data.rgb_noise": (
+        "None or a number ≥ 0, finite",
+        lambda v: v is None or (_finite(v) and v >= 0),
+    ),
+    "data.depth_noise": (
+        "None or a number ≥ 0, finite",
+        lambda v: v is None or (_finite(v) and v >= 0),
+    ),
+    # np.random.default_rng refuses negative seeds, jax.random.key those beyond int64
+    "data.seed": ("an int ≥ 0", lambda v: _ints([v]) and v >= 0),
+    "train.seed": ("an int in [0, 2**63)", lambda v: _ints([v]) and 0 <= v < 2**63),
     "train.steps": (
         "an int ≥ 1, or 0 to assemble the networks of config.train.init_* without training",
         lambda v: _ints([v]) and v >= 0,
@@ -336,14 +357,14 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         "a fraction in [0, 1] (0 scores every ground-truth object)",
         lambda v: _number(v) and 0 <= v <= 1,
     ),
-    "optimizer.lr": ("a learning rate > 0", lambda v: _number(v) and v > 0),
-    "optimizer.weight_decay": ("a number ≥ 0", lambda v: _number(v) and v >= 0),
+    "optimizer.lr": ("a learning rate > 0, finite", lambda v: _finite(v) and v > 0),
+    "optimizer.weight_decay": ("a number ≥ 0, finite", lambda v: _finite(v) and v >= 0),
     "optimizer.clip_norm": (
-        "a gradient norm ≥ 0 (0 disables clipping)",
-        lambda v: _number(v) and v >= 0,
+        "a gradient norm ≥ 0, finite (0 disables clipping)",
+        lambda v: _finite(v) and v >= 0,
     ),
-    "optimizer.backbone_lr_mult": ("a number ≥ 0", lambda v: _number(v) and v >= 0),
-    "optimizer.decay_factor": ("a number > 0", lambda v: _number(v) and v > 0),
+    "optimizer.backbone_lr_mult": ("a number ≥ 0, finite", lambda v: _finite(v) and v >= 0),
+    "optimizer.decay_factor": ("a number > 0, finite", lambda v: _finite(v) and v > 0),
     "optimizer.decay_at": (
         "a fraction of train.steps in (0, 1)",
         lambda v: _number(v) and 0 < v < 1,
@@ -353,8 +374,8 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: _ints([v]) and v >= 1 and v % 2 == 1,
     ),
     "refine.w1": (
-        "a weight in [0, 1], or < 0 to calibrate it on the validation split",
-        lambda v: _number(v) and v <= 1,
+        "a weight in [0, 1], or < 0 (finite) to calibrate it on the validation split",
+        lambda v: _finite(v) and v <= 1,
     ),
 }
 
@@ -466,8 +487,33 @@ def _flat_keys(config: ml_collections.ConfigDict, prefix: str = "") -> list[str]
     return keys
 
 
+def _none_allowed(key: str) -> bool:
+    """Whether ``key`` may be set to None: its :data:`VALUE_CHECKS` entry accepts None, its
+    :data:`CHOICES` entry allows None, or (without either) its :func:`default_config` value is
+    None — the key's reader takes None as its own default. Any other key's reader expects a
+    value of its default's type and would fail later on None."""
+    if key in VALUE_CHECKS:
+        return bool(VALUE_CHECKS[key][1](None))
+    if key in CHOICES:
+        return CHOICES[key][2]
+    node: Any = default_config()
+    for part in key.split("."):
+        if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+            return False
+        node = node[part]
+    return node is None
+
+
 def _parse_value(key: str, raw: str, current: Any) -> Any:
-    """Parse ``raw`` into the type of the current value of ``key``."""
+    """Parse ``raw`` into the type of the current value of ``key``.
+
+    ``None`` replaces a value of another type only where :func:`_none_allowed` (so
+    ``data.symmetric_obj_ids=None`` undoes a config file's tuple; ``optimizer.frozen_patterns``
+    takes ``()`` instead; a text key's other values stay text). A bool is not a number here,
+    though Python's bool is an int: ``train.log_every=True`` is refused, not read as 1.
+    """
+    if current is not None and raw.strip() == "None" and _none_allowed(key):
+        return None
     if isinstance(current, bool):
         low = raw.lower()
         if low in ("true", "1", "yes"):
@@ -483,7 +529,11 @@ def _parse_value(key: str, raw: str, current: Any) -> Any:
         if current is None:
             return raw
         raise ConfigError(f"config.{key}: expected {type(current).__name__}, got {raw!r}") from None
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+    if value is None and current is not None:
+        raise ConfigError(f"config.{key}: expected {type(current).__name__}, got None")
+    if isinstance(value, bool) and isinstance(current, int | float):
+        raise ConfigError(f"config.{key}: expected {type(current).__name__}, got {raw!r} (bool)")
+    if isinstance(current, float) and isinstance(value, int):
         return float(value)
     if isinstance(current, tuple) and isinstance(value, list | tuple):
         return tuple(value)
