@@ -9,6 +9,7 @@ import optax
 import pytest
 
 from transpose_jax import optim
+from transpose_jax.config import ConfigError
 
 CFG = dict(
     lr=1e-2,
@@ -79,6 +80,27 @@ def test_schedules():
     # A run of no step (networks assembled from other runs): lr 0, whatever the warmup.
     none = optim.learning_rate_schedule({**CFG, "warmup_steps": 10}, 0)
     np.testing.assert_array_equal([none(0), none(5)], [0.0, 0.0])
+
+
+def test_step_decay_within_the_warmup_is_refused_naming_the_keys():
+    """round(decay_at * steps) at or before warmup_steps would drop the lr one step after its
+    peak (the schedule clamps it there, which a calibration at a stopped step may build); a run
+    that trains on it is refused, the error naming the three settings and their values."""
+    step = {**CFG, "schedule": "step", "warmup_steps": 50}
+    with pytest.raises(ConfigError, match=(
+        r"config.optimizer.decay_at=0.5 of config.train.steps=100 decays at step 50, not after "
+        r"config.optimizer.warmup_steps=50"
+    )):  # fmt: skip
+        optim.check_step_decay(step, 100)
+    with pytest.raises(ConfigError, match=r"decay_at=0.4 of config.train.steps=1 decays at step 0"):
+        optim.check_step_decay({**step, "warmup_steps": 0, "decay_at": 0.4}, 1)
+    clamped = optim.learning_rate_schedule(step, 100)
+    np.testing.assert_allclose([clamped(50), clamped(51)], [1e-2, 1e-3])
+    for fine in ({**step, "warmup_steps": 10}, {**step, "schedule": "cosine"}):
+        optim.check_step_decay(fine, 100)
+    optim.check_step_decay(step, 40)  # the ramp outlasts the run: no drop to misplace
+    ok = optim.learning_rate_schedule({**step, "warmup_steps": 10}, 100)
+    np.testing.assert_allclose([ok(5), ok(10), ok(49), ok(50)], [5e-3, 1e-2, 1e-2, 1e-3])
 
 
 def _numpy_adamw(params, grads_seq, labels, *, lr, mult, wd, clip):

@@ -363,6 +363,14 @@ def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_step_drop_inside_the_warmup_is_refused_before_the_run_folder(tiny, tmp_path):
+    overrides = ("optimizer.schedule=step", "optimizer.warmup_steps=10", "optimizer.decay_at=0.5")
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *overrides))
+    with pytest.raises(train_lib.config_lib.ConfigError, match=r"decay_at=0.5 of config\.train"):
+        train_lib.train(config, tmp_path / "run", task=tiny[1], datasets=boxes_data())
+    assert not (tmp_path / "run").exists()
+
+
 def test_weights_for_a_network_the_stage_does_not_train_are_refused(tmp_path):
     overrides = (*OVERRIDES, "train.stage=detector", "train.init_depth=weights/resnet18")
     config = load_config(REPO / "configs" / "tiny.py", overrides)

@@ -95,7 +95,9 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
     """Linear warmup from 0 to ``lr`` over ``warmup_steps``, then the ``schedule`` decay.
 
     - ``cosine``: cosine decay from ``lr`` to 0 at ``total_steps``;
-    - ``step``: ``lr`` until ``decay_at * total_steps``, then ``lr * decay_factor`` (DETR's drop);
+    - ``step``: ``lr`` until ``decay_at * total_steps``, then ``lr * decay_factor`` (DETR's drop),
+      at the earliest one step after the warmup (:func:`check_step_decay` refuses a run that
+      would train on that);
     - ``constant``: ``lr``.
 
     Args:
@@ -105,6 +107,8 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
         elsewhere, ``train.init_*``) gets a learning rate of 0 whatever the warmup. A warmup of
         ``total_steps`` or more is the ramp alone, which the run ends before it peaks (so a
         stopped run calibrates at any step it saved, README).
+    Raises:
+      ConfigError: an unknown ``schedule``, a negative ``train.steps`` or ``warmup_steps``.
     """
     lr, warmup = float(cfg["lr"]), int(cfg["warmup_steps"])
     kind = cfg["schedule"]
@@ -131,6 +135,25 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
     if warmup == 0:
         return main
     return optax.join_schedules([optax.linear_schedule(0.0, lr, warmup), main], [warmup])
+
+
+def check_step_decay(cfg: Mapping[str, Any], total_steps: int) -> None:
+    """Refuse to train a ``step`` schedule whose drop, ``round(decay_at * total_steps)``, is not
+    after the warmup of a run longer than it: :func:`learning_rate_schedule` would drop the lr
+    one step after its peak. ``bin/train`` checks runs that train; a stopped run calibrated at
+    its step (``--config.train.steps=S``, README) builds that schedule without training on it.
+
+    Raises:
+      ConfigError: naming ``optimizer.decay_at``, ``train.steps`` and ``optimizer.warmup_steps``.
+    """
+    warmup, decay_at = int(cfg["warmup_steps"]), float(cfg["decay_at"])
+    drop = round(decay_at * total_steps)
+    if cfg["schedule"] == "step" and warmup < total_steps and drop <= warmup:
+        raise ConfigError(
+            f"config.optimizer.decay_at={decay_at} of config.train.steps={total_steps} decays at "
+            f"step {drop}, not after config.optimizer.warmup_steps={warmup}: the lr would drop "
+            "as soon as it peaks; raise decay_at or lower warmup_steps"
+        )
 
 
 def clip_by_global_norm_per_network(max_norm: float) -> optax.GradientTransformation:

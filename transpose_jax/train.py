@@ -780,8 +780,9 @@ def train(
     Raises:
       NonFiniteLossError: a step's loss or gradients went non-finite (nothing was saved after
         the last good checkpoint).
-      ConfigError: an interval ``train.*_every`` < 1 (``eval_every`` < 0), a batch size that does
-        not split over the devices, a validation split smaller than one batch, a training or
+      ConfigError: an interval ``train.*_every`` < 1 (``eval_every`` < 0), a step schedule that
+        would train with its drop inside the warmup, a batch size that does not split over the
+        devices, a validation split smaller than one batch, a training or
         validation split without a target object (BOP layout).
     """
     from transpose_jax import validation  # it builds on this module's task and state
@@ -791,6 +792,8 @@ def train(
     primary = jax.process_index() == 0
     steps = int(config.train.steps)
     every = _intervals(config)
+    if (_latest_step(workdir / "checkpoints") or 0) < steps:  # a run that trains
+        optim.check_step_decay(config.optimizer, steps)
     mesh = make_mesh()
     if config.train.keep_host_memory and jax.default_backend() == "cpu":
         host_memory.keep_freed_memory()  # no page faults on the step's buffers (~10 % of a step)
