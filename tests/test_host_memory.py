@@ -84,3 +84,27 @@ def test_keep_freed_memory_is_a_no_op_without_mallopt(monkeypatch: pytest.Monkey
 
     monkeypatch.setattr(host_memory.ctypes, "CDLL", NoMallopt)
     assert host_memory.keep_freed_memory() is False
+
+
+def test_a_refused_trim_threshold_sets_mmap_max_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    """False means nothing changed: an M_MMAP_MAX taken before a refused M_TRIM_THRESHOLD is set
+    back to glibc's default."""
+    from transpose_jax import host_memory
+
+    calls = []
+
+    class HalfMallopt:
+        def __init__(self, name: object) -> None:
+            self.mallopt = self
+
+        def __call__(self, param: int, value: int) -> int:
+            calls.append((param, value))
+            return int(param == host_memory.M_MMAP_MAX)
+
+    monkeypatch.setattr(host_memory.ctypes, "CDLL", HalfMallopt)
+    assert host_memory.keep_freed_memory() is False
+    assert calls == [
+        (host_memory.M_MMAP_MAX, 0),
+        (host_memory.M_TRIM_THRESHOLD, host_memory.TRIM_OFF),
+        (host_memory.M_MMAP_MAX, host_memory.MMAP_MAX_DEFAULT),
+    ]

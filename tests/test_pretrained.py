@@ -168,3 +168,38 @@ def test_converted_detr_of_another_class_count_names_the_flag(tiny, tmp_path):
     (tmp_path / "detr" / convert.VARIABLES_FILE).write_bytes(b"\x93\x01")  # truncated
     with pytest.raises(error, match=r"init_detector=.*detr': .*variables\.msgpack: not a"):
         load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
+
+
+def test_heads_converted_weights_reinitialised_are_not_loaded(tiny, tmp_path, caplog):
+    """The heads a converted DETR's model.json lists as "reinitialised" (rotation_embed,
+    translation_embed: random) do not count as loaded: a zero-step run (complete=True) is refused
+    naming them, and a training run's log says how many there were."""
+    from flax import traverse_util
+
+    from transpose_jax import convert
+
+    _, task = tiny
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    params, stats = jax.device_get((state.params, state.batch_stats))
+    detr = {"params": params["detector"], "batch_stats": stats["detector"]}
+    heads = ("rotation_embed", "translation_embed")
+    fresh = sorted(
+        "/".join(k) for k in traverse_util.flatten_dict(detr) if k[1] in heads
+    )  # as convert_state_dict lists them: "params/rotation_embed/layers_0/kernel", ...
+    assert fresh
+    meta = {"model": "TransPose", "kwargs": {}, "reinitialised": fresh}
+    convert.save_variables(tmp_path / "detr", detr, meta)
+    total = len(jax.tree.leaves(detr))
+    with pytest.raises(ConfigError, match=(
+        rf"init_detector=.*detr' fills {total - len(fresh)} of the detector network's {total} "
+        rf"tensors \({len(fresh)} more, of rotation_embed, translation_embed, were re-initialised "
+        r"by bin/convert-weights: model.json 'reinitialised'\), and config.train.steps=0 trains"
+    )):  # fmt: skip
+        load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh, complete=True)
+    with caplog.at_level(logging.INFO, logger="transpose_jax.pretrained"):
+        load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)
+    assert f"detector: {total - len(fresh)} of {total} tensors loaded" in caplog.text
+    assert f"({len(fresh)} more, of rotation_embed, translation_embed, were re-init" in caplog.text
+    convert.save_variables(tmp_path / "whole", detr, {"model": "TransPose", "kwargs": {}})
+    load_pretrained(state, {"detector": str(tmp_path / "whole")}, task, mesh, complete=True)

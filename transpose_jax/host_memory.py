@@ -32,6 +32,9 @@ M_TRIM_THRESHOLD = -1
 M_MMAP_MAX = -4
 #: ``M_TRIM_THRESHOLD`` value that turns trimming of the free heap top off (glibc's ``mallopt``).
 TRIM_OFF = -1
+#: glibc's default ``M_MMAP_MAX`` (``DEFAULT_MMAP_MAX`` in malloc.c), restored when the trim
+#: threshold is refused after it.
+MMAP_MAX_DEFAULT = 65536
 
 
 def keep_freed_memory() -> bool:
@@ -40,7 +43,9 @@ def keep_freed_memory() -> bool:
     Returns:
       True when both settings took effect; False when the process's C library has no glibc
       ``mallopt`` (macOS, Windows) or refused a setting (musl's ``mallopt`` does nothing), in which
-      case nothing changed.
+      case nothing changed: an ``M_MMAP_MAX`` taken before a refused ``M_TRIM_THRESHOLD`` is set
+      back to glibc's default (:data:`MMAP_MAX_DEFAULT`; ``mallopt`` cannot read a setting, so a
+      ``MALLOC_MMAP_MAX_`` from the environment is not restored).
     """
     try:
         mallopt = ctypes.CDLL(None).mallopt
@@ -53,7 +58,8 @@ def keep_freed_memory() -> bool:
         log.debug("host memory: mallopt(M_MMAP_MAX) refused; freed memory is handed back")
         return False
     if mallopt(M_TRIM_THRESHOLD, TRIM_OFF) != 1:
-        log.debug("host memory: mallopt(M_TRIM_THRESHOLD) refused")
+        mallopt(M_MMAP_MAX, MMAP_MAX_DEFAULT)
+        log.debug("host memory: mallopt(M_TRIM_THRESHOLD) refused; M_MMAP_MAX set back")
         return False
     log.info("host memory: freed buffers stay in the process for the next step (glibc mallopt)")
     return True

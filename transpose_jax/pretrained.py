@@ -210,6 +210,11 @@ def load_pretrained(
 ) -> TrainState:
     """Overwrite a fresh state's networks with pretrained ones.
 
+    The tensors a converted folder's ``model.json`` lists as ``reinitialised`` (heads
+    ``bin/convert-weights`` found missing or mis-shaped in the checkpoint, such as the pose
+    heads of a DETR) are copied (the fresh initialisation of its ``--seed``) but not counted as
+    loaded: the log names them, and ``complete`` refuses them.
+
     Args:
       state: from :func:`init_state`.
       paths: network name -> a training run's folder (the network of its newest checkpoint,
@@ -228,7 +233,7 @@ def load_pretrained(
         or another shape (its path, both shapes and the setting or ``bin/convert-weights`` flag
         to change), unreadable converted files, a run without that network or checkpoint,
         trained with other network settings or classes; with ``complete``, a network left
-        partly at its initialisation.
+        partly at its initialisation (re-initialised heads named).
     """
     from flax import traverse_util
 
@@ -258,7 +263,8 @@ def load_pretrained(
                 raise config_lib.ConfigError(f"{where}: {e}") from None
             _check_conversion_settings(path, meta, task.modules[name], name)
         prefix = ("backbone",) if meta.get("model") == "ResNet" else ()
-        loaded = 0
+        fresh = set(meta.get("reinitialised") or ())  # "params/rotation_embed/...": not loaded
+        loaded, reinitialised = 0, []
         for collection, target in (("params", params[name]), ("batch_stats", batch_stats[name])):
             flat_target = traverse_util.flatten_dict(target)
             for key, value in traverse_util.flatten_dict(variables.get(collection, {})).items():
@@ -278,17 +284,28 @@ def load_pretrained(
                         f"config: {_pretrained_hint(meta, task.modules[name], name, full)}"
                     )
                 flat_target[full] = np.asarray(value, np.float32)
-                loaded += 1
+                if "/".join((collection, *key)) in fresh:
+                    reinitialised.append(full[0])
+                else:
+                    loaded += 1
             unflat = traverse_util.unflatten_dict(flat_target)
             (params if collection == "params" else batch_stats)[name] = unflat
         total = len(jax.tree.leaves((params[name], batch_stats[name])))
+        heads = ", ".join(sorted(set(reinitialised)))
+        fresh_note = (
+            f" ({len(reinitialised)} more, of {heads}, were re-initialised by bin/convert-weights: "
+            "model.json 'reinitialised')"
+            if reinitialised
+            else ""
+        )
         if complete and loaded < total:
             raise config_lib.ConfigError(
                 f"config.train.init_{name}={path!r} fills {loaded} of the {name} network's "
-                f"{total} tensors, and config.train.steps=0 trains none: name a training run's "
-                "folder, or train the rest (train.steps >= 1)"
+                f"{total} tensors{fresh_note}, and config.train.steps=0 trains none: name a "
+                "training run's folder, or train the rest (train.steps >= 1)"
             )
-        log.info("%s: %d tensors loaded from %s (%s)", name, loaded, path, meta.get("model"))
+        log.info("%s: %d of %d tensors loaded from %s (%s)%s", name, loaded, total, path,
+                 meta.get("model"), fresh_note)  # fmt: skip
     sharding = NamedSharding(mesh, P())
     params, batch_stats = jax.device_put((params, batch_stats), sharding)
     return state.replace(params=params, batch_stats=batch_stats)
