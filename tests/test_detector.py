@@ -67,6 +67,9 @@ def test_parameter_names_and_pose_head_init(tiny):
         "rotation_embed", "translation_embed",
     ])  # fmt: skip
     assert params["query_embed"]["embedding"].shape == (5, 32)
+    # DETR's nn.Embedding draws N(0, 1); flax's default, 1/√d (0.18 here), left the queries
+    # almost alike and the decoder's output the same for each
+    assert 0.8 < float(np.std(params["query_embed"]["embedding"])) < 1.2
     assert params["class_embed"]["kernel"].shape == (32, 4)
     np.testing.assert_array_equal(params["rotation_embed"]["layers_2"]["bias"], [1, 0, 0, 0, 1, 0])
     np.testing.assert_array_equal(params["translation_embed"]["layers_2"]["bias"], [0, 0, 1])

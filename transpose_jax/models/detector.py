@@ -10,14 +10,16 @@ layer (the last gives the prediction, the others the auxiliary outputs):
 - ``rotation_embed``: 3-layer MLP → ``"6d"`` (Zhou et al. 2019; the paper's choice) through
   :func:`geometry.rot6d_to_matrix`, or ``"quaternion"`` through
   :func:`geometry.quaternion_to_matrix`; the output is always ``R [..., 3, 3]``. The last bias
-  starts at the identity rotation. With ``rotation_input="roi"`` (an option; the paper's head
+  is the identity rotation; the kernel's initial output moves the start off it (30–47° on
+  three seeds at d_model 256). With ``rotation_input="roi"`` (an option; the paper's head
   reads the query alone) its input is the query's output concatenated with
   :class:`RoIRotationFeatures` of the query's box. With ``rotation_frame="allocentric"`` (an
   option) the head's rotation is read relative to the ray through the box centre and turned into
   the camera frame (:func:`geometry.allocentric_to_egocentric`; needs ``K``);
 - ``translation_embed``: 3-layer MLP → ``t`` in metres (the paper's t2, eq. 13 fuses it with the
   depth-based t1). ``"xyz"`` (default) regresses ``t`` directly, K-free; the last bias starts at
-  ``(0, 0, 1)`` so initial predictions sit 1 m in front of the camera. ``"centre_depth"`` predicts
+  ``(0, 0, 1)``, 1 m in front of the camera, which the kernel's initial output moves by up to a
+  metre or so. ``"centre_depth"`` predicts
   the projected centre ``(u, v) = sigmoid(·) · (W, H)`` of the unpadded image (the box convention)
   and ``z = exp(·)`` (clipped to ``e^±6`` m), then back-projects with the image's intrinsics:
   it needs ``K [B, 3, 3]`` of the network input passed to ``__call__``, and the unpadded size,
@@ -25,8 +27,8 @@ layer (the last gives the prediction, the others the auxiliary outputs):
 
 Queries (``query_selection``):
 
-- ``"learned"`` (default; DETR and the paper): ``num_queries`` learned embeddings are the query
-  positions, the decoder input starts at 0;
+- ``"learned"`` (default; DETR and the paper): ``num_queries`` learned embeddings, initialised
+  N(0, 1) as DETR's, are the query positions, the decoder input starts at 0;
 - ``"encoder"`` (two-stage selection of Deformable DETR / Efficient DETR, for training from
   scratch on small data): every encoder token proposes a class (``enc_class_embed``) and a box,
   ``sigmoid(enc_bbox_embed(f) + logit(anchor))`` around its cell's anchor (:func:`token_anchors`),
@@ -300,9 +302,10 @@ class TransPose(nn.Module):
         f32 = jnp.float32
         extra: dict[str, Any] = {}
         if self.query_selection == "learned":
-            queries = nn.Embed(self.num_queries, self.d_model, name="query_embed")(
-                jnp.arange(self.num_queries)
-            )
+            queries = nn.Embed(  # N(0, 1) as torch's nn.Embedding (DETR), not flax's 1/√d
+                self.num_queries, self.d_model, embedding_init=nn.initializers.normal(1.0),
+                name="query_embed",
+            )(jnp.arange(self.num_queries))  # fmt: skip
             hs, _ = transformer(*tokens, queries.astype(dt), valid, train=train)  # [L, B, Q, d]
             box_logits = MLP(self.d_model, 4, 3, dtype=dt, name="bbox_embed")(hs).astype(f32)
         else:

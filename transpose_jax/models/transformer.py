@@ -80,7 +80,7 @@ class MultiHeadAttention(nn.Module):
         q = q.reshape(*q.shape[:2], h, dh)
         k = k.reshape(*k.shape[:2], h, dh)
         v = v.reshape(*v.shape[:2], h, dh)
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
         if valid is not None:
             logits = jnp.where(valid[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
         weights = jax.nn.softmax(logits, axis=-1)
