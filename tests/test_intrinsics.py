@@ -215,3 +215,36 @@ def test_integer_keyed_entries_of_a_yaml_file(tmp_path):
     dup = _intrinsics(tmp_path, {"1": {"cam_K": K.ravel().tolist()}, "01": {"cam_K": [0] * 9}})
     with pytest.raises(intrinsics.IntrinsicsError, match="two keys name image id 1"):
         intrinsics.load_intrinsics(dup, 1)
+
+
+def _camera_info_echo(k: str, d: str, stamp: int, distortion=(0.0, 0.0, 0.0, 0.0, 0.0)) -> str:
+    """A ``sensor_msgs/CameraInfo`` message as ``rostopic echo`` (ROS 1: ``K``, ``D``) or
+    ``ros2 topic echo`` (ROS 2: ``k``, ``d``) prints it, ``---`` after it."""
+    return (f"header:\n  stamp:\n    sec: {stamp}\n    nanosec: 0\n  frame_id: camera\n"
+            f"height: 48\nwidth: 64\ndistortion_model: plumb_bob\n{d}: {list(distortion)}\n"
+            f"{k}: {K.reshape(-1).tolist()}\nr: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]\n"
+            "---\n")  # fmt: skip
+
+
+@pytest.mark.parametrize("k, d", [("K", "D"), ("k", "d")], ids=["ros1", "ros2"])
+def test_load_intrinsics_reads_an_echoed_camera_info_message(tmp_path, k, d):
+    path = tmp_path / "camera_info.yaml"
+    path.write_text(_camera_info_echo(k, d, 1))
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path, image_hw=(48, 64)), K, rtol=1e-6)
+    with pytest.raises(intrinsics.IntrinsicsError, match="for 64x48 images"):
+        intrinsics.load_intrinsics(path, image_hw=(96, 128))
+    # two messages of a stream differ only in their time stamps: the same K
+    path.write_text(_camera_info_echo(k, d, 1) + _camera_info_echo(k, d, 2))
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path), K, rtol=1e-6)
+    # the ROS 2 lowercase distortion field is read, so a raw stream's is refused
+    path.write_text(_camera_info_echo(k, d, 1, distortion=(0.1, 0.0, 0.0, 0.0, 0.0)))
+    with pytest.raises(intrinsics.IntrinsicsError, match=f"field {d} holds non-zero lens"):
+        intrinsics.load_intrinsics(path)
+
+
+def test_load_intrinsics_refuses_differing_echoed_messages(tmp_path):
+    path = tmp_path / "camera_info.yaml"
+    other = _camera_info_echo("k", "d", 2).replace("width: 64", "width: 128")
+    path.write_text(_camera_info_echo("k", "d", 1) + other)
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"holds 2 YAML documents .* that differ"):
+        intrinsics.load_intrinsics(path)

@@ -1,6 +1,8 @@
 """Camera intrinsics files: the ``[3, 3]`` matrix K of ``bin/predict --intrinsics FILE``.
 
-JSON or YAML: a top-level ``K`` / ``cam_K``, ``fx, fy, cx, cy``, a ROS ``camera_info`` YAML, an
+JSON or YAML: a top-level ``K`` / ``cam_K``, ``fx, fy, cx, cy``, a ROS ``camera_info`` YAML (the
+calibration file, or a ``sensor_msgs/CameraInfo`` message as ``rostopic echo`` / ``ros2 topic echo``
+print it: ``K``, ``D`` in ROS 1, ``k``, ``d`` in ROS 2, ending in ``---``), an
 OpenCV ``cv::FileStorage`` YAML (``%YAML:1.0`` or ``!!opencv-matrix``: ``camera_matrix``,
 ``distortion_coefficients``, ``image_width`` / ``image_height``, as OpenCV's calibration sample
 writes them; read with ``cv2.FileStorage``), or a BOP ``scene_camera.json`` / ``camera.json``. The
@@ -31,7 +33,10 @@ class IntrinsicsError(DatasetError):
 
 #: Fields of an intrinsics file that hold lens distortion: OpenCV / ROS arrays and single terms.
 DISTORTION_FIELDS = ("distortion_coefficients", "dist_coeffs", "dist_coeff", "distortion", "dist",
-                     "D", "k1", "k2", "k3", "k4", "p1", "p2")  # fmt: skip
+                     "D", "d", "k1", "k2", "k3", "k4", "p1", "p2")  # fmt: skip
+
+#: Fields that hold the camera matrix, first match wins: ``k`` is a ROS 2 ``CameraInfo`` message's.
+MATRIX_FIELDS = ("K", "cam_K", "intrinsic_matrix", "camera_matrix", "k")
 
 
 def _matrix(value: Any, path: pathlib.Path, field: str) -> np.ndarray:
@@ -92,7 +97,7 @@ def _from_mapping(d: Any, path: pathlib.Path, where: str = "") -> np.ndarray | N
     if not isinstance(d, Mapping):
         return None
     K = None
-    for key in ("K", "cam_K", "intrinsic_matrix", "camera_matrix"):
+    for key in MATRIX_FIELDS:
         if key in d:
             value = d[key]
             if isinstance(value, Mapping):  # ROS camera_info / OpenCV YAML: {rows, cols, data}
@@ -170,13 +175,41 @@ def _read_opencv(path: pathlib.Path) -> Any:
         storage.release()
 
 
+def _read_yaml(text: str, path: pathlib.Path) -> Any:
+    """A YAML file's one document. A topic echo ends each message with ``---``, so a file may hold
+    several documents: the empty ones are dropped, and several messages must be equal (a
+    camera's intrinsics do not change while it streams).
+
+    Raises:
+      IntrinsicsError: messages that differ, naming how many the file holds.
+    """
+    import yaml
+
+    docs = [doc for doc in yaml.safe_load_all(text) if doc is not None]
+    if not docs:
+        return None
+
+    def body(doc: Any) -> Any:  # a message's header holds its time stamp
+        return {k: v for k, v in doc.items() if k != "header"} if isinstance(doc, Mapping) else doc
+
+    first = docs[0]
+    if any(body(doc) != body(first) for doc in docs[1:]):
+        raise IntrinsicsError(
+            f"{path}: holds {len(docs)} YAML documents (messages separated by ---) that differ "
+            "beyond their header; keep the one of the camera and resolution the images come "
+            "from (rostopic echo -n 1 / ros2 topic echo --once)"
+        )
+    return first
+
+
 def load_intrinsics(
     path: str | pathlib.Path, image_id: int | None = None, image_hw: tuple[int, int] | None = None
 ) -> np.ndarray:
     """Read a ``[3, 3]`` camera matrix from JSON or YAML.
 
     Accepted: a top-level ``K`` / ``cam_K`` (9 numbers, row-major, or 3x3), ``fx, fy, cx, cy``,
-    a ROS ``camera_info`` YAML (``camera_matrix: {data: [...]}``), an OpenCV ``cv::FileStorage``
+    a ROS ``camera_info`` YAML (``camera_matrix: {data: [...]}``, or an echoed ``CameraInfo``
+    message: ``K`` / ``k``, ``D`` / ``d``, ``width``, ``height``), an OpenCV ``cv::FileStorage``
     YAML (``camera_matrix: !!opencv-matrix``), or a BOP ``scene_camera.json``
     (``{"<im_id>": {"cam_K": [...]}}``, or a SIXD ``info.yml`` of the same entries under integer
     keys: the entry of ``image_id``, or its only entry). With
@@ -197,11 +230,11 @@ def load_intrinsics(
         if text.startswith("%YAML:") or "!!opencv-matrix" in text:  # PyYAML reads neither
             data = _read_opencv(path)
         elif path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
+            data = _read_yaml(text, path)
         else:
             data = json.loads(text)
+    except IntrinsicsError:
+        raise
     except Exception as e:  # cv2 raises SystemError with the cv2.error as its cause
         raise IntrinsicsError(f"{path}: cannot parse ({e.__cause__ or e})") from None
     K = _from_mapping(data, path)
