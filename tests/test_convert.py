@@ -13,8 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_position import torch_sine
 from test_resnet import make_torch_resnet, rel_err, torch_features
-from test_transformer import make_torch_layers, torch_sine
+from test_transformer import make_torch_layers
 
 from transpose_jax import convert
 from transpose_jax.models.detector import TransPose

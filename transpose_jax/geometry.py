@@ -84,7 +84,9 @@ def project(points: ArrayLike, K: ArrayLike) -> jnp.ndarray:
 
     Args:
       points: ``[..., 3]`` in the camera frame (metres, z > 0 in front of the camera).
-      K: ``[3, 3]`` intrinsics (or ``[..., 3, 3]`` broadcasting with ``points[..., None, :]``).
+      K: ``[3, 3]`` intrinsics, or ``[..., 3, 3]`` whose leading axes broadcast against all of
+        ``points.shape[:-1]``: for points ``[B, N, 3]`` with one K per image pass ``K[:, None]``
+        (``[B, 1, 3, 3]``); ``[B, 3, 3]`` would pair image b's K with point b.
     Returns:
       ``[..., 2]`` pixel coordinates ``u = (fx x + s y) / z + cx``, ``v = fy y / z + cy``
       (``s = K[0, 1]``, the skew).
@@ -103,7 +105,8 @@ def backproject(uv: ArrayLike, z: ArrayLike, K: ArrayLike) -> jnp.ndarray:
     Args:
       uv: ``[..., 2]`` pixel coordinates.
       z: ``[...]`` depth along the optical axis (metres).
-      K: ``[3, 3]`` intrinsics (or ``[..., 3, 3]``, broadcasting as in :func:`project`).
+      K: ``[3, 3]`` intrinsics, or ``[..., 3, 3]`` whose leading axes broadcast against
+        ``uv.shape[:-1]``, as in :func:`project` (``K[:, None]`` for ``[B, N, 2]`` pixels).
     Returns:
       ``[..., 3]`` camera-frame point ``(x, y, z)``: ``y = z (v - cy) / fy``,
       ``x = (z (u - cx) - s y) / fx`` (``s = K[0, 1]``; ``z (u - cx) / fx`` without skew).
