@@ -120,11 +120,15 @@ def test_reference_train_step_freezes_the_stem_and_layer1(pair):
     loss = step(tr.to_torch_batch(batch), tmodels)
     after = model.state_dict()
     assert np.isfinite(loss)
-    assert torch.equal(before["backbone.0.body.layer1.0.conv1.weight"], after[
-        "backbone.0.body.layer1.0.conv1.weight"])  # fmt: skip
-    assert not torch.equal(before["backbone.0.body.layer2.0.conv1.weight"], after[
-        "backbone.0.body.layer2.0.conv1.weight"])  # fmt: skip
-    assert not torch.equal(before["class_embed.weight"], after["class_embed.weight"])
+    # Every tensor of the stem (conv1, bn1) and of layer1 keeps its value, as the JAX side's
+    # frozen_patterns (test_resnet) keep theirs; the rest of the backbone and the heads train.
+    stem_and_layer1 = tuple(f"backbone.0.body.{name}." for name in ("conv1", "bn1", "layer1"))
+    frozen = [key for key in before if key.startswith(stem_and_layer1)]
+    assert {"backbone.0.body.conv1.weight", "backbone.0.body.layer1.2.conv3.weight"} <= set(frozen)
+    for key in frozen:
+        assert torch.equal(before[key], after[key]), key
+    for key in ("backbone.0.body.layer2.0.conv1.weight", "class_embed.weight"):
+        assert not torch.equal(before[key], after[key]), key
 
 
 def test_build_table_orders_units_and_checks_targets():

@@ -272,9 +272,14 @@ def test_parse_args_reports_bad_flags_in_one_line(capsys):
     tiny = str(CONFIGS[0].parent / "tiny.py")
     args, c = cfg.parse_args(parser, ["--config", tiny, "--workdir", "w", "--config.train.steps=3"])
     assert args.workdir == "w" and c.train.steps == 3
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exit_info:
         cfg.parse_args(parser, ["--config", tiny, "--workdir", "w", "--config.train.nope=3"])
-    assert "config.train.nope" in capsys.readouterr().err
+    assert exit_info.value.code == 2  # argparse's usage error, as for any bad flag
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    # after argparse's usage lines, the error is one line naming the key
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("train: error: ") and "config.train.nope" in last, err
 
 
 def test_run_config_round_trips_with_types(tmp_path):

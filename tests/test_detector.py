@@ -290,9 +290,10 @@ def test_roi_head_layout_follows_its_level_and_size(level, head, shapes):
     assert params["rotation_embed"]["layers_0"]["kernel"].shape == (64, 32)
 
 
-def test_roi_rotation_input_reads_the_box_features():
-    """The rotation depends on the RoI head's parameters and gets a gradient through them; the
-    other outputs do not depend on them (one level: the layouts above share this code path)."""
+def test_roi_rotation_input_reads_the_box_features(monkeypatch):
+    """The RoI head samples the boxes the decoder predicts, every layer's; the rotation depends on
+    the RoI head's parameters and gets a gradient through them; the other outputs do not depend on
+    them (one level: the layouts above share this code path)."""
     model = TransPose(**{**TINY, "rotation_input": "roi", "roi_level": "C2"})
     image = jnp.asarray(np.random.default_rng(2).normal(size=(2, 64, 64, 3)), jnp.float32)
     variables = jax.jit(model.init)(jax.random.key(0), image)
@@ -312,6 +313,22 @@ def test_roi_rotation_input_reads_the_box_features():
 
     grads = jax.jit(jax.grad(rotation_sum))(roi)
     assert float(jnp.abs(grads["conv_0"]["kernel"]).max()) > 0
+
+    # What roi_align is given (not jitted: the boxes are arrays): the predicted boxes of the final
+    # layer and of the auxiliary ones; a fixed or stale box would pass every check above.
+    sampled, roi_align = [], detector.roi_align
+
+    def recording(fmap, boxes, *rest):
+        sampled.append(np.asarray(boxes))
+        return roi_align(fmap, boxes, *rest)
+
+    monkeypatch.setattr(detector, "roi_align", recording)
+    eager = model.apply(variables, image)
+    (boxes,) = sampled
+    assert boxes.shape == (TINY["num_decoder_layers"], 2, TINY["num_queries"], 4)
+    np.testing.assert_array_equal(boxes[-1], eager["boxes"])
+    np.testing.assert_array_equal(boxes[:-1], eager["aux"]["boxes"])
+    np.testing.assert_allclose(eager["boxes"], out["boxes"], rtol=1e-5, atol=1e-6)
 
 
 def test_roi_coords_predicts_a_coordinate_map_the_rotation_reads():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
 import subprocess
@@ -336,7 +337,17 @@ def test_same_seed_same_bytes_via_cli(dataset, tmp_path):
     assert (other / name).read_bytes() != (dataset / name).read_bytes()
 
 
-def test_help_documents_every_flag(capsys):
+def test_help_documents_every_flag(capsys, monkeypatch):
+    """--help names every flag of bin/make-dataset with a description. argparse lists a flag in
+    the usage line whether or not it has a help text, so the parser's own actions are read too:
+    each flag, the ones added later included, must carry one."""
+    parsers, parse_args = [], argparse.ArgumentParser.parse_args
+
+    def recording(self, *args, **kwargs):
+        parsers.append(self)
+        return parse_args(self, *args, **kwargs)
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", recording)
     with pytest.raises(SystemExit) as exit_info:
         synthetic.main(["--help"])
     assert exit_info.value.code == 0
@@ -345,8 +356,12 @@ def test_help_documents_every_flag(capsys):
              "--split-fractions", "--images-per-scene", "--rgb-noise", "--depth-noise", "--workers",
              "--textures", "--poses", "--cues", "--force", "--preview", "--preview-split",
              "--preview-count", "--no-progress", "--verbosity"]  # fmt: skip
-    for flag in flags:
-        assert flag in text
+    (parser,) = parsers
+    assert set(flags) <= {flag for action in parser._actions for flag in action.option_strings}
+    for action in parser._actions:
+        for flag in action.option_strings:
+            assert flag in text, flag
+        assert action.help and action.help != argparse.SUPPRESS, action.option_strings
 
 
 def test_model_textures_change_only_the_colours(dataset, tmp_path):
