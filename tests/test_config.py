@@ -10,6 +10,7 @@ import pytest
 from transpose_jax import config as cfg
 
 CONFIGS = sorted((pathlib.Path(__file__).resolve().parents[1] / "configs").glob("*.py"))
+TINY = CONFIGS[0].parent / "tiny.py"
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
@@ -360,3 +361,126 @@ def test_run_config_errors_name_the_file(tmp_path):
     (tmp_path / "config.json").write_text('{"train": {"no_such_key": 1}}')
     with pytest.raises(cfg.ConfigError, match=r"config\.train\.no_such_key"):
         cfg.load_run_config(tmp_path)
+
+
+# ------------------------------------------ values that used to fail later, deep in a step
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        # losses.detection_loss raised inside the first jitted step
+        ("matcher.backend=hungarian", r"config.matcher.backend='hungarian': must be one of 'sci"),
+        ("matcher.cost_class=1e400", r"config.matcher.cost_class=inf: must be a cost weight ≥ 0"),
+        # silently accepted: the matching then prefers the worse boxes
+        ("matcher.cost_giou=-1", r"config.matcher.cost_giou=-1.0: must be a cost weight ≥ 0"),
+        ("matcher.cost_pose=-5", r"config.matcher.cost_pose=-5.0: must be a cost weight ≥ 0"),
+        # silently accepted: a negative eos_coef zeroes the class loss, the others ascend it
+        ("loss.eos_coef=-1", r"config.loss.eos_coef=-1.0: must be a number ≥ 0, finite"),
+        ("loss.rot_weight=-1", r"config.loss.rot_weight=-1.0: must be a number ≥ 0, finite"),
+        ("loss.sigma_giou=-2", r"config.loss.sigma_giou=-2.0: must be a number ≥ 0, finite"),
+        # a non-finite loss at the first step
+        ("loss.eos_coef=1e400", r"config.loss.eos_coef=inf: must be a number ≥ 0, finite"),
+        ("loss.sigma_l1=1e400", r"config.loss.sigma_l1=inf: must be a number ≥ 0, finite"),
+        ("loss.weights.pose=1e400", r"config.loss.weights.pose=inf: must be a finite weight ≥ 0"),
+        ("loss.weights.pose=-1", r"config.loss.weights.pose=-1.0: must be a finite weight ≥ 0"),
+        # a new term's weight has no default to type it: a TypeError inside the jitted step
+        ("loss.weights.rot_matrix=abc", r"config.loss.weights.rot_matrix='abc': must be a fin"),
+        ("loss.weights.rot_matrix=(1, 2)", r"config.loss.weights.rot_matrix=\(1, 2\): must be"),
+        ("loss.weights.rot_matrix=True", r"config.loss.weights.rot_matrix=True: must be a fin"),
+        # ValueError in position.sine_position_encoding at the detector's first trace
+        ("model.d_model=30", r"config.model.d_model=30: must be a multiple of 4"),
+        # ValueError in the ResNet at build_task's first trace
+        (
+            "data.image_size=(16, 16)",
+            r"config.data.image_size=\(16, 16\): H and W must be ≥ 32, the output stride of the "
+            r"detector and depth networks' backbone \(config.train.stage='both'\)",
+        ),
+        # synthetic.ensure: a ValueError naming "image_size", or a ZeroDivisionError
+        ("data.render_size=(4, 4)", r"config.data.render_size=\(4, 4\): must be \(H, W\): two i"),
+        ("data.num_images=(0, 0, 0)", r"config.data.num_images=\(0, 0, 0\): must be .* train ≥ 1"),
+        ("data.num_images=(0, 2, 2)", r"config.data.num_images=\(0, 2, 2\): must be .* train ≥ 1"),
+        ("data.objects_per_image=(3, 1)", r"config.data.objects_per_image=\(3, 1\): .*min ≤ max"),
+        ("data.objects_per_image=(-1, 2)", r"config.data.objects_per_image=\(-1, 2\): .*0 ≤ min"),
+        (
+            "data.objects_per_image=(1, 6)",
+            r"config.data.objects_per_image=\(1, 6\): at most 5 objects per image, the classes "
+            r"of config.data.preset='fruit'",
+        ),
+        # TypeErrors inside the BOP and KITTI readers, the regex module, pathlib
+        ("data.image_ids=5", r"config.data.image_ids=5: must be None, a list of \(scene_id, im_"),
+        ("data.split_files.val=5", r"config.data.split_files=\{'val': 5\}: must be split name"),
+        ("data.depth_root=5", r"config.data.depth_root=5: must be None or a folder path"),
+        ("optimizer.backbone_patterns=(1,)", r"config.optimizer.backbone_patterns=\(1,\): must"),
+        ("optimizer.frozen_patterns=(1,)", r"config.optimizer.frozen_patterns=\(1,\): must be"),
+        # '' is the current folder: a synthetic dataset would be generated there
+        ("data.root=", r"config.data.root='': must be a folder path \(not empty\)"),
+    ],
+)
+def test_values_that_failed_late_are_refused_at_load(override, message, tmp_path):
+    with pytest.raises(cfg.ConfigError, match=message):
+        cfg.load_config(TINY, [override])
+    (tmp_path / "config.json").write_text(cfg.load_config(TINY).to_json())
+    with pytest.raises(cfg.ConfigError, match=message):
+        cfg.load_run_config(tmp_path, [override])
+
+
+def test_every_loss_weight_or_matching_cost_zero_is_refused_where_the_detector_trains():
+    zero_loss = ["loss.weights.class=0", "loss.weights.patch=0", "loss.weights.pose=0"]
+    zero_cost = ["matcher.cost_class=0", "matcher.cost_bbox=0", "matcher.cost_giou=0"]
+    with pytest.raises(cfg.ConfigError, match=r"config.loss.weights=.*: no weight above 0"):
+        cfg.load_config(TINY, zero_loss)
+    with pytest.raises(cfg.ConfigError, match=r"config.matcher: cost_class, .* are all 0"):
+        cfg.load_config(TINY, zero_cost)
+    # a depth-only run reads neither section
+    c = cfg.load_config(TINY, [*zero_loss, *zero_cost, "train.stage=depth"])
+    assert not any(c.loss.weights.values())
+    # one cost is enough, as is one term
+    assert cfg.load_config(TINY, zero_cost[:2]).matcher.cost_giou == 2.0
+    assert cfg.load_config(TINY, zero_loss[:2]).loss.weights.pose == 0.05
+
+
+def test_values_next_to_the_refused_ones_still_load():
+    c = cfg.load_config(
+        TINY,
+        ["matcher.backend=jax", "matcher.cost_pose=0.5", "loss.eos_coef=0",
+         "loss.weights.rot_matrix=0.01", "data.render_size=(8, 8)", "data.num_images=(1, 0, 0)",
+         "data.objects_per_image=(0, 5)", "data.image_ids=((1, 0), (1, 3))",
+         "data.split_files.val=all", "data.split_files.test=('000001', '000002')",
+         "data.depth_root=/kitti/depth", "optimizer.frozen_patterns=()", "model.d_model=36",
+         "model.num_heads=2"],
+    )  # fmt: skip
+    assert c.matcher.backend == "jax" and c.loss.weights.rot_matrix == 0.01
+    assert c.data.split_files.to_dict() == {"val": "all", "test": ("000001", "000002")}
+    assert cfg.load_config(TINY, ["data.image_ids=test_targets_bop19.json"]).data.image_ids
+    # the image only has to cover the stride of the networks the stage runs
+    dc5 = ["train.stage=detector", "model.dilation=True"]
+    assert cfg.load_config(TINY, [*dc5, "data.image_size=(16, 16)"]).data.image_size == (16, 16)
+    with pytest.raises(cfg.ConfigError, match=r"≥ 16, the output stride of the detector netw"):
+        cfg.load_config(TINY, [*dc5, "data.image_size=(8, 8)"])
+    with pytest.raises(cfg.ConfigError, match=r"≥ 32, the output stride of the depth network's"):
+        cfg.load_config(TINY, ["train.stage=depth", "data.image_size=(16, 16)"])
+    ycbv = cfg.load_config(TINY, ["data.preset=ycbv", "data.objects_per_image=(1, 21)"])
+    assert ycbv.data.objects_per_image == (1, 21)
+
+
+def test_an_error_inside_a_config_file_names_the_file_and_line(tmp_path, capsys):
+    """A value of the wrong type for its key (ml_collections' TypeError), a syntax error or any
+    other exception of ``get_config()`` is a ConfigError naming the file and the line, so the
+    entry points print it as one line and exit 2 instead of a traceback."""
+    typed = tmp_path / "typed.py"
+    typed.write_text(
+        "from transpose_jax.config import default_config\n\n\ndef get_config():\n"
+        "    c = default_config()\n    c.data.batch_size = 8.0\n    return c\n"
+    )
+    with pytest.raises(cfg.ConfigError, match=rf"{typed}:6: TypeError: .*'batch_size'"):
+        cfg.load_config(typed)
+    broken = tmp_path / "broken.py"
+    broken.write_text("def get_config(:\n")
+    with pytest.raises(cfg.ConfigError, match=rf"{broken}:1: SyntaxError: "):
+        cfg.load_config(broken)
+    parser = argparse.ArgumentParser(prog="train")
+    cfg.add_arguments(parser)
+    with pytest.raises(SystemExit) as exit_info:
+        cfg.parse_args(parser, ["--config", str(typed), "--workdir", str(tmp_path / "w")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"train: error: {typed}:6: TypeError:" in err and "Traceback" not in err

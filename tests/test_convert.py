@@ -329,6 +329,9 @@ def test_cli_refuses_bad_detr_flags_in_one_line(tmp_path, capsys, torch_detr):
         assert f"argument {flag}: must be an integer >= 1, got '{value}'" in line, line
     line = _cli_error(capsys, tmp_path / "detr.pth", out, "--dropout", "1.5")
     assert "argument --dropout: must be a number in [0, 1), got '1.5'" in line
+    for value in ("-1", str(2**63)):  # 2**63 was an OverflowError traceback from the init key
+        line = _cli_error(capsys, tmp_path / "detr.pth", out, "--seed", value)
+        assert f"argument --seed: must be an integer in [0, 2**63), got '{value}'" in line, line
     assert not out.exists()
     with pytest.raises(convert.ConversionError, match=r"--num-queries 0: must be >= 1"):
         convert.convert_detr(detr_state(torch_detr), num_queries=0)

@@ -172,3 +172,12 @@ def test_clipping_is_per_network():
     u2, _ = tx.update(g_big, tx.init(params), params)
     for a, b in zip(jax.tree.leaves(u1["detector"]), jax.tree.leaves(u2["detector"]), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_patterns_that_freeze_a_whole_network_are_refused():
+    """``frozen_patterns=(".",)`` froze every parameter: the run trained nothing, silently."""
+    with pytest.raises(ConfigError, match=r"freeze every parameter of the depth network"):
+        optim.make_optimizer({**CFG, "frozen_patterns": ("backbone/", "^depth/")}, _params(), 10)
+    optim.make_optimizer(
+        {**CFG, "frozen_patterns": ("backbone/",)}, _params(), 10
+    )  # the rest trains

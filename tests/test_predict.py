@@ -231,6 +231,19 @@ def test_score_threshold_outside_0_1_is_refused(tmp_path, capsys, value):
     assert f"--score-threshold {value}: must lie in [0, 1]" in capsys.readouterr().err
 
 
+def test_negative_max_frames_is_refused(tmp_path, capsys):
+    """``--max-frames -3`` ran the video to its end, as 0 asks."""
+    argv = ["--config", str(pathlib.Path(__file__).parents[1] / "configs" / "tiny.py"),
+            "--workdir", str(tmp_path / "run"), "--video", str(tmp_path / "v.mp4"),
+            "--intrinsics", str(tmp_path / "cam.json"), "--out", str(tmp_path / "out"),
+            "--max-frames", "-3"]  # fmt: skip
+    with pytest.raises(SystemExit) as e:
+        predict.main(argv)
+    assert e.value.code == 2
+    assert "--max-frames -3: must be ≥ 0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_top_k_below_one_is_refused():
     """``top_k=-1`` kept all but the last query (``order[:, :-1]``)."""
     with pytest.raises(ValueError, match=r"top_k must be an int >= 1 or None, got -1"):

@@ -565,6 +565,24 @@ def test_bin_train_refuses_a_bad_config_in_one_line(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--num-processes", "0"], "--num-processes 0: must be ≥ 1"),
+        (["--num-processes", "2", "--process-id", "2"], "--process-id 2: must lie in 0..N-1"),
+        (["--process-id", "-1"], "--process-id -1: must lie in 0..N-1"),
+    ],
+)
+def test_bad_multi_host_flags_are_one_line(tmp_path, capsys, flags, message):
+    """They reached jax.distributed.initialize, whose ValueError was a traceback."""
+    argv = ["--config", str(REPO / "configs" / "tiny.py"), "--workdir", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as e:
+        train_lib.main([*argv, *flags])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not (tmp_path / "run").exists()
+
+
 def test_class_count_and_object_count_against_the_model(tiny, tmp_path):
     config, task = tiny
 

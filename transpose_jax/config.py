@@ -28,6 +28,7 @@ import inspect
 import json
 import math
 import pathlib
+import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -198,10 +199,15 @@ def load_config(
     spec = importlib.util.spec_from_file_location(f"_transpose_config_{path.stem}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-        raise ConfigError(f"{path}: defines no get_config()")
-    config = module.get_config()
+    try:
+        spec.loader.exec_module(module)
+        if not hasattr(module, "get_config"):
+            raise ConfigError(f"{path}: defines no get_config()")
+        config = module.get_config()
+    except ConfigError:
+        raise
+    except Exception as e:  # a syntax error, a value of the wrong type for its key (TypeError)
+        raise ConfigError(f"{_file_line(path, e)}: {type(e).__name__}: {e}") from e
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not ConfigDict")
     _check_keys(config, default_config(), path)
@@ -245,6 +251,19 @@ def load_run_config(
     return config
 
 
+def _file_line(path: pathlib.Path, error: BaseException) -> str:
+    """``path:line`` of the config file's line that raised ``error`` (``path`` alone if none)."""
+    target = path.resolve()
+    line = None
+    if isinstance(error, SyntaxError) and error.filename:
+        if pathlib.Path(error.filename).resolve() == target:
+            line = error.lineno
+    for frame in traceback.extract_tb(error.__traceback__):
+        if pathlib.Path(frame.filename).resolve() == target:
+            line = frame.lineno  # the innermost of the file's own frames
+    return f"{path}:{line}" if line else str(path)
+
+
 def _ints(value: Any, n: int | None = None) -> bool:
     return (
         isinstance(value, list | tuple)
@@ -260,6 +279,15 @@ def _number(value: Any) -> bool:
 def _finite(value: Any) -> bool:
     """A number that is neither inf nor NaN (``1e400`` parses to inf)."""
     return _number(value) and math.isfinite(value)
+
+
+def _frames(value: Any) -> bool:
+    """A ``data.split_files`` entry: a list file's path (or ``'all'``), or the frames listed."""
+    return (isinstance(value, str) and value != "") or isinstance(value, list | tuple)
+
+
+def _strings(value: Any) -> bool:
+    return isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
 
 
 def _augment(value: Any) -> bool:
@@ -281,11 +309,13 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         "the input exactly, as the refinement's eq. 9 scaling and the depth metrics assume)",
         lambda v: _ints(v, 2) and min(v) > 0 and not (v[0] % 4 or v[1] % 4),
     ),
-    "data.render_size": ("(H, W): two positive ints", lambda v: _ints(v, 2) and min(v) > 0),
+    # the synthetic generator's smallest image (data/synthetic.py)
+    "data.render_size": ("(H, W): two ints ≥ 8", lambda v: _ints(v, 2) and min(v) >= 8),
     "data.num_images": (
-        "(train, val, test): three ints ≥ 0",
-        lambda v: _ints(v, 3) and min(v) >= 0,
+        "(train, val, test): three ints ≥ 0, train ≥ 1",
+        lambda v: _ints(v, 3) and min(v) >= 0 and v[0] >= 1,
     ),
+    "data.root": ("a folder path (not empty)", lambda v: isinstance(v, str) and v.strip() != ""),
     "data.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
     "data.splits": (
         "(train, val, test): three split names (a dataset without a test split may name its "
@@ -324,7 +354,22 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
             or (isinstance(v, list | tuple) and all(isinstance(x, str) for x in v))
         ),
     ),
-    "data.objects_per_image": ("None or (min, max): two ints", lambda v: v is None or _ints(v, 2)),
+    "data.objects_per_image": (
+        "None or (min, max): two ints, 0 ≤ min ≤ max",
+        lambda v: v is None or (_ints(v, 2) and 0 <= v[0] <= v[1]),
+    ),
+    "data.image_ids": (
+        "None, a list of (scene_id, im_id) pairs, or the path of a BOP targets JSON",
+        lambda v: v is None or (isinstance(v, str) and v != "") or isinstance(v, list | tuple),
+    ),
+    "data.split_files": (
+        "split name -> a frame list file (or 'all', kitti) or a list of frames",
+        lambda v: hasattr(v, "items") and all(_frames(x) for x in v.values()),
+    ),
+    "data.depth_root": (
+        "None or a folder path",
+        lambda v: v is None or (isinstance(v, str) and v.strip() != ""),
+    ),
     "data.images_per_scene": ("None or an int ≥ 1", lambda v: v is None or (_ints([v]) and v >= 1)),
     "data.rgb_noise": (
         "None or a number ≥ 0, finite",
@@ -368,11 +413,31 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: _finite(v) and v >= 0,
     ),
     "optimizer.backbone_lr_mult": ("a number ≥ 0, finite", lambda v: _finite(v) and v >= 0),
+    "optimizer.backbone_patterns": ("a list of regexes (strings)", lambda v: _strings(v)),
+    "optimizer.frozen_patterns": ("a list of regexes (strings)", lambda v: _strings(v)),
     "optimizer.decay_factor": ("a number > 0, finite", lambda v: _finite(v) and v > 0),
     "optimizer.decay_at": (
         "a fraction of train.steps in (0, 1)",
         lambda v: _number(v) and 0 < v < 1,
     ),
+    # the sine position encoding gives each image axis d_model / 2 features in sin/cos pairs
+    "model.d_model": (
+        "a multiple of 4 (the position encoding's d_model / 2 features per image axis come in "
+        "sine-cosine pairs)",
+        lambda v: _ints([v]) and v % 4 == 0,
+    ),
+    # matching.match_cost: a negative weight prefers the worse match; NaN or inf fails at the
+    # first step, inside jit
+    **{
+        f"matcher.{name}": ("a cost weight ≥ 0, finite", lambda v: _finite(v) and v >= 0)
+        for name in ("cost_class", "cost_bbox", "cost_giou", "cost_pose")
+    },
+    # losses.detection_loss's options: negative weighs a term's gradient the wrong way (a negative
+    # eos_coef zeroes the class loss), inf makes the first step's loss non-finite
+    **{
+        f"loss.{name}": ("a number ≥ 0, finite", lambda v: _finite(v) and v >= 0)
+        for name in ("eos_coef", "sigma_giou", "sigma_l1", "rot_weight")
+    },
     "refine.window": (
         "an odd number of pixels ≥ 1 (the window is centred)",
         lambda v: _ints([v]) and v >= 1 and v % 2 == 1,
@@ -400,6 +465,7 @@ CHOICES: dict[str, tuple[str, str, bool]] = {
     "data.symmetric": ("transpose_jax.data.ycbv", "SYMMETRIC_SETS", False),
     "data.depth_source": ("transpose_jax.data.kitti", "SOURCES", True),
     "optimizer.schedule": ("transpose_jax.optim", "SCHEDULES", False),
+    "matcher.backend": ("transpose_jax.matching", "BACKENDS", False),
 }
 
 
@@ -433,6 +499,8 @@ def check_values(config: ml_collections.ConfigDict) -> None:
         if not ok(value):
             shown = value.to_dict() if isinstance(value, ml_collections.ConfigDict) else value
             raise ConfigError(f"config.{key}={shown!r}: must be {what}")
+    _check_detector_losses(config)
+    _check_data_sizes(config)
     from transpose_jax import depth_losses
 
     try:
@@ -447,6 +515,78 @@ def check_values(config: ml_collections.ConfigDict) -> None:
                 f"config.loss.weights.coords={config.loss.weights.coords}: the dense coordinate "
                 f"loss needs {', '.join(f'--config.{k}={needed[k]!r}' for k in wrong)} (the "
                 "RoI head's coordinate output and the per-pixel object map it is compared with)"
+            )
+
+
+def _stage_networks(config: ml_collections.ConfigDict) -> tuple[str, ...]:
+    """The networks ``config.train.stage`` trains (none for an unknown stage, which
+    ``train.build_task`` names)."""
+    from transpose_jax.train import STAGES
+
+    return STAGES.get(config.train.stage, ())
+
+
+def _check_detector_losses(config: ml_collections.ConfigDict) -> None:
+    """Each ``config.loss.weights`` value a finite number ≥ 0 (the section takes the user's own
+    term names, so no default types them); for a stage that trains the detector, not every loss
+    weight nor every matching cost 0 (a constant loss, an arbitrary matching)."""
+    weights = config.loss.weights
+    for name, weight in weights.items():
+        if not (_finite(weight) and weight >= 0):
+            shown = weight.to_dict() if isinstance(weight, ml_collections.ConfigDict) else weight
+            raise ConfigError(
+                f"config.loss.weights.{name}={shown!r}: must be a finite weight ≥ 0 (a number; "
+                "a negative one ascends its term's gradient)"
+            )
+    if "detector" not in _stage_networks(config):
+        return
+    if not any(weights.values()):
+        raise ConfigError(
+            f"config.loss.weights={weights.to_dict()!r}: no weight above 0, so the detector's "
+            "loss would be constant and train nothing"
+        )
+    from transpose_jax.matching import COST_WEIGHT_KEYS
+
+    if not any(config.matcher[k] for k in COST_WEIGHT_KEYS):
+        raise ConfigError(
+            f"config.matcher: {', '.join(COST_WEIGHT_KEYS)} are all 0: the Hungarian matching "
+            "would pair queries and objects arbitrarily"
+        )
+
+
+def _check_data_sizes(config: ml_collections.ConfigDict) -> None:
+    """``data.image_size`` no smaller than the output stride of the backbones the stage runs
+    (the ResNet refuses a smaller image inside the networks' first trace), and a synthetic
+    dataset's ``data.objects_per_image`` within its preset's classes (each object of an image
+    is a distinct class)."""
+    from transpose_jax.models.resnet import output_stride
+
+    networks = _stage_networks(config)
+    strides = {}
+    if "detector" in networks:
+        strides["detector"] = output_stride(bool(config.model.dilation))
+    if "depth" in networks:
+        strides["depth"] = output_stride(False)
+    size = tuple(config.data.image_size)
+    if strides and min(size) < max(strides.values()):
+        stride = max(strides.values())
+        names = [n for n, s in strides.items() if s == stride]
+        whose = " and ".join(names) + (" networks'" if names[1:] else " network's") + " backbone"
+        raise ConfigError(
+            f"config.data.image_size={size!r}: H and W must be ≥ {stride}, the output stride "
+            f"of the {whose} (config.train.stage={config.train.stage!r})"
+        )
+    counts = config.data.objects_per_image
+    if config.data.dataset == "synthetic" and counts is not None:
+        from transpose_jax.data import meshes
+
+        classes = {"fruit": meshes.FRUIT_CLASSES, "ycbv": meshes.YCBV_CLASSES}
+        preset = config.data.preset
+        if preset in classes and counts[1] > len(classes[preset]):
+            raise ConfigError(
+                f"config.data.objects_per_image={tuple(counts)!r}: at most {len(classes[preset])} "
+                f"objects per image, the classes of config.data.preset={preset!r} (each object "
+                "of an image is a distinct class)"
             )
 
 

@@ -422,6 +422,17 @@ def _dropout(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    """argparse type of ``--seed``: an integer in [0, 2**63), as ``config.train.seed``."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**63), got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``bin/convert-weights`` command line."""
     p = argparse.ArgumentParser(
@@ -465,7 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--translation", choices=TRANSLATIONS, default="xyz",
         help="DETR: translation head of the target, freshly initialised (default: xyz)",
     )  # fmt: skip
-    p.add_argument("--seed", type=int, default=0, help="seed of re-initialised heads (default: 0)")
+    p.add_argument(
+        "--seed", type=_seed, default=0, help="seed of re-initialised heads (default: 0)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
     p.add_argument(
         "--verbosity", choices=("debug", "info", "warning", "error"), default="info",

@@ -198,6 +198,13 @@ def make_optimizer(
         backbone_patterns=tuple(cfg["backbone_patterns"]),
         frozen_patterns=tuple(cfg["frozen_patterns"]),
     )
+    for network, tree in labels.items():
+        if all(lab == "frozen" for lab in jax.tree.leaves(tree)):
+            raise ConfigError(
+                f"config.optimizer.frozen_patterns={list(cfg['frozen_patterns'])!r} freeze every "
+                f"parameter of the {network} network, which would then not train at all; narrow "
+                "the patterns (or train another config.train.stage)"
+            )
     schedule = learning_rate_schedule(cfg, total_steps)
     mult = float(cfg["backbone_lr_mult"])
     wd = float(cfg["weight_decay"])

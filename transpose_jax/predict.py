@@ -422,6 +422,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logs.setup_logging(args.verbosity)
     if not 0.0 <= args.score_threshold <= 1.0:  # NaN too: nothing scores below it
         parser.error(f"--score-threshold {args.score_threshold}: must lie in [0, 1]")
+    if args.max_frames < 0:
+        parser.error(f"--max-frames {args.max_frames}: must be ≥ 0 (0 = until the video ends)")
     out_dir = pathlib.Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         parser.error(f"--out {args.out}: exists and is not a folder; give an output folder")

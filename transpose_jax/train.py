@@ -1106,6 +1106,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args, config = config_lib.parse_args(parser, argv)
     explicit = (args.coordinator_address, args.num_processes, args.process_id)
+    if args.num_processes is not None and args.num_processes < 1:
+        parser.error(f"--num-processes {args.num_processes}: must be ≥ 1")
+    if args.process_id is not None and not (
+        0 <= args.process_id < (args.num_processes if args.num_processes is not None else 2**31)
+    ):
+        parser.error(
+            f"--process-id {args.process_id}: must lie in 0..N-1 for --num-processes N "
+            f"({args.num_processes})"
+        )
     if args.distributed or any(x is not None for x in explicit):
         jax.distributed.initialize(
             coordinator_address=args.coordinator_address,
