@@ -143,26 +143,35 @@ def test_unresize_depth_returns_a_prediction_to_the_camera_image(mode, hw):
 
 
 def test_objects_outside_the_crop_window_are_left_out_with_a_warning(caplog, monkeypatch):
-    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "warned": False})
+    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "next": 1})
     rec = _record(0, n=3, hw=(60, 240))  # cropped to its middle third: columns 80-159
     # left edge (out); centre (in); across the window's left border (clipped to it)
     rec["boxes"] = np.array([[2.0, 10, 30, 40], [110, 10, 130, 40], [70, 5, 100, 50]])
     with caplog.at_level(logging.DEBUG, logger="transpose_jax.data.pipeline"):
         out, _ = resize(rec, (60, 80), "crop")
-        resize(rec, (60, 80), "crop")
+        for _ in range(4):
+            resize(rec, (60, 80), "crop")
     assert len(out["boxes"]) == len(out["labels"]) == 2
     np.testing.assert_allclose(out["boxes"], [[30, 10, 50, 40], [0, 5, 20, 50]])
     np.testing.assert_array_equal(out["labels"], rec["labels"][1:])
     levels = [r.levelno for r in caplog.records if "outside the crop window" in r.message]
-    assert levels == [logging.WARNING, logging.DEBUG]  # once loud, then quiet
-    assert "2 so far" in caplog.records[-1].message
+    # loud whenever the running count reaches a power of two (1, 2, 4), quiet in between: the
+    # total stays in the log (it was warned once, the rest at debug level)
+    assert levels == [
+        logging.WARNING,
+        logging.WARNING,
+        logging.DEBUG,
+        logging.WARNING,
+        logging.DEBUG,
+    ]
+    assert "4 so far in this process, warned again at 8" in caplog.records[3].message
 
 
 def test_fit_keeps_objects_at_the_image_border(caplog, monkeypatch):
     """Downscaled 640 -> 80, a box whose pixels lie in the image's last (or first) columns
     was dropped as "outside the crop window" under data.resize_mode='fit': its pixel centres
     map past the last cell's centre, though its pixels' area overlaps the last cell."""
-    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "warned": False})
+    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "next": 1})
     rec = _record(0, n=3, hw=(480, 640))
     rec["boxes"] = np.array([[636.0, 100, 639, 300], [0, 100, 2, 300], [300, 100, 400, 300]])
     with caplog.at_level(logging.DEBUG, logger="transpose_jax.data.pipeline"):

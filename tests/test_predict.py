@@ -102,6 +102,24 @@ def test_outputs_of_inputs_sharing_a_stem_keep_apart(tmp_path):
     assert predict.output_names(paths) == ["000048_rgb_000001", "000049_rgb_000001",
                                            "000049_rgb_000002"]  # fmt: skip
     assert predict.output_names(paths[1:]) == ["000001", "000002"]  # stems already unique
+    # a.png beside a.jpg: the same stem and folder, so the second overwrote the first's outputs
+    pair = [tmp_path / "a.png", tmp_path / "a.jpg", tmp_path / "b.png"]
+    assert predict.output_names(pair) == ["a_png", "a_jpg", "b_png"]
+    with pytest.raises(ValueError, match=r"--input lists 1 image\(s\) twice, e.g. .*a\.png"):
+        predict.output_names([tmp_path / "a.png", tmp_path / "a.png"])
+
+
+def test_resize_note_says_what_a_crop_leaves_unseen():
+    assert predict._resize_note((60, 80), (60, 80)) == ""
+    assert predict._resize_note((375, 1242), (352, 640), "fit") == (
+        "resized from 1242x375 to fit 640x352; K adjusted"
+    )
+    # scaled by 352/375 to 1166 columns, the centre 640 kept (263-903): source columns 280-962
+    note = predict._resize_note((375, 1242), (352, 640), "crop")
+    assert (
+        "centre-cropped (data.resize_mode='crop'): only source columns 280-962 and rows 0-375"
+        in note
+    )
 
 
 @pytest.mark.parametrize("mode", ["fit", "crop"])
@@ -281,7 +299,7 @@ def test_cli_writes_strict_json_and_image_sized_pictures_or_stops_on_nan(
         return
     assert code == 0
     record = json.loads((out / "im.json").read_text(), parse_constant=_refuse)
-    assert len(record["detections"]) == 3
+    assert len(record["detections"]) == 3 and record["score_threshold"] == 0.0
     for suffix in ("_overlay.png", "_depth.png"):
         assert cv2.imread(str(out / f"im{suffix}")).shape == (37, 91, 3), suffix
 

@@ -307,14 +307,27 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
 def output_names(paths: Sequence[pathlib.Path]) -> list[str]:
     """The name each input's outputs take (``<name>.json``, ``_overlay.png``, ``_depth.png``):
     its stem, or where stems repeat (``000001.png`` of several BOP scenes) its path below the
-    inputs' common folder, joined with ``_`` (``000048_rgb_000001``), so no output overwrites
-    another."""
+    inputs' common folder, joined with ``_`` (``000048_rgb_000001``), and where that repeats too
+    (``a.png`` beside ``a.jpg``) with its suffix kept (``a_png``), so no output overwrites another.
+
+    Raises:
+      ValueError: an image listed twice (its outputs would be written twice).
+    """
     stems = [p.stem for p in paths]
     if len(set(stems)) == len(stems):
         return stems
     resolved = [p.absolute() for p in paths]
+    twice = sorted({str(p) for p in resolved if resolved.count(p) > 1})
+    if twice:
+        raise ValueError(f"--input lists {len(twice)} image(s) twice, e.g. {twice[0]}")
     common = pathlib.Path(os.path.commonpath([p.parent for p in resolved]))
-    return ["_".join(p.relative_to(common).with_suffix("").parts) for p in resolved]
+    names = ["_".join(p.relative_to(common).with_suffix("").parts) for p in resolved]
+    if len(set(names)) < len(names):
+        names = [
+            "_".join(p.relative_to(common).with_suffix("").parts) + "_" + p.suffix.lstrip(".")
+            for p in resolved
+        ]
+    return names
 
 
 OUTPUT_SUFFIXES = (".json", "_overlay.png", "_depth.png")
@@ -389,14 +402,19 @@ def _imwrite(path: pathlib.Path, rgb: np.ndarray) -> None:
         raise OSError(f"{path}: cv2.imwrite failed (disk full, no permission, or not a file?)")
 
 
-def _write(out_dir: pathlib.Path, name: str, image, K, dets, depth, info, note) -> None:
-    """Write ``<name>.json``, ``<name>_overlay.png`` and ``<name>_depth.png`` into ``out_dir``.
+def _write(
+    out_dir: pathlib.Path, name: str, image, K, dets, depth, info, note, score_threshold=None
+) -> None:
+    """Write ``<name>.json``, ``<name>_overlay.png`` and ``<name>_depth.png`` into ``out_dir``;
+    the JSON records the ``score_threshold`` its detections passed, where given.
 
     Raises:
       OSError: a file that cannot be written, naming it.
       ValueError: a NaN or inf in ``dets`` (naming the JSON file, which is not written).
     """
     record = dict(image=name, K=np.asarray(K).tolist(), detections=dets)
+    if score_threshold is not None:
+        record["score_threshold"] = float(score_threshold)
     if note:
         record["note"] = note
     try:  # NaN is no JSON (the Predictor refuses non-finite predictions before this)
@@ -442,12 +460,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             for path, name in zip(inputs, names, strict=True):
                 image = read_rgb(path)
                 K = load_intrinsics(args.intrinsics, _image_id(path), image.shape[:2])
-                note = _resize_note(image.shape[:2], predictor.image_size)
+                note = _resize_note(image.shape[:2], predictor.image_size, predictor.resize_mode)
                 try:
                     dets, depth = predictor(image, K)
                 except NonFinitePredictionError as e:
                     raise NonFinitePredictionError(f"{path}: {e}") from None
-                _write(out_dir, name, image, K, dets, depth, predictor.info, note)
+                _write(
+                    out_dir, name, image, K, dets, depth, predictor.info, note,
+                    predictor.score_threshold,
+                )  # fmt: skip
                 log.info("%s: %d detections%s", path.name, len(dets), f" ({note})" if note else "")
             return 0
         return _run_video(args, predictor, out_dir)
@@ -459,10 +480,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 2
 
 
-def _resize_note(hw: tuple[int, int], size: tuple[int, int]) -> str:
+def _resize_note(hw: tuple[int, int], size: tuple[int, int], mode: str = "fit") -> str:
+    """What the resize of :func:`transpose_jax.data.pipeline.resize` did to an ``hw`` image for
+    the network's ``size`` (both (H, W)); under ``crop`` the source rows and columns the network
+    saw (objects outside them cannot be detected). Empty for an image of the network's size."""
     if tuple(hw) == tuple(size):
         return ""
-    return f"resized from {hw[1]}x{hw[0]} to fit {size[1]}x{size[0]}; K adjusted"
+    (h, w), (H, W) = hw, size
+    if mode != "crop":
+        return f"resized from {w}x{h} to fit {W}x{H}; K adjusted"
+    scale = max(H / h, W / w)
+    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+    oy, ox = (nh - H) // 2, (nw - W) // 2
+    x0, x1 = ox * w / nw, (ox + min(nw - ox, W)) * w / nw
+    y0, y1 = oy * h / nh, (oy + min(nh - oy, H)) * h / nh
+    return (
+        f"resized from {w}x{h} to cover {W}x{H} and centre-cropped (data.resize_mode='crop'): "
+        f"only source columns {x0:.0f}-{x1:.0f} and rows {y0:.0f}-{y1:.0f} seen; K adjusted"
+    )
 
 
 def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.Path) -> int:

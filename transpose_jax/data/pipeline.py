@@ -155,7 +155,7 @@ def model_arrays(models: Mapping[str, Any], num_points: int, seed: int) -> dict[
 
 
 #: Objects ``resize`` left out of crop windows in this process (the first time warns).
-_CROPPED = {"objects": 0, "warned": False}
+_CROPPED = {"objects": 0, "next": 1}
 
 
 def scoring_resize_mode(data_cfg: Mapping[str, Any], scores_objects: bool) -> str:
@@ -276,12 +276,15 @@ def resize(
     keep = ((bxs[:, 2:] + half > -0.5) & (bxs[:, :2] - half < [rw - 0.5, rh - 0.5])).all(1)
     if not keep.all():
         _CROPPED["objects"] += int((~keep).sum())
-        level = logging.WARNING if not _CROPPED["warned"] else logging.DEBUG
-        _CROPPED["warned"] = True
+        # a warning whenever the running total reaches the next power of two: the count stays
+        # in the log however many objects are left out, without a line for each
+        level = logging.WARNING if _CROPPED["objects"] >= _CROPPED["next"] else logging.DEBUG
+        while _CROPPED["objects"] >= _CROPPED["next"]:
+            _CROPPED["next"] *= 2
         where = "the crop window of data.resize_mode='crop'" if mode == "crop" else "the image"
         log.log(level, "%s: %d objects outside %s left out (no loss in training, not scored in "
-                "evaluation; %d so far; later ones are logged at debug level)%s", record["id"],
-                (~keep).sum(), where, _CROPPED["objects"],
+                "evaluation; %d so far in this process, warned again at %d)%s", record["id"],
+                (~keep).sum(), where, _CROPPED["objects"], _CROPPED["next"],
                 "; data.resize_mode='fit' keeps every object" if mode == "crop" else
                 ": their boxes lie off the image")  # fmt: skip
     bxs = np.clip(bxs, 0, [rw - 1, rh - 1, rw - 1, rh - 1])
