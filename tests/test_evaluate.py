@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from transpose_jax import evaluate, metrics
-from transpose_jax.config import load_config
+from transpose_jax.config import ConfigError, load_config
 from transpose_jax.data.ycbv import YCBVideo
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -393,3 +393,59 @@ def test_add_in_blocks_equals_one_call(monkeypatch):
     monkeypatch.setattr(evaluate, "ADD_BLOCK", 4)  # 11 poses: blocks of 4, 4 and 3 (+1 padding)
     got = evaluate._add_in_blocks(R[:n], t[:n], R[n:], t[n:], points, labels)
     np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def _stand_in_predict_fn(detector, depth, **_):
+    """Every query the identity rotation 0.7 m ahead, classes in turn; depth 0.7 m everywhere."""
+
+    def fn(variables, image, K, mask):
+        b, h, w, _ = image.shape
+        t = np.tile(np.float32([0.0, 0.0, 0.7]), (b, 6, 1))
+        out = dict(scores=np.full((b, 6), 0.9, np.float32),
+                   labels=np.tile(np.arange(6) % 5, (b, 1)).astype(np.int32),
+                   boxes=np.tile(np.float32([0, 0, 10, 10]), (b, 6, 1)),
+                   R=np.tile(np.eye(3, dtype=np.float32), (b, 6, 1, 1)),
+                   quaternion=np.tile(np.float32([1, 0, 0, 0]), (b, 6, 1)), t=t, t1=t, t2=t,
+                   t1_valid=np.ones((b, 6), bool))  # fmt: skip
+        if depth is not None:
+            out["depth"] = np.full((b, h // 4, w // 4), 0.7, np.float32)
+        return out
+
+    return fn
+
+
+def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
+    """An image without ground-truth depth and a class without a test object were left out of
+    Table I and the class means silently; results.json now counts both, with the threshold the
+    detections passed. Stand-in networks (no compile) on a generated 64x64 BOP dataset."""
+    import cv2
+
+    from transpose_jax import eval_plots
+    from transpose_jax.data import synthetic
+
+    root = synthetic.generate(tmp_path / "data", num_images=6, image_size=(64, 64), seed=3,
+                              objects_per_image=(1, 2), split_fractions=(0.34, 0.33, 0.33),
+                              progress=False)  # fmt: skip
+    depth_files = sorted((root / "test").glob("*/depth/*.png"))
+    assert len(depth_files) == 2
+    cv2.imwrite(str(depth_files[0]), np.zeros((64, 64), np.uint16))
+    config = load_config(REPO / "configs" / "tiny.py", ["data.dataset=bop", f"data.root={root}",
+                         "train.stage=both", "eval.score_threshold=0.25"])  # fmt: skip
+    monkeypatch.setattr(evaluate, "load_run", lambda config, workdir: {})
+    monkeypatch.setattr(evaluate.predict, "make_predict_fn", _stand_in_predict_fn)
+    monkeypatch.setattr(eval_plots, "write_plots", lambda *a, **k: None)
+    with caplog.at_level("WARNING", logger="transpose_jax.evaluate"):
+        results = evaluate.evaluate(config, tmp_path / "run", split="test", out_dir=tmp_path / "e")
+    counts = results["counts"]
+    assert counts["images"] == 2 and counts["depth_images"] == 1
+    assert counts["depth_images_without_gt"] == 1 and counts["score_threshold"] == 0.25
+    present = set(results["refined"]["classes"])
+    assert len(present) < 5 and sorted(counts["classes_absent"]) == sorted(
+        {"apple", "avocado", "banana", "lemon", "orange"} - present
+    )
+    text = caplog.text
+    assert "1 of 2 images have no ground-truth depth pixel" in text
+    assert f"{5 - len(present)} of 5 classes have no ground-truth object" in text
+    monkeypatch.setattr(evaluate.jax, "process_count", lambda: 2)
+    with pytest.raises(ConfigError, match="evaluate runs in one process, this is process 0 of 2"):
+        evaluate.evaluate(config, tmp_path / "run", split="test", out_dir=tmp_path / "e2")

@@ -298,7 +298,8 @@ def evaluate(
     objects from the tables.
 
     Raises:
-      ConfigError: ``max_images`` below 1; the config's errors (``pipeline.build_dataset``).
+      ConfigError: ``max_images`` below 1; more than one JAX process; the config's errors
+        (``pipeline.build_dataset``).
       FileNotFoundError: ``workdir`` holds no run.
     """
     from tqdm import tqdm
@@ -310,6 +311,11 @@ def evaluate(
 
     if max_images is not None and max_images < 1:
         raise config_lib.ConfigError(f"--max-images={max_images}: must be ≥ 1 (images)")
+    if jax.process_count() > 1:  # each process would score its shard and write one results.json
+        raise config_lib.ConfigError(
+            f"evaluate runs in one process, this is process {jax.process_index()} of "
+            f"{jax.process_count()} (jax.distributed): evaluate the run's workdir from one host"
+        )
     workdir = pathlib.Path(workdir)
     data_cfg = config.data.to_dict()
     data_cfg["min_visib_fract"] = float(config.eval.min_visib_fract)
@@ -372,7 +378,7 @@ def evaluate(
         )
     }
     depth_rows: list[dict[str, float]] = []
-    depth_skipped = 0
+    depth_skipped, depth_without_gt = 0, 0
     covered_shares: list[float] = []
     samples: list[dict[str, Any]] = []
     n_images, start = 0, time.perf_counter()
@@ -398,6 +404,7 @@ def evaluate(
                     pred_depth = cv2.resize(out["depth"][b], batch["depth"][b].shape[::-1],
                                             interpolation=cv2.INTER_LINEAR)  # fmt: skip
                     gt_native, K_native = batch["native_depth"][b]
+                    depth_without_gt += int(not (gt_native > 0).any())
                 if has_depth and (gt_native > 0).any():
                     errs, share = native_depth_errors(
                         out["depth"][b], batch["K"][b], batch["depth"][b].shape, gt_native,
@@ -429,6 +436,10 @@ def evaluate(
             "depth errors",
             depth_skipped, depth_skipped + len(depth_rows), config.depth.max_depth,
         )  # fmt: skip
+    if depth_without_gt:
+        log.warning("%d of %d images have no ground-truth depth pixel: left out of the depth "
+                    "errors (Table I; counts.depth_images_without_gt)", depth_without_gt,
+                    n_images)  # fmt: skip
     if has_detector:
         results = _results(rows_np, models, depth_rows, n_images, fps)
         results["counts"]["refinement"] = has_depth
@@ -436,9 +447,19 @@ def evaluate(
         results = dict(depth=_mean_depth(depth_rows),
                        counts=dict(images=int(n_images), frames_per_second=float(fps)))  # fmt: skip
     results["counts"]["depth_images"] = len(depth_rows)
+    if has_depth:
+        results["counts"]["depth_images_without_gt"] = depth_without_gt
+        results["counts"]["depth_images_out_of_range"] = depth_skipped
     if has_detector:
         results["counts"]["min_visib_fract"] = data_cfg["min_visib_fract"]
         results["counts"]["model_points"] = num_points
+        results["counts"]["score_threshold"] = float(config.eval.score_threshold)
+        absent = [n for n in models["names"] if n not in results["refined"]["classes"]]
+        results["counts"]["classes_absent"] = absent
+        if absent:
+            log.warning("%d of %d classes have no ground-truth object in the %d images scored, "
+                        "so the class means leave them out: %s", len(absent),
+                        len(models["names"]), n_images, ", ".join(absent))  # fmt: skip
     _write_all(out_dir, results, rows_np, models, samples, dataset, split)
     log.info("evaluation of %d images (%.1f frames/s) written to %s", n_images, fps, out_dir)
     return results
