@@ -142,3 +142,20 @@ def test_the_calibration_gives_every_process_the_same_number_of_batches(monkeypa
     if process == 1:
         assert not batches[-1]["valid"].any()
     assert len(list(validation.val_batches(config, val, 2, pad=True))) == 2  # the limit holds
+
+
+def test_validation_counts_its_images_and_names_non_finite_depth(caplog):
+    """An image whose depth prediction is NaN has NaN errors, which the image means skipped: a
+    diverging depth network looked fine. The row counts images and objects, and the NaN images."""
+    depth = {"depth_abs_rel": np.array([0.1, np.nan]), "depth_a1": np.array([1.0, np.nan]),
+             "nonfinite_depth": np.array([False, True])}  # fmt: skip
+    poses = {"add": np.array([[0.01, 0.2]]), "add_s": np.array([[0.01, 0.05]]),
+             "valid": np.array([[True, False]]), "symmetric": np.array([[False, False]]),
+             "diameter": np.array([[0.1, 0.1]])}  # fmt: skip
+    batches = [{"image": np.zeros((2, 8, 8, 3), np.float32)}] * 3
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.validation"):
+        row = validation.validate(lambda *_: ({"loss": 1.0}, {**depth, **poses}), None,
+                                  iter(batches), {}, train_lib.make_mesh())  # fmt: skip
+    assert row["images"] == 6 and row["objects"] == 3
+    assert row["depth_nonfinite_images"] == 3 and row["depth_abs_rel"] == pytest.approx(0.1)
+    assert "the depth prediction of 3 of 6 images holds NaN or inf" in caplog.text

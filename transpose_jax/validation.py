@@ -138,6 +138,9 @@ def _eval_step(task: Task, state: TrainState, batch: Mapping[str, jax.Array], mo
             gt, pred, batch["mask"], max_depth=float(task.modules["depth"].max_depth)
         )
         per_item.update({f"depth_{k}": v for k, v in errors.items()})  # [B] per image
+        # an image whose prediction is NaN or inf somewhere: its errors are NaN, which the
+        # image means of validate() would leave out unseen
+        per_item["nonfinite_depth"] = ~jnp.isfinite(outputs["depth"]).all(axis=(1, 2))
     return metrics, per_item
 
 
@@ -178,15 +181,18 @@ def validate(
     (``metrics.pose_auc``: area under the accuracy–threshold curve up to 10 cm, %) and
     ``accuracy_01d`` (% of objects with ADD(-S) — ADD-S for symmetric classes — below 10% of the
     diameter), misses counted as failures; for the depth network the image means of
-    ``depth_abs_rel``, ``depth_rmse`` … and ``depth_a1`` … as percentages.
+    ``depth_abs_rel``, ``depth_rmse`` … and ``depth_a1`` … as percentages, over the images whose
+    prediction is finite (``depth_nonfinite_images`` counts the others, with a warning). ``images``
+    and ``objects`` count what was scored (full batches only, at most ``train.eval_batches``).
     """
     from transpose_jax import metrics as metrics_lib
 
     sums: dict[str, float] = {}
     items: dict[str, list[np.ndarray]] = {}
-    n = 0
+    n = images = 0
     for batch in batches:
         device = train_lib.device_batch(batch, mesh)
+        images += int(device["image"].shape[0])  # the global batch, every process's images
         metrics, per_item = jax.device_get(eval_step(state, device, models))
         for k, v in metrics.items():
             sums[k] = sums.get(k, 0.0) + float(v)
@@ -196,9 +202,17 @@ def validate(
     if n == 0:
         return {}
     out = {k: v / n for k, v in sums.items()}
+    out["images"] = float(images)
     cat = {k: np.concatenate(v) for k, v in items.items()}
+    if "nonfinite_depth" in cat:
+        broken = int(cat.pop("nonfinite_depth").sum())
+        out["depth_nonfinite_images"] = float(broken)
+        if broken:
+            log.warning("validation: the depth prediction of %d of %d images holds NaN or inf; "
+                        "the depth errors average the other images", broken, images)  # fmt: skip
     if "add" in cat:
         valid = cat["valid"].astype(bool)
+        out["objects"] = float(valid.sum())
         add, add_s = cat["add"][valid], cat["add_s"][valid]
         if add.size:
             out["add_s_auc"] = metrics_lib.pose_auc(add_s, max_threshold=0.1)
