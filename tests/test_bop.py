@@ -596,6 +596,13 @@ def test_targets_file_selects_its_objects(broken, tmp_path):
         assert ds.image_ids == [(1, 0)] and ds.target_count() == len(labels)
         np.testing.assert_array_equal(r["labels"], labels)
         np.testing.assert_allclose(r["visib_fract"], fracs, atol=0.01)
+    # A visibility threshold on top of the targets file shrank the scored set silently; one
+    # that keeps every listed object passes.
+    every = _write_targets(tmp_path / "t.json", [(1, 0, 2, 2), (1, 0, 1, 1)])
+    assert BOPDataset(broken, "test", image_ids=every, min_visib_fract=0.4).target_count() == 3
+    left_out = r"t\.json: min_visib_fract=0\.52 \(config\.eval\.min_visib_fract when evaluating\)"
+    with pytest.raises(DatasetError, match=left_out + " leaves out 1 of the 3 objects"):
+        BOPDataset(broken, "test", image_ids=every, min_visib_fract=0.52)
     # (scene, image) pairs keep every object of their images, as before.
     pairs = BOPDataset(broken, "test", image_ids=[(1, 0), (1, 2)])
     np.testing.assert_array_equal(pairs[0]["labels"], [0, 1, 1])

@@ -374,7 +374,7 @@ def test_pose_nearer_than_the_object(broken):
         YCBVideo(broken)[0]
 
 
-def test_target_count_reads_labels_and_cls_indexes_only(broken):
+def test_target_count_reads_labels_and_cls_indexes_only(broken, caplog):
     frame = broken / "data" / "0049"
     (frame / "000001-color.png").unlink()  # not needed to count
     (frame / "000001-depth.png").unlink()
@@ -384,7 +384,9 @@ def test_target_count_reads_labels_and_cls_indexes_only(broken):
     cls = scipy.io.loadmat(_meta(broken))["cls_indexes"].reshape(-1)
     label[label == cls[0]] = 0
     cv2.imwrite(str(frame / "000001-label.png"), label)
-    assert YCBVideo(broken).target_count() == 3
+    with caplog.at_level("WARNING", logger="transpose_jax.data.ycbv"):
+        assert YCBVideo(broken).target_count() == 3
+    assert "1 objects that -meta.mat lists (cls_indexes) have no pixel" in caplog.text
     assert YCBVideo(broken, min_visib_fract=0.5).target_count() == 2  # 024_bowl is 0.44 visible
     cv2.imwrite(str(frame / "000001-label.png"), np.zeros_like(label))
     assert YCBVideo(broken).target_count() == 0

@@ -584,6 +584,29 @@ class BOPDataset:
                 )
         for pair, objects in self._listed.items():
             self._check_inst_counts(pair, objects or {}, image_ids)
+        if self._listed and self.min_visib_fract > 0:
+            self._check_targets_visible(image_ids)
+
+    def _check_targets_visible(self, targets: PathLike) -> None:
+        """A BOP targets file lists the objects to score (BOP: those ≥ 10 % visible); a
+        ``min_visib_fract`` that drops some of them shrinks the scored set, and the recall's
+        denominator with it, without a word.
+
+        Raises:
+          DatasetError: naming how many listed objects the threshold would drop.
+        """
+        threshold, self.min_visib_fract = self.min_visib_fract, 0.0
+        try:
+            listed = sum(len(self._selected(s, im)) for s, im in self._listed)
+        finally:
+            self.min_visib_fract = threshold
+        kept = sum(len(self._selected(s, im)) for s, im in self._listed)
+        if kept < listed:
+            raise DatasetError(
+                f"{targets}: min_visib_fract={threshold:g} (config.eval.min_visib_fract when "
+                f"evaluating) leaves out {listed - kept} of the {listed} objects this BOP targets "
+                "file lists to score; set it to 0 (the file already holds the objects to score)"
+            )
 
     def _check_inst_counts(
         self, pair: tuple[int, int], objects: Mapping[int, int | None], targets: PathLike

@@ -19,6 +19,7 @@ YCB-Video ADD-S protocol treats as symmetric (PoseCNN / DenseFusion / TransPose 
 
 from __future__ import annotations
 
+import logging
 import pathlib
 import re
 from collections.abc import Sequence
@@ -31,6 +32,8 @@ from transpose_jax.data import io
 from transpose_jax.data.bop import check_rotation
 from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
 from transpose_jax.data.models import diameter, make_models, read_points
+
+log = logging.getLogger(__name__)
 
 SYMMETRIC_SETS: dict[str, tuple[str, ...]] = {
     "ycbv": ("024_bowl", "036_wood_block", "051_large_clamp", "052_extra_large_clamp",
@@ -395,19 +398,25 @@ class YCBVideo:
             -label.png, or a ``cls_indexes`` entry outside classes.txt (with
             ``min_visib_fract > 0`` also for the other meta fields and the model points).
         """
-        count = 0
+        count = hidden = 0
         for frame in self._frames:
             base = self._data / frame
             meta_path = pathlib.Path(f"{base}-meta.mat")
             label = io.read_label_png(f"{base}-label.png", shape=None, what="label")
+            cls_indexes = _cls_indexes(_load_mat(meta_path, ("cls_indexes",)), meta_path)
+            shown = [bool((label == cls).any()) for cls in cls_indexes]
+            hidden += shown.count(False)
             if self.min_visib_fract > 0:
                 count += len(self._targets(read_meta(meta_path), label, meta_path))
                 continue
             # Every visible object is a target: its visib_fract is > 0.
-            cls_indexes = _cls_indexes(_load_mat(meta_path, ("cls_indexes",)), meta_path)
             for j, cls in enumerate(cls_indexes):
                 self._class_index(cls, j, meta_path)
-                count += bool((label == cls).any())
+            count += sum(shown)
+        if hidden:
+            log.warning("%s: %d objects that -meta.mat lists (cls_indexes) have no pixel in their "
+                        "frame's -label.png: no box, so not targets (the YCB-Video toolbox would "
+                        "score them as misses)", self._data, hidden)  # fmt: skip
         return count
 
     def __getitem__(self, i: int) -> dict:
