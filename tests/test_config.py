@@ -229,6 +229,14 @@ def test_missing_file_and_missing_get_config(tmp_path):
     bad.write_text("X = 1\n")
     with pytest.raises(cfg.ConfigError, match="defines no get_config"):
         cfg.load_config(bad)
+    # a run's config.json (or a .py copied without its suffix) was an AssertionError traceback
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(cfg.ConfigError, match=r"config\.json: not a Python config file .*a "
+                       r"run's config\.json is read by --workdir alone"):  # fmt: skip
+        cfg.load_config(tmp_path / "config.json")
+    (tmp_path / "copied").write_text(bad.read_text())
+    with pytest.raises(cfg.ConfigError, match=r"copied: not a Python config file"):
+        cfg.load_config(tmp_path / "copied")
 
 
 def test_a_misspelt_key_in_a_config_file_is_refused(tmp_path):

@@ -124,6 +124,16 @@ def test_a_calibration_without_a_detection_says_so(caplog):
     assert out["w1"] == 0.0 and out["depth_offset"] == 0.0 and out["objects"] == 0
     assert "none of the 4 validation objects was detected" in caplog.text
     assert "w1 = 0 (t2 alone)" in caplog.text
+    caplog.clear()
+    per_item["hit"][0, :3] = per_item["t1_valid"][0, :3] = True  # three: fitted, with a warning
+    per_item["t_gt"][0, :3, 2] = per_item["t1"][0, :3, 2] = 0.5
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.validation"):
+        out = validation.calibrate_refinement(
+            lambda *_: ({}, per_item), None, iter([{}]), {}, train_lib.make_mesh(),
+            num_classes=1, per_class=False, w1=-1.0,
+        )  # fmt: skip
+    assert out["objects_with_depth"] == 3
+    assert "fitted on 3 validation objects with a depth translation (fewer than 20)" in caplog.text
 
 
 @pytest.mark.parametrize("process", [0, 1])

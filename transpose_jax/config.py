@@ -197,7 +197,9 @@ def load_config(
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     spec = importlib.util.spec_from_file_location(f"_transpose_config_{path.stem}", path)
-    assert spec is not None and spec.loader is not None
+    if spec is None or spec.loader is None or path.suffix != ".py":
+        hint = "; a run's config.json is read by --workdir alone" if path.suffix == ".json" else ""
+        raise ConfigError(f"{path}: not a Python config file (a .py defining get_config()){hint}")
     module = importlib.util.module_from_spec(spec)
     try:
         spec.loader.exec_module(module)

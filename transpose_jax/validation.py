@@ -32,6 +32,9 @@ from transpose_jax.train import Task, TrainState
 
 log = logging.getLogger(__name__)
 
+#: Below this many calibration objects with a depth translation the calibration warns.
+MIN_CALIBRATION_OBJECTS = 20
+
 
 def _pick_queries(
     out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], min_score: float = 0.0
@@ -267,6 +270,13 @@ def calibrate_refinement(
             "translation t1 (%d detected at all): %s and no depth offset. Train longer, or check "
             "the validation split", int(cat["valid"].sum()), int(sel.sum()),
             "w1 = 0 (t2 alone)" if w1 < 0 else f"w1 = {w1} (config.refine.w1)",
+        )  # fmt: skip
+    elif ok.sum() < MIN_CALIBRATION_OBJECTS:
+        log.warning(
+            "refinement calibration: fitted on %d validation objects with a depth translation "
+            "(fewer than %d): the depth offset and w1 may not carry to other images, and the "
+            "refined t can come out worse than t2. Give the validation split more objects "
+            "(data.splits[1])", int(ok.sum()), MIN_CALIBRATION_OBJECTS,
         )  # fmt: skip
     offset = refine.calibrate_depth_offset(t1[:, 2], t_gt, valid=ok, **by_class)
     off = np.asarray(offset)[labels] if per_class else float(offset)
