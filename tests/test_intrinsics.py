@@ -87,6 +87,14 @@ def test_load_intrinsics_checks_the_image_size_the_file_declares(tmp_path, caplo
     with caplog.at_level(logging.WARNING, logger="transpose_jax.intrinsics"):
         np.testing.assert_allclose(intrinsics.load_intrinsics(plain, image_hw=(20, 30)), K)
     assert "principal point (31.5, 23.5) lies outside the 30x20 image" in caplog.text
+    caplog.clear()  # K of a 64x48 image for its 40x34 half-size copy: inside, but far off centre
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.intrinsics"):
+        intrinsics.load_intrinsics(plain, image_hw=(34, 40))
+    assert "principal point (31.5, 23.5) lies far from the centre of the 40x34 image" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.intrinsics"):
+        intrinsics.load_intrinsics(plain, image_hw=(48, 64))  # its own size: no warning
+    assert not caplog.text
 
 
 # ---- bad input ----------------------------------------------------------------------------

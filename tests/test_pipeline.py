@@ -602,6 +602,11 @@ def test_split_scenes_selects_scenes_of_one_bop_split(tmp_path, caplog):
     )
     with pytest.raises(ConfigError, match=message):
         pipeline.build_dataset(data, "tset")
+    # a BOP download (train_pbr/ and test/, no val/): the message shows how to name the splits
+    line = pipeline._missing_split("train", tmp_path / "ycbv" / "train", ["test", "train_pbr"])
+    assert line.endswith("the dataset has test, train_pbr (data.splits names the train, validation "
+                         "and test splits; a split entry may take scenes, e.g. ('train_pbr:0-44', "
+                         "'train_pbr:45-49', 'test'))")  # fmt: skip
     held_out = pipeline.build_dataset(data, "train:2")
     rest = pipeline.build_dataset(data, "train:0-1")
     assert len(everything) == 6 and len(held_out) == 2 and len(rest) == 4

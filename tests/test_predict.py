@@ -302,6 +302,13 @@ def test_cli_writes_strict_json_and_image_sized_pictures_or_stops_on_nan(
     assert len(record["detections"]) == 3 and record["score_threshold"] == 0.0
     for suffix in ("_overlay.png", "_depth.png"):
         assert cv2.imread(str(out / f"im{suffix}")).shape == (37, 91, 3), suffix
+    # the metric depth, in millimetres: PlaneDepth's 0.9 m plane
+    mm = cv2.imread(str(out / "im_depth_mm.png"), cv2.IMREAD_UNCHANGED)
+    assert (
+        mm.dtype == np.uint16
+        and mm.shape == (37, 91)
+        and mm[:10, :10].tolist() == [[900] * 10] * 10
+    )
 
 
 def test_video_overlay_keeps_the_source_frame_rate(tmp_path):
@@ -364,3 +371,19 @@ def test_an_output_that_would_overwrite_an_input_image_is_refused(tmp_path, caps
     assert e.value.code == 2
     assert "a_depth.png would overwrite that input image" in capsys.readouterr().err
     assert sorted(p.name for p in images.iterdir()) == ["a.png", "a_depth.png"]
+
+
+def test_a_scene_camera_json_is_refused_for_another_scenes_images(tmp_path):
+    """One scene's scene_camera.json gave every scene's images its camera, silently."""
+    for scene in ("000000", "000001"):
+        (tmp_path / scene / "rgb").mkdir(parents=True)
+        (tmp_path / scene / "scene_camera.json").write_text("{}")
+    own = tmp_path / "000000" / "scene_camera.json"
+    predict._check_scene_camera([tmp_path / "000000" / "rgb" / "000003.png"], own)
+    other = tmp_path / "000001" / "rgb" / "000003.png"
+    message = (
+        r"000003\.png belongs to the BOP scene .*000001, whose camera is .*000001/scene_camera"
+    )
+    with pytest.raises(ValueError, match=message):
+        predict._check_scene_camera([tmp_path / "000000" / "rgb" / "000003.png", other], own)
+    predict._check_scene_camera([other], tmp_path / "cam.json")  # any other file: the user's K

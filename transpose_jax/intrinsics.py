@@ -148,6 +148,11 @@ def _check_size(
         log.warning("%s: the principal point (%g, %g) lies outside the %dx%d image: a camera "
                     "matrix for another resolution? (a crop of the image may be one)",
                     path, K[0, 2], K[1, 2], w, h)  # fmt: skip
+    elif abs(K[0, 2] - w / 2) > w / 4 or abs(K[1, 2] - h / 2) > h / 4:
+        log.warning("%s: the principal point (%g, %g) lies far from the centre of the %dx%d "
+                    "image (more than a quarter of its size): a camera matrix for another "
+                    "resolution? (a crop of the image may have one)",
+                    path, K[0, 2], K[1, 2], w, h)  # fmt: skip
     return K
 
 
@@ -214,7 +219,8 @@ def load_intrinsics(
     (``{"<im_id>": {"cam_K": [...]}}``, or a SIXD ``info.yml`` of the same entries under integer
     keys: the entry of ``image_id``, or its only entry). With
     ``image_hw`` (H, W) the file's declared size (:data:`SIZE_FIELDS`) must be that image's; a
-    principal point outside ``[0, W) x [0, H)`` logs a warning.
+    principal point outside ``[0, W) x [0, H)``, or more than a quarter of the size from the
+    centre, logs a warning.
 
     Raises:
       IntrinsicsError: naming the file and the missing or malformed field (a matrix that is no

@@ -15,8 +15,10 @@ invalid or the patch leaves the image, t falls back to t2 and ``t1_valid`` is Fa
 checkpoint of a training run and writes, per image, ``<name>.json`` (the detections above the
 score threshold: box in the image's pixels, t, t1, t2 in metres, ``t1`` null where
 ``t1_valid`` is false; strict JSON, no NaN), ``<name>_overlay.png`` (each object's projected 3D
-bounding box and axes, class and score) and ``<name>_depth.png`` (the predicted depth at the
-image's size, colour-mapped, black where the network input does not cover the image). A
+bounding box and axes, class and score), ``<name>_depth.png`` (the predicted depth at the
+image's size, colour-mapped, black where the network input does not cover the image) and
+``<name>_depth_mm.png`` (the same depth in metres as uint16 millimetres, BOP's depth PNGs with
+``depth_scale`` 1; 0 where not covered). A
 prediction that is not finite stops it with exit status 1, naming the image. ``--video`` writes
 ``overlay.mp4`` at the source's frame rate (30 where the source gives none).
 """
@@ -305,7 +307,8 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
 
 
 def output_names(paths: Sequence[pathlib.Path]) -> list[str]:
-    """The name each input's outputs take (``<name>.json``, ``_overlay.png``, ``_depth.png``):
+    """The name each input's outputs take (``<name>.json``, ``_overlay.png``, ``_depth.png``,
+    ``_depth_mm.png``):
     its stem, or where stems repeat (``000001.png`` of several BOP scenes) its path below the
     inputs' common folder, joined with ``_`` (``000048_rgb_000001``), and where that repeats too
     (``a.png`` beside ``a.jpg``) with its suffix kept (``a_png``), so no output overwrites another.
@@ -330,7 +333,7 @@ def output_names(paths: Sequence[pathlib.Path]) -> list[str]:
     return names
 
 
-OUTPUT_SUFFIXES = (".json", "_overlay.png", "_depth.png")
+OUTPUT_SUFFIXES = (".json", "_overlay.png", "_depth.png", "_depth_mm.png")
 
 
 def _check_no_input_overwritten(
@@ -346,6 +349,28 @@ def _check_no_input_overwritten(
                 raise ValueError(
                     f"--out {out_dir}: {target.name} would overwrite that input image; give an "
                     "output folder apart from the inputs"
+                )
+
+
+def _check_scene_camera(inputs: Sequence[pathlib.Path], intrinsics: pathlib.Path) -> None:
+    """Refuse a BOP ``scene_camera.json`` for images of another BOP scene folder
+    (``<scene>/rgb/<id>.png`` beside its own ``scene_camera.json``): the entry of the same image
+    id there would be another scene's camera (YCB-Video's scenes use two cameras).
+
+    Raises:
+      ValueError: naming the image and its scene's own camera file.
+    """
+    if intrinsics.name != "scene_camera.json":
+        return
+    own = intrinsics.resolve()
+    for path in inputs:
+        scene_camera = path.parent.parent / "scene_camera.json"
+        if path.parent.name in ("rgb", "gray") and scene_camera.is_file():
+            if scene_camera.resolve() != own:
+                raise ValueError(
+                    f"--intrinsics {intrinsics}: {path} belongs to the BOP scene "
+                    f"{path.parent.parent}, whose camera is {scene_camera}; give one scene's "
+                    "images per run, with that scene's scene_camera.json"
                 )
 
 
@@ -402,11 +427,24 @@ def _imwrite(path: pathlib.Path, rgb: np.ndarray) -> None:
         raise OSError(f"{path}: cv2.imwrite failed (disk full, no permission, or not a file?)")
 
 
+def _write_depth_mm(path: pathlib.Path, depth: np.ndarray) -> None:
+    """``depth`` [H, W] (m, 0 = none) as a uint16 PNG of millimetres (BOP, ``depth_scale`` 1),
+    rounded; depths beyond 65.535 m saturate.
+
+    Raises:
+      OSError: naming ``path``.
+    """
+    mm = np.clip(np.rint(np.asarray(depth, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+    if not cv2.imwrite(str(path), mm):
+        raise OSError(f"{path}: cv2.imwrite failed (disk full, no permission, or not a file?)")
+
+
 def _write(
     out_dir: pathlib.Path, name: str, image, K, dets, depth, info, note, score_threshold=None
 ) -> None:
-    """Write ``<name>.json``, ``<name>_overlay.png`` and ``<name>_depth.png`` into ``out_dir``;
-    the JSON records the ``score_threshold`` its detections passed, where given.
+    """Write ``<name>.json``, ``<name>_overlay.png``, ``<name>_depth.png`` (colour-mapped) and
+    ``<name>_depth_mm.png`` (millimetres) into ``out_dir``; the JSON records the
+    ``score_threshold`` its detections passed, where given.
 
     Raises:
       OSError: a file that cannot be written, naming it.
@@ -424,6 +462,7 @@ def _write(
     (out_dir / f"{name}.json").write_text(text)
     _imwrite(out_dir / f"{name}_overlay.png", draw_overlay(image, dets, K, info))
     _imwrite(out_dir / f"{name}_depth.png", colour_depth(depth))
+    _write_depth_mm(out_dir / f"{name}_depth_mm.png", depth)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -455,6 +494,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         inputs = list_inputs(args.input) if args.input else []
         names = output_names(inputs)
         _check_no_input_overwritten(inputs, names, out_dir)
+        _check_scene_camera(inputs, pathlib.Path(args.intrinsics))
         predictor = Predictor(config, args.workdir, score_threshold=args.score_threshold)
         if args.input:
             for path, name in zip(inputs, names, strict=True):

@@ -747,8 +747,16 @@ def _missing_split(split: str, path: pathlib.Path, present: Sequence[str]) -> st
     """The message for a split name that names nothing (a typo in ``--split`` or
     ``data.splits``), with the splits the dataset has."""
     have = f"; the dataset has {', '.join(present)}" if present else ""
+    example = ""
+    if present and len(present) < 3:  # a BOP download: train_pbr and test, no validation folder
+        train = next((p for p in present if p.startswith("train")), present[0])
+        test = next((p for p in present if p.startswith("test")), present[-1])
+        example = (
+            f" (data.splits names the train, validation and test splits; a split entry "
+            f"may take scenes, e.g. ('{train}:0-44', '{train}:45-49', '{test}'))"
+        )
     return (f"split {split!r} (config.data.splits, or bin/evaluate's --split): {path} not "
-            f"found{have}")  # fmt: skip
+            f"found{have}{example}")  # fmt: skip
 
 
 def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str, Any]]:
