@@ -270,6 +270,23 @@ def broken(bop_root, tmp_path) -> pathlib.Path:
     return root
 
 
+def test_scenes_without_depth_are_rgb_only(broken, ds, caplog):
+    """An RGB-only BOP dataset (no depth/, no depth_scale) failed on the first depth file; its
+    records now carry no valid depth pixel, and the split says it has none."""
+    for folder in (broken / "test").glob("*/depth"):
+        shutil.rmtree(folder)
+    _edit(_scene(broken, "camera"), lambda d: [entry.pop("depth_scale") for entry in d.values()])
+    with caplog.at_level("INFO", logger="transpose_jax.data.bop"):
+        rgb = BOPDataset(broken, "test", class_names=ds.class_names)
+    assert "2 of 2 scenes have no depth/ folder (first 000001)" in caplog.text
+    assert rgb.scenes_without_depth[0] == 1 and not rgb.has_depth and ds.has_depth
+    for i in range(len(ds)):
+        full, record = ds[i], rgb[i]
+        assert record["depth"].shape == full["depth"].shape and not record["depth"].any()
+        for key in ("labels", "R", "t", "boxes", "visib_fract", "image"):
+            np.testing.assert_array_equal(record[key], full[key])
+
+
 def test_records_without_masks_read_no_mask_file(broken, ds):
     """masks=False (the training pipeline's reader): the same record without ``masks``, and the
     mask_visib PNGs are never opened."""

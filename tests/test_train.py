@@ -619,6 +619,21 @@ def test_a_split_without_a_target_object_is_refused(tiny, tmp_path, split):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_depth_network_without_depth_is_refused(tmp_path):
+    """An RGB-only training split (BOP scenes without depth/) gave the depth network no pixel to
+    learn from; a detector trains on it."""
+
+    class RGBOnly(BoxesDataset):
+        has_depth = False  # as BOPDataset says of a split none of whose scenes has depth/
+
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=both"))
+    with pytest.raises(train_lib.config_lib.ConfigError,
+                       match=r"has no depth/ folder in any scene: the depth network of "
+                       r"config.train.stage='both' would learn from no pixel"):  # fmt: skip
+        train_lib.train(config, tmp_path / "run", datasets={**boxes_data(), "train": RGBOnly()})
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("split", ["train", "val"])
 def test_a_split_smaller_than_a_batch_is_refused(tiny, tmp_path, split):
     config, task = tiny

@@ -677,6 +677,13 @@ def _datasets(
             f"{len(datasets['val'])} images, fewer than one batch of config.data.batch_size="
             f"{global_batch}: validation and the refinement's calibration need at least one"
         )
+    if "depth" in networks and not getattr(train_ds, "has_depth", True):
+        raise config_lib.ConfigError(
+            f"the training split (config.data.splits[0]={data_cfg['splits'][0]!r}) has no "
+            f"depth/ folder in any scene: the depth network of config.train.stage="
+            f"{config.train.stage!r} would learn from no pixel; train the detector alone "
+            "(config.train.stage='detector')"
+        )
     if "detector" in networks:
         for name, ds in datasets.items():
             pipeline.check_classes(ds.models, int(config.model.num_classes), name)

@@ -11,7 +11,8 @@ Layout (Hodaň et al., BOP: Benchmark for 6D Object Pose Estimation, https://bop
     root/<split>/<scene:06d>/scene_gt_info.json  {"<im_id>": [{"bbox_obj", "bbox_visib":
                                                                [x, y, w, h], "visib_fract"}]}
     root/<split>/<scene:06d>/rgb/<im:06d>.png|jpg (or gray/<im:06d>.tif: ITODD),
-                              depth/<im:06d>.png|tif (uint16; × depth_scale = mm),
+                              depth/<im:06d>.png|tif (uint16; × depth_scale = mm; a scene
+                                  without depth/ is RGB-only: depth 0, no depth_scale needed),
                               mask_visib/<im:06d>_<gt:06d>.png
     root/test_targets_bop19.json        [{"scene_id", "im_id", "obj_id", "inst_count"}] (optional)
 
@@ -582,6 +583,17 @@ class BOPDataset:
                     f"{split_dir}: {len(missing)} requested images not found in the selected "
                     f"scenes' scene_camera.json, first (scene_id, im_id) = {missing[0]}"
                 )
+        #: scene ids without a depth/ folder: their records carry no depth (0 = invalid)
+        self.scenes_without_depth = sorted(
+            s for s, sc in self._scenes.items() if not sc["has_depth"]
+        )
+        #: whether any scene has depth (a depth network can learn from the split)
+        self.has_depth = len(self.scenes_without_depth) < len(self._scenes)
+        if self.scenes_without_depth:
+            log.info("%s: %d of %d scenes have no depth/ folder (first %06d): their records "
+                     "carry no depth, so only a detector learns from them", split_dir,
+                     len(self.scenes_without_depth), len(self._scenes),
+                     self.scenes_without_depth[0])  # fmt: skip
         for pair, objects in self._listed.items():
             self._check_inst_counts(pair, objects or {}, image_ids)
         if self._listed and self.min_visib_fract > 0:
@@ -662,6 +674,7 @@ class BOPDataset:
                     )
         scene["files"] = files
         scene["dir"] = scene_dir
+        scene["has_depth"] = (scene_dir / "depth").is_dir()
         return scene
 
     def __len__(self) -> int:
@@ -824,7 +837,7 @@ class BOPDataset:
         cam = scene["camera"][im]  # the three files hold the same ids (_load_scene)
         K = io.require_array(cam, "cam_K", (3, 3), file=files["camera"], where=where)
         K = io.check_camera_matrix(K, file=files["camera"], field="cam_K", where=where)
-        depth_scale = io.as_float(
+        depth_scale = 1.0 if not scene["has_depth"] else io.as_float(
             io.require(cam, "depth_scale", file=files["camera"], where=where),
             file=files["camera"], field="depth_scale", where=where,
         )  # fmt: skip
@@ -838,9 +851,12 @@ class BOPDataset:
 
         image = io.read_rgb(self._image_path(scene, im))
         hw = image.shape[:2]
-        depth = io.read_uint16_png(
-            self._depth_path(scene, im), scale=depth_scale / 1000.0, shape=hw
-        )
+        if scene["has_depth"]:
+            depth = io.read_uint16_png(
+                self._depth_path(scene, im), scale=depth_scale / 1000.0, shape=hw
+            )
+        else:  # an RGB-only scene: no pixel of valid depth
+            depth = np.zeros(hw, np.float32)
 
         labels, Rs, ts, boxes, masks, fracs = [], [], [], [], [], []
         depth_samples = []  # (depths in the visible region, t_z, diameter) for the depth check
@@ -884,9 +900,10 @@ class BOPDataset:
             x, y, bw, bh = box
             boxes.append([x, y, x + bw, y + bh])
             fracs.append(frac)
-        _check_depth_scale(
-            depth_samples, depth_scale, self.read_masks, file=files["camera"], where=where
-        )
+        if scene["has_depth"]:
+            _check_depth_scale(
+                depth_samples, depth_scale, self.read_masks, file=files["camera"], where=where
+            )
         n = len(labels)
         record = dict(
             id=f"{self.split}/{s:06d}/{im:06d}",
