@@ -143,6 +143,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.train = dict(
         stage="detector",  # detector | depth | both (both: one step on the summed losses)
         steps=1000,  # 0: assemble the init_* networks, calibrate the refinement, no training
+        # micro-batches per step (gradient accumulation): the activations of batch_size /
+        # accumulate images at a time, one update per batch_size images
+        accumulate=1,
         seed=0,  # parameter init and dropout (an int in [0, 2**63))
         log_every=10,  # metrics.jsonl row (average of the interval) and progress bar
         eval_every=200,  # validation loss + ADD(-S) AUC on eval_batches val batches (0 = off)
@@ -319,6 +322,10 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     ),
     "data.root": ("a folder path (not empty)", lambda v: isinstance(v, str) and v.strip() != ""),
     "data.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "train.accumulate": (
+        "an int ≥ 1 that divides data.batch_size (micro-batches per step)",
+        lambda v: _ints([v]) and v >= 1,
+    ),
     "data.splits": (
         "(train, val, test): three split names (a dataset without a test split may name its "
         "validation split twice)",

@@ -41,6 +41,12 @@ The step is one ``jax.jit`` with the batch sharded over a ``"data"`` mesh axis o
 (all hosts' after ``jax.distributed.initialize``) and the state replicated, so the loss and its
 normalisation (the number of targets) are global, exactly as on one device. The state is donated.
 ``config.data.batch_size`` is the global batch: each of P processes loads ``batch_size / P``.
+With ``config.train.accumulate = k`` a step runs its batch as k micro-batches in turn (a
+``lax.scan``: the activations of one at a time) and makes one update from the mean of their
+gradients: the same update as the whole batch at once up to the losses' normalisers (the
+number of targets, the class weights), which each micro-batch takes over its own objects, as
+gradient accumulation in DETR-style trainers does; exactly the same where the micro-batches
+hold equally many objects.
 """
 
 from __future__ import annotations
@@ -145,6 +151,8 @@ class Task:
     #: the user's own loss terms by name (``losses.hungarian_loss``'s ``terms``), weighted in
     #: ``config.loss.weights`` like the built-in ones.
     terms: Mapping[str, Callable] = dataclasses.field(default_factory=dict)
+    #: ``config.train.accumulate``: micro-batches a step's batch is split into (one update).
+    accumulate: int = 1
     #: jitted steps already built for this task, by (kind, mesh): a run and its resumption in one
     #: process, or training then evaluation, compile once.
     compiled: dict[Any, Callable] = dataclasses.field(default_factory=dict, repr=False)
@@ -265,6 +273,7 @@ def build_task(
         refine_window=int(config.refine.window),
         score_threshold=float(config.eval.score_threshold),
         terms=terms,
+        accumulate=int(config.train.accumulate),
     )
 
 
@@ -366,10 +375,19 @@ def forward_losses(
     return total, metrics, outputs
 
 
+def micro_batches(batch: Mapping[str, jax.Array], k: int) -> dict[str, jax.Array]:
+    """``batch``'s ``[B, ...]`` arrays as ``[k, B / k, ...]``: micro-batch i takes the images
+    ``i, i + k, i + 2k, …``, so each device's rows of a ``"data"``-sharded batch (contiguous
+    blocks of ``B / devices``, a multiple of k) stay on it."""
+    return {
+        key: x.reshape(x.shape[0] // k, k, *x.shape[1:]).swapaxes(0, 1) for key, x in batch.items()
+    }
+
+
 def _train_step(task: Task, state: TrainState, batch: Mapping[str, jax.Array], models: Any):
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
-    def loss_fn(params: Any) -> tuple[jax.Array, dict[str, jax.Array]]:
+    def loss_fn(params: Any, batch: Any, rng: jax.Array) -> tuple[jax.Array, dict[str, Any]]:
         # Frozen stages: no gradient at all, so XLA drops their backward pass.
         params = jax.tree.map(
             lambda p, lab: jax.lax.stop_gradient(p) if lab == "frozen" else p, params, task.labels
@@ -379,7 +397,20 @@ def _train_step(task: Task, state: TrainState, batch: Mapping[str, jax.Array], m
         )
         return loss, metrics
 
-    (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    if task.accumulate == 1:
+        (_, metrics), grads = grad_fn(state.params, batch, rng)
+    else:  # one micro-batch's activations at a time; the mean of their gradients and metrics
+
+        def micro(grads: Any, xs: tuple[Any, jax.Array]) -> tuple[Any, dict[str, jax.Array]]:
+            (_, metrics), g = grad_fn(state.params, xs[0], jax.random.fold_in(rng, xs[1]))
+            return jax.tree.map(jnp.add, grads, g), metrics
+
+        zeros = jax.tree.map(jnp.zeros_like, state.params)
+        k = task.accumulate
+        grads, stacked = jax.lax.scan(micro, zeros, (micro_batches(batch, k), jnp.arange(k)))
+        grads = jax.tree.map(lambda g: g / k, grads)
+        metrics = jax.tree.map(lambda m: jnp.mean(m, axis=0), stacked)
     updates, opt_state = task.tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics["grad_norm"] = optax.tree.norm(grads)
@@ -529,7 +560,7 @@ def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 #: Config keys that may change between a run and its resumption without a warning.
 RESUME_FREE = ("train.steps", "train.log_every", "train.eval_every", "train.eval_batches",
                "train.checkpoint_every", "train.keep_checkpoints", "train.plot_every",
-               "train.tensorboard", "data.prefetch", "eval.")  # fmt: skip
+               "train.tensorboard", "train.accumulate", "data.prefetch", "eval.")  # fmt: skip
 
 
 def _warn_config_changes(
@@ -852,6 +883,13 @@ def train(
         raise config_lib.ConfigError(
             f"config.data.batch_size={global_batch} must be a multiple of the {mesh.size} devices "
             f"({jax.process_count()} processes): the batch is split evenly between them"
+        )
+    accumulate = int(config.train.accumulate)
+    if global_batch % (mesh.size * accumulate):
+        raise config_lib.ConfigError(
+            f"config.data.batch_size={global_batch} must be a multiple of config.train."
+            f"accumulate={accumulate} times the {mesh.size} devices: each device splits its "
+            "share of the batch into that many micro-batches"
         )
     task = task if task is not None else build_task(config)
     networks = tuple(sorted(task.modules))
