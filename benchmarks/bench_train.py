@@ -13,7 +13,11 @@ Each case runs in its own subprocess (separate peak RSS and compile caches):
   assignment callback — over one train step, both timed here) and ``peak_rss_mb``.
 - ``paper_b<N>`` (configs/fruit_paper.py: ResNet-101 detector and depth network, 640×480; not in
   ``--quick``): the bare jitted step on a synthetic batch of N images: ``step_s``,
-  ``images_per_s``, ``compile_s`` and ``peak_rss_mb``, to show whether batch 16 fits in memory.
+  ``images_per_s``, ``compile_s``, ``peak_rss_mb`` and ``xla_temp_mb`` (the compiled step's
+  temporary buffers, XLA's memory analysis), to show whether batch 16 fits in memory; with
+  ``--accumulate K`` (``train.accumulate``: K micro-batches per step) the figures are
+  ``paper_b<N>_acc<K>_…``. ``--compile-only`` stops after the compile (``xla_temp_mb`` alone:
+  a batch too large to run still shows its memory).
 """
 
 from __future__ import annotations
@@ -157,14 +161,16 @@ def loop_worker(name: str, steps: int, log_every: int) -> dict[str, float]:
     )
 
 
-def step_worker(name: str, batch_size: int, repeats: int) -> dict[str, float]:
-    """The bare jitted step of a config at ``batch_size`` on a synthetic batch."""
+def step_worker(name: str, batch_size: int, repeats: int, accumulate: int = 1) -> dict[str, float]:
+    """The bare jitted step of a config at ``batch_size`` (``accumulate`` micro-batches) on a
+    synthetic batch; ``repeats`` 0: compile only."""
     import jax
 
     from transpose_jax import train
     from transpose_jax.config import load_config
 
-    config = load_config(ROOT / CONFIGS[name], [f"data.batch_size={batch_size}"])
+    overrides = [f"data.batch_size={batch_size}", f"train.accumulate={accumulate}"]
+    config = load_config(ROOT / CONFIGS[name], overrides)
     task = train.build_task(config)
     mesh = train.make_mesh(jax.devices()[:1])
     batch, models = common.synthetic_batch(
@@ -175,20 +181,26 @@ def step_worker(name: str, batch_size: int, repeats: int) -> dict[str, float]:
     dbatch, dmodels = train.device_batch(batch, mesh), train.device_models(models, mesh)
     step = train.make_train_step(config, task=task, mesh=mesh)
     holder = {"state": train.init_state(task, mesh)}
+    t0 = time.perf_counter()
+    compiled = step.lower(holder["state"], dbatch, dmodels).compile()
+    compile_s = time.perf_counter() - t0
+    analysis = compiled.memory_analysis()
+    temp = {"xla_temp_mb": analysis.temp_size_in_bytes / 2**20} if analysis is not None else {}
+    if repeats == 0:
+        return dict(compile_s=compile_s, **temp)
 
     def one() -> None:
-        holder["state"], metrics = step(holder["state"], dbatch, dmodels)
+        holder["state"], metrics = compiled(holder["state"], dbatch, dmodels)
         jax.block_until_ready(metrics)
 
-    t0 = time.perf_counter()
     one()
-    first = time.perf_counter() - t0
     step_s = common.time_call(one, repeats=repeats, warmup=0).median
     return dict(
         step_s=step_s,
         images_per_s=batch_size / step_s,
-        compile_s=first - step_s,
+        compile_s=compile_s,
         peak_rss_mb=common.peak_rss_mb(),
+        **temp,
     )
 
 
@@ -202,18 +214,24 @@ def _run(args: list[str]) -> dict[str, float]:
 
 
 def main(
-    quick: bool = False, paper_batches: tuple[int, ...] = (1, 2, 4, 8, 16)
+    quick: bool = False,
+    paper_batches: tuple[int, ...] = (1, 2, 4, 8, 16),
+    accumulate: int = 1,
+    compile_only: bool = False,
 ) -> dict[str, float]:
     common.print_environment()
     results: dict[str, float] = {}
     steps, log_every = (30, 10) if quick else (60, 10)
-    for name in ("tiny", "demo"):
-        figures = _run(["--worker", "loop", name, str(steps), str(log_every)])
-        results.update({f"{name}_{k}": v for k, v in figures.items()})
+    if not compile_only:
+        for name in ("tiny", "demo"):
+            figures = _run(["--worker", "loop", name, str(steps), str(log_every)])
+            results.update({f"{name}_{k}": v for k, v in figures.items()})
     if not quick:
         for b in paper_batches:
-            figures = _run(["--worker", "step", "paper", str(b), "2"])
-            results.update({f"paper_b{b}_{k}": v for k, v in figures.items()})
+            repeats = "0" if compile_only else "2"
+            figures = _run(["--worker", "step", "paper", str(b), repeats, str(accumulate)])
+            tag = f"paper_b{b}" + (f"_acc{accumulate}" if accumulate > 1 else "")
+            results.update({f"{tag}_{k}": v for k, v in figures.items()})
     rows = [(k, v) for k, v in results.items()]
     print(common.format_table(rows, ("figure", "value")))
     return results
@@ -225,14 +243,24 @@ if __name__ == "__main__":
     parser.add_argument("--paper-batches", type=common.int_list, default=(1, 2, 4, 8, 16),
                         help="comma-separated batch sizes of the paper-config step "
                              "(default 1,2,4,8,16; not with --quick)")  # fmt: skip
+    parser.add_argument("--accumulate", type=int, default=1,
+                        help="train.accumulate of the paper-config step: micro-batches per step "
+                             "(default 1)")  # fmt: skip
+    parser.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="paper-config steps: compile and report xla_temp_mb only (no loops)",
+    )
     parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.accumulate < 1:
+        parser.error(f"--accumulate {args.accumulate}: must be ≥ 1")
     if args.worker:
         kind, name, *rest = args.worker
         if kind == "loop":
             out = loop_worker(name, int(rest[0]), int(rest[1]))
         else:
-            out = step_worker(name, int(rest[0]), int(rest[1]))
+            out = step_worker(name, int(rest[0]), int(rest[1]), int(rest[2]))
         print(json.dumps(out))
     else:
-        main(args.quick, args.paper_batches)
+        main(args.quick, args.paper_batches, args.accumulate, args.compile_only)
