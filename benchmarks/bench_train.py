@@ -255,6 +255,10 @@ if __name__ == "__main__":
     args = parser.parse_args()
     if args.accumulate < 1:
         parser.error(f"--accumulate {args.accumulate}: must be ≥ 1")
+    uneven = [b for b in args.paper_batches if b % args.accumulate]
+    if uneven and not args.worker and not args.quick:
+        parser.error(f"--paper-batches {uneven}: each must be a multiple of --accumulate "
+                     f"{args.accumulate}")  # fmt: skip
     if args.worker:
         kind, name, *rest = args.worker
         if kind == "loop":

@@ -492,3 +492,15 @@ def test_an_error_inside_a_config_file_names_the_file_and_line(tmp_path, capsys)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert f"train: error: {typed}:6: TypeError:" in err and "Traceback" not in err
+
+
+def test_paths_are_accepted_where_a_reader_takes_a_path(tmp_path):
+    """pathlib.Path values for the readers' path keys loaded before their checks and must still."""
+    c = cfg.load_config(TINY)
+    c.unlock()
+    c.data.depth_root, c.data.image_ids = tmp_path / "depth", tmp_path / "targets.json"
+    c.data.split_files = {"train": tmp_path / "my_train.txt"}
+    cfg.check_values(c)
+    c.data.root = ""
+    with pytest.raises(cfg.ConfigError, match=r"config.data.root='': must be a folder path"):
+        cfg.check_values(c)

@@ -105,6 +105,9 @@ def test_outputs_of_inputs_sharing_a_stem_keep_apart(tmp_path):
     # a.png beside a.jpg: the same stem and folder, so the second overwrote the first's outputs
     pair = [tmp_path / "a.png", tmp_path / "a.jpg", tmp_path / "b.png"]
     assert predict.output_names(pair) == ["a_png", "a_jpg", "b_png"]
+    # "a_b/s.png" and "a/b/s.png" join to the same name even with the suffix: the index is added
+    tricky = [tmp_path / "a_b" / "s.png", tmp_path / "a" / "b" / "s.png"]
+    assert predict.output_names(tricky) == ["000000_a_b_s_png", "000001_a_b_s_png"]
     with pytest.raises(ValueError, match=r"--input lists 1 image\(s\) twice, e.g. .*a\.png"):
         predict.output_names([tmp_path / "a.png", tmp_path / "a.png"])
 

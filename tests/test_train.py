@@ -844,9 +844,9 @@ def test_micro_batches_keep_each_devices_rows():
 
 def test_accumulated_micro_batches_make_the_whole_batchs_update():
     """train.accumulate=2 runs the batch as two micro-batches and makes one update from their
-    mean gradient: the whole batch's where both hold as many objects (four images of two boxes
-    each; the detector alone, as the depth pixels of these images differ in number); a batch the
-    devices times k do not divide is refused."""
+    mean gradient: the whole batch's where both hold as many objects and depth pixels (four
+    images of two boxes each, depth everywhere); the depth loss's pixel counts add up over the
+    micro-batches; a batch the devices times k do not divide is refused."""
 
     class Pairs(BoxesDataset):
         def __len__(self) -> int:
@@ -855,15 +855,14 @@ def test_accumulated_micro_batches_make_the_whole_batchs_update():
         def __getitem__(self, i: int) -> dict:
             record = super().__getitem__([1, 4, 3, 6][i])
             assert len(record["labels"]) == 2
-            return record
+            return {**record, "depth": np.full((64, 64), 1.2, np.float32)}
 
     mesh = train_lib.make_mesh()
     ds = Pairs()
     models = train_lib.device_models(pipeline.model_arrays(ds.models, 64, 0), mesh)
     results = []
     for k in (1, 2):
-        overrides = (*OVERRIDES, "data.batch_size=4", f"train.accumulate={k}",
-                     "train.stage=detector")  # fmt: skip
+        overrides = (*OVERRIDES, "data.batch_size=4", f"train.accumulate={k}")
         config = load_config(REPO / "configs" / "tiny.py", overrides)
         task = train_lib.build_task(config)
         with pipeline.build_loader(ds, config.data.to_dict(), train=False) as loader:
@@ -873,13 +872,14 @@ def test_accumulated_micro_batches_make_the_whole_batchs_update():
         )
         results.append((jax.device_get(metrics), jax.device_get(state.params)))
     (m1, p1), (m2, p2) = results
-    for key in ("loss", "class", "patch", "pose", "grad_norm"):
+    for key in ("loss", "class", "patch", "pose", "depth", "depth_valid_pixels", "grad_norm"):
         assert m2[key] == pytest.approx(m1[key], rel=1e-4), key
     # Adam's first step is lr·g/(|g| + eps), ±lr where g is not tiny: rounding in a near-zero
     # gradient moves it by a few 1e-6; 1e-5 is 1 % of the step (lr 1e-3)
     for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p2), strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-5)
-    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.accumulate=4"))
     message = r"batch_size=2 must be a multiple of config.train.accumulate=4"
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
-        train_lib.train(config, "/nonexistent/run")
+        load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.accumulate=4"))
+    with pytest.raises(ValueError, match=r"does not split into config.train.accumulate=3"):
+        train_lib.micro_batches({"image": jnp.zeros((4, 2))}, 3)

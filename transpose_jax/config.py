@@ -27,6 +27,7 @@ import importlib.util
 import inspect
 import json
 import math
+import os
 import pathlib
 import traceback
 from collections.abc import Callable, Sequence
@@ -286,9 +287,14 @@ def _finite(value: Any) -> bool:
     return _number(value) and math.isfinite(value)
 
 
+def _path(value: Any) -> bool:
+    """A non-empty path: a string or an ``os.PathLike`` (``pathlib.Path``)."""
+    return isinstance(value, str | os.PathLike) and str(value).strip() != ""
+
+
 def _frames(value: Any) -> bool:
     """A ``data.split_files`` entry: a list file's path (or ``'all'``), or the frames listed."""
-    return (isinstance(value, str) and value != "") or isinstance(value, list | tuple)
+    return _path(value) or isinstance(value, list | tuple)
 
 
 def _strings(value: Any) -> bool:
@@ -320,12 +326,9 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         "(train, val, test): three ints ≥ 0, train ≥ 1",
         lambda v: _ints(v, 3) and min(v) >= 0 and v[0] >= 1,
     ),
-    "data.root": ("a folder path (not empty)", lambda v: isinstance(v, str) and v.strip() != ""),
+    "data.root": ("a folder path (not empty)", _path),
     "data.batch_size": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
-    "train.accumulate": (
-        "an int ≥ 1 that divides data.batch_size (micro-batches per step)",
-        lambda v: _ints([v]) and v >= 1,
-    ),
+    "train.accumulate": ("an int ≥ 1 (micro-batches per step)", lambda v: _ints([v]) and v >= 1),
     "data.splits": (
         "(train, val, test): three split names (a dataset without a test split may name its "
         "validation split twice)",
@@ -369,16 +372,13 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     ),
     "data.image_ids": (
         "None, a list of (scene_id, im_id) pairs, or the path of a BOP targets JSON",
-        lambda v: v is None or (isinstance(v, str) and v != "") or isinstance(v, list | tuple),
+        lambda v: v is None or _path(v) or isinstance(v, list | tuple),
     ),
     "data.split_files": (
         "split name -> a frame list file (or 'all', kitti) or a list of frames",
         lambda v: hasattr(v, "items") and all(_frames(x) for x in v.values()),
     ),
-    "data.depth_root": (
-        "None or a folder path",
-        lambda v: v is None or (isinstance(v, str) and v.strip() != ""),
-    ),
+    "data.depth_root": ("None or a folder path", lambda v: v is None or _path(v)),
     "data.images_per_scene": ("None or an int ≥ 1", lambda v: v is None or (_ints([v]) and v >= 1)),
     "data.rgb_noise": (
         "None or a number ≥ 0, finite",
@@ -510,6 +510,11 @@ def check_values(config: ml_collections.ConfigDict) -> None:
             raise ConfigError(f"config.{key}={shown!r}: must be {what}")
     _check_detector_losses(config)
     _check_data_sizes(config)
+    if config.data.batch_size % config.train.accumulate:
+        raise ConfigError(
+            f"config.data.batch_size={config.data.batch_size} must be a multiple of "
+            f"config.train.accumulate={config.train.accumulate} (micro-batches per step)"
+        )
     from transpose_jax import depth_losses
 
     try:

@@ -148,9 +148,10 @@ def _check_size(
         log.warning("%s: the principal point (%g, %g) lies outside the %dx%d image: a camera "
                     "matrix for another resolution? (a crop of the image may be one)",
                     path, K[0, 2], K[1, 2], w, h)  # fmt: skip
-    elif abs(K[0, 2] - w / 2) > w / 4 or abs(K[1, 2] - h / 2) > h / 4:
+    elif abs(K[0, 2] - w / 2) > w / 5 or abs(K[1, 2] - h / 2) > h / 5:
+        # a K for half the resolution puts it a quarter of the image off centre
         log.warning("%s: the principal point (%g, %g) lies far from the centre of the %dx%d "
-                    "image (more than a quarter of its size): a camera matrix for another "
+                    "image (more than a fifth of its size): a camera matrix for another "
                     "resolution? (a crop of the image may have one)",
                     path, K[0, 2], K[1, 2], w, h)  # fmt: skip
     return K
@@ -219,7 +220,7 @@ def load_intrinsics(
     (``{"<im_id>": {"cam_K": [...]}}``, or a SIXD ``info.yml`` of the same entries under integer
     keys: the entry of ``image_id``, or its only entry). With
     ``image_hw`` (H, W) the file's declared size (:data:`SIZE_FIELDS`) must be that image's; a
-    principal point outside ``[0, W) x [0, H)``, or more than a quarter of the size from the
+    principal point outside ``[0, W) x [0, H)``, or more than a fifth of the size from the
     centre, logs a warning.
 
     Raises:

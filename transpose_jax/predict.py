@@ -310,8 +310,10 @@ def output_names(paths: Sequence[pathlib.Path]) -> list[str]:
     """The name each input's outputs take (``<name>.json``, ``_overlay.png``, ``_depth.png``,
     ``_depth_mm.png``):
     its stem, or where stems repeat (``000001.png`` of several BOP scenes) its path below the
-    inputs' common folder, joined with ``_`` (``000048_rgb_000001``), and where that repeats too
-    (``a.png`` beside ``a.jpg``) with its suffix kept (``a_png``), so no output overwrites another.
+    inputs' common folder, joined with ``_`` (``000048_rgb_000001``), where that repeats too
+    (``a.png`` beside ``a.jpg``) with its suffix kept (``a_png``), and where even that repeats
+    (``a_b/s.png``, ``a/b/s.png``) prefixed with the input's index (``000001_a_b_s_png``), so no
+    output overwrites another.
 
     Raises:
       ValueError: an image listed twice (its outputs would be written twice).
@@ -330,6 +332,8 @@ def output_names(paths: Sequence[pathlib.Path]) -> list[str]:
             "_".join(p.relative_to(common).with_suffix("").parts) + "_" + p.suffix.lstrip(".")
             for p in resolved
         ]
+    if len(set(names)) < len(names):  # "a_b/s.png" and "a/b/s.png": the input's index added
+        names = [f"{i:06d}_{name}" for i, name in enumerate(names)]
     return names
 
 

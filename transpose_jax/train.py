@@ -378,7 +378,17 @@ def forward_losses(
 def micro_batches(batch: Mapping[str, jax.Array], k: int) -> dict[str, jax.Array]:
     """``batch``'s ``[B, ...]`` arrays as ``[k, B / k, ...]``: micro-batch i takes the images
     ``i, i + k, i + 2k, …``, so each device's rows of a ``"data"``-sharded batch (contiguous
-    blocks of ``B / devices``, a multiple of k) stay on it."""
+    blocks of ``B / devices``, a multiple of k) stay on it.
+
+    Raises:
+      ValueError: a batch that k does not divide, naming ``config.train.accumulate``.
+    """
+    sizes = {x.shape[0] for x in batch.values()}
+    if any(size % k for size in sizes):
+        raise ValueError(
+            f"a batch of {sorted(sizes)} images does not split into config.train.accumulate={k} "
+            "micro-batches; data.batch_size must be a multiple of it"
+        )
     return {
         key: x.reshape(x.shape[0] // k, k, *x.shape[1:]).swapaxes(0, 1) for key, x in batch.items()
     }
@@ -410,7 +420,11 @@ def _train_step(task: Task, state: TrainState, batch: Mapping[str, jax.Array], m
         k = task.accumulate
         grads, stacked = jax.lax.scan(micro, zeros, (micro_batches(batch, k), jnp.arange(k)))
         grads = jax.tree.map(lambda g: g / k, grads)
-        metrics = jax.tree.map(lambda m: jnp.mean(m, axis=0), stacked)
+        # the losses' means; the depth loss's pixel counts (``*_pixels``) add up
+        metrics = {
+            key: jnp.sum(m, axis=0) if key.endswith("_pixels") else jnp.mean(m, axis=0)
+            for key, m in stacked.items()
+        }
     updates, opt_state = task.tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics["grad_norm"] = optax.tree.norm(grads)
