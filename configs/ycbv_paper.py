@@ -7,8 +7,9 @@ FFN 2048, N_c = 21 queries, AdamW lr 1e-3 with step decay, batch 16, σ1 = 2, σ
 ``data.symmetric_obj_ids=None`` (the original layout's ``data.symmetric="ycbv"`` flags the same
 five objects) reads the original layout.
 Validation and the refinement's calibration use four training videos held out of training
-(train_real scenes 44-47), never the test videos (48-59) the tables report. On a GPU with less
-than ~65 GB, ``--config.train.accumulate=2`` (or 4) keeps the batch of 16 in micro-batches.
+(train_real scenes 44-47), never the test videos (48-59) the tables report. Where the batch of
+16 does not fit (the step's XLA buffers: 33 GB on CPU for both networks of configs/fruit_paper.py),
+``--config.train.accumulate=4`` runs it as four micro-batches (9.7 GB).
 """
 
 from transpose_jax.config import default_config
