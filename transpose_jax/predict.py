@@ -513,7 +513,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     out_dir, name, image, K, dets, depth, predictor.info, note,
                     predictor.score_threshold,
                 )  # fmt: skip
-                log.info("%s: %d detections%s", path.name, len(dets), f" ({note})" if note else "")
+                hint = "" if dets else (f" scoring ≥ --score-threshold {args.score_threshold} "
+                                        "(a lower threshold shows the weaker ones)")  # fmt: skip
+                log.info("%s: %d detections%s%s", path.name, len(dets), hint,
+                         f" ({note})" if note else "")  # fmt: skip
             return 0
         return _run_video(args, predictor, out_dir)
     except (OSError, IntrinsicsError, ValueError) as e:  # FileNotFoundError is an OSError
