@@ -26,7 +26,9 @@ def test_overlay_draws_inside_the_box_and_depth_colours():
     assert drawn[:, 1].min() >= 24 and drawn[:, 1].max() <= 39  # ±2 px of line width and AA
     d = np.array([[0.0, 1.0], [2.0, 4.0]], np.float32)
     rgb = overlay.colour_depth(d)
-    assert rgb.dtype == np.uint8 and (rgb[0, 0] == 0).all() and rgb[1, 1].any()
+    # invalid depth is white, a colour the map does not hold; its near end is nearly black
+    assert rgb.dtype == np.uint8 and (rgb[0, 0] == 255).all() and not (rgb[1, 1] == 255).all()
+    assert (rgb[0, 1] < 255).any() and (rgb[0, 1] != rgb[0, 0]).any()
 
 
 def test_a_pose_the_camera_cannot_project_still_marks_its_box():

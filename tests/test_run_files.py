@@ -120,3 +120,23 @@ def test_calibration_of_another_step_warns_with_the_rerun(tmp_path, caplog):
         path.write_text(json.dumps({"w1": 0.5, "depth_offset": 0.0}))  # an older file: no step
         run_files._calibration(config, tmp_path, 2, 30)
         assert not caplog.records
+
+
+def test_a_failed_rewrite_of_model_info_keeps_the_old_file(tmp_path, monkeypatch):
+    """Training rewrites models.json at every start; a write that fails half way (a full disk, a
+    kill) truncated the good file, and evaluate and predict then refused the run."""
+    import os
+
+    models = dict(names=["a", "b"], diameter=[0.1, 0.2], symmetric=[False, True],
+                  points=np.zeros((2, 4, 3)))  # fmt: skip
+    run_files.save_model_info(tmp_path, models)
+
+    def full_disk(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        run_files.save_model_info(tmp_path, {**models, "names": ["c", "d"]})
+    monkeypatch.undo()
+    assert run_files.load_model_info(tmp_path, 2)["names"] == ["a", "b"]
+    assert [p.name for p in tmp_path.iterdir()] == ["models.json"]  # no temporary file left

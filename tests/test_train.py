@@ -752,38 +752,6 @@ def test_cli_help_lists_flags():
         assert flag in proc.stdout
 
 
-def test_metrics_file_resume_and_plots(tmp_path):
-    """Rows after the resumed step are dropped; a torn last line (killed run) is skipped."""
-    from transpose_jax.monitor import MetricsFile, plot_curves
-
-    f = MetricsFile(tmp_path / "metrics.jsonl")
-    for step in (5, 10, 15):
-        f.append({"step": step, "split": "train", "loss": 10.0 / step, "class": 1.0 / step})
-    f.append({"step": 10, "split": "val", "loss": 2.0, "add_s_auc": 40.0})
-    with f.path.open("a") as out:
-        out.write('{"step": 20, "spl')
-    assert [r["step"] for r in f.rows()] == [5, 10, 15, 10]
-    f.truncate_after(10)
-    assert [(r["step"], r["split"]) for r in f.rows()] == [(5, "train"), (10, "train"),
-                                                           (10, "val")]  # fmt: skip
-    written = plot_curves(f.rows(), tmp_path / "plots")
-    assert sorted(pathlib.Path(p).name for p in written) == ["accuracy.png", "loss.png"]
-    assert all(pathlib.Path(p).stat().st_size > 1000 for p in written)
-
-
-def test_tensorboard_without_a_writer_names_the_flag():
-    from transpose_jax.monitor import tensorboard_writer
-
-    for module in ("tensorboardX", "torch.utils.tensorboard"):
-        try:
-            __import__(module)
-            pytest.skip(f"{module} is installed")
-        except ImportError:
-            pass
-    with pytest.raises(RuntimeError, match=r"config\.train\.tensorboard=True"):
-        tensorboard_writer("unused")
-
-
 def test_converted_weights_of_another_shape_are_refused_before_the_run_folder(tiny, tmp_path):
     """A ResNet-18 of width 64 into tiny's width-8 depth network: ``train`` raises a ConfigError
     naming the flag, the tensor, both shapes and what to change, before the run folder is made

@@ -56,9 +56,10 @@ def accuracy_curves(
     labels = rows["label"].astype(int)
     thr = np.linspace(0, max_threshold, 101)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    colours = class_colours(len(names))
     for ax, metric, title in ((axes[0], "add", "ADD"), (axes[1], "add_s", "ADD-S")):
         for c in np.unique(labels):
-            colour = f"C{c % 10}"
+            colour = colours[c]
             for key, style in (("refined", "-"), ("unrefined", "--")):
                 e = results[key]["errors"][metric][labels == c]
                 acc = (e[None, :] < thr[:, None]).mean(1) * 100
@@ -77,11 +78,34 @@ def accuracy_curves(
         )
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("accuracy (%)")
-    axes[1].legend(fontsize=8, loc="lower right")
+    # beside the axes, in columns of 12: 21 YCB-Video classes ran off a legend inside them
+    handles, texts = axes[0].get_legend_handles_labels()
+    fig.legend(handles, texts, fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5),
+               ncol=max(1, -(-len(texts) // 12)))  # fmt: skip
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def aligned_quaternions(R_gt: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Quaternions (w, x, y, z) of ``R_gt`` and ``R`` (``[N, 3, 3]``) for plotting side by side:
+    q and −q are one rotation, so the prediction's sign is the one nearest the ground truth's
+    (``geometry.matrix_to_quaternion`` fixes w ≥ 0 for each alone, which near 180°, w ≈ 0, puts
+    two close rotations on opposite sides of zero)."""
+    q_gt = np.asarray(geometry.matrix_to_quaternion(R_gt))
+    q_pr = np.asarray(geometry.matrix_to_quaternion(R))
+    return q_gt, q_pr * np.where((q_gt * q_pr).sum(-1, keepdims=True) < 0, -1.0, 1.0)
+
+
+def class_colours(n: int) -> np.ndarray:
+    """``[n, 4]`` RGBA, one distinct colour per class: matplotlib's tab10, tab20, or beyond 20
+    classes evenly spread turbo hues (``f"C{c % 10}"`` gave YCB-Video's 21 classes 10 colours)."""
+    from matplotlib import colormaps
+
+    if n > 20:
+        return colormaps["turbo"](np.linspace(0, 1, n))
+    return colormaps["tab10" if n <= 10 else "tab20"](np.arange(n))
 
 
 def pose_traces(
@@ -98,8 +122,7 @@ def pose_traces(
         if idx.size == 0:
             continue
         idx = idx[np.linspace(0, idx.size - 1, min(num, idx.size)).astype(int)]
-        q_gt = np.asarray(geometry.matrix_to_quaternion(rows["R_gt"][idx]))
-        q_pr = np.asarray(geometry.matrix_to_quaternion(rows["R"][idx]))
+        q_gt, q_pr = aligned_quaternions(rows["R_gt"][idx], rows["R"][idx])
         fig, axes = plt.subplots(2, 4, figsize=(14, 5.5))
         x = np.arange(idx.size)
         for j, comp in enumerate("xyz"):
@@ -181,19 +204,25 @@ def depth_rows(
     """RGB | ground-truth depth | predicted depth for the first sampled frames (Fig. 4)."""
     plt = _pyplot()
     samples = samples[:rows]
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
     fig, axes = plt.subplots(len(samples), 3, figsize=(9, 2.4 * len(samples)), squeeze=False)
     for r, s in enumerate(samples):
-        gt = np.asarray(s["gt_depth"])
-        top = float(gt[gt > 0].max()) if (gt > 0).any() else None
+        gt, pred = np.asarray(s["gt_depth"]), np.asarray(s["pred_depth"])
+        # one scale for both maps: the ground truth's farthest depth, else the prediction's
+        source = gt if (gt > 0).any() else pred
+        top = float(source[source > 0].max()) if (source > 0).any() else 1.0
         for ax, img, title in (
             (axes[r, 0], _rgb(s), "RGB"),
-            (axes[r, 1], colour_depth(gt, top), "GT depth"),
-            (axes[r, 2], colour_depth(s["pred_depth"], top), "predicted depth"),
+            (axes[r, 1], colour_depth(gt, top), "GT depth (white: none)"),
+            (axes[r, 2], colour_depth(pred, top), "predicted depth"),
         ):
             ax.imshow(img)
             ax.set_title(title, fontsize=9)
             ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
+        scale = ScalarMappable(Normalize(0.0, top), "turbo")
+        fig.colorbar(scale, ax=list(axes[r, 1:]), fraction=0.03, pad=0.02, label="depth (m)")
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return path

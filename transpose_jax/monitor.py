@@ -60,9 +60,9 @@ class MetricsFile:
         os.replace(tmp, self.path)
 
     def append(self, row: Mapping[str, Any]) -> None:
-        """Add one row (a JSON object) to the end of the file."""
+        """Add one row (a JSON object, strict: no NaN) to the end of the file."""
         with self.path.open("a") as f:
-            f.write(json.dumps(dict(row)) + "\n")
+            f.write(json.dumps(dict(row), allow_nan=False) + "\n")
 
 
 def _finite(rows: Sequence[Mapping[str, Any]], split: str, key: str) -> tuple[list, list]:
@@ -119,8 +119,10 @@ def plot_curves(rows: Sequence[Mapping[str, Any]], out_dir: str | pathlib.Path) 
     return written
 
 
-def tensorboard_writer(log_dir: str | pathlib.Path) -> Any:
-    """A TensorBoard ``SummaryWriter`` from an installed, maintained package.
+def tensorboard_writer(log_dir: str | pathlib.Path, purge_step: int | None = None) -> Any:
+    """A TensorBoard ``SummaryWriter`` from an installed, maintained package; with
+    ``purge_step`` (a resumed run's first new step) TensorBoard drops the earlier run's events
+    from that step on, as ``metrics.jsonl`` is cut back, so no step shows twice.
 
     Raises:
       RuntimeError: neither ``tensorboardX`` nor ``torch.utils.tensorboard`` (with ``tensorboard``)
@@ -137,7 +139,7 @@ def tensorboard_writer(log_dir: str | pathlib.Path) -> Any:
                 "(or tensorboard with torch), or leave the flag off; metrics.jsonl and "
                 "plots/*.png are written either way"
             ) from None
-    return SummaryWriter(str(log_dir))
+    return SummaryWriter(str(log_dir), purge_step=purge_step)
 
 
 class Monitor:
@@ -170,6 +172,8 @@ class Monitor:
         self._count = 0
         self._wait = 0.0
         self._t0 = time.perf_counter()
+        # the first step's time holds the compile: its interval's rates start after it
+        self._uncounted: int | None = None
         self._writer = None
         self._bar = None
         if not enabled:
@@ -177,7 +181,8 @@ class Monitor:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.file.truncate_after(start_step)
         if tensorboard:
-            self._writer = tensorboard_writer(self.workdir / "tensorboard")
+            purge = start_step + 1 if start_step > 0 else None
+            self._writer = tensorboard_writer(self.workdir / "tensorboard", purge_step=purge)
         self._bar = tqdm.tqdm(
             total=total_steps,
             initial=start_step,
@@ -193,7 +198,10 @@ class Monitor:
         for k, v in scalars.items():
             self._sums[k] = self._sums.get(k, 0.0) + float(v)
         self._count += 1
-        self._wait += data_wait_s
+        if self._uncounted is None:  # the run's first step, compile included: rates start here
+            self._t0, self._uncounted = time.perf_counter(), 1
+        else:
+            self._wait += data_wait_s
         if self._bar is not None:
             self._bar.update(step - self._bar.n)
             self._bar.set_postfix(loss=f"{float(scalars.get('loss', math.nan)):.4g}", refresh=False)
@@ -210,12 +218,15 @@ class Monitor:
         n = max(self._count, 1)
         row = {k: v / n for k, v in self._sums.items()}
         row.update(dict(extra))
-        row.update(
-            steps_per_s=self._count / elapsed,
-            images_per_s=self._count * self.batch_size / elapsed,
-            data_wait_share=min(1.0, self._wait / elapsed),
-        )
+        timed = self._count - (self._uncounted or 0)
+        if timed > 0:  # (an interval of the first step alone has no rate)
+            row.update(
+                steps_per_s=timed / elapsed,
+                images_per_s=timed * self.batch_size / elapsed,
+                data_wait_share=min(1.0, self._wait / elapsed),
+            )
         self._sums, self._count, self._wait, self._t0 = {}, 0, 0.0, now
+        self._uncounted = 0 if self._uncounted is not None else None
         self.write(step, "train", row)
         return row
 
@@ -223,8 +234,9 @@ class Monitor:
         """Append one row to ``metrics.jsonl`` (and TensorBoard) for ``split``."""
         if not self.enabled:
             return
-        row = {"step": int(step), "split": split}
-        row.update({k: float(v) for k, v in scalars.items()})
+        row: dict[str, Any] = {"step": int(step), "split": split}
+        # strict JSON: a non-finite value is null (the plots skip it)
+        row.update({k: float(v) if math.isfinite(float(v)) else None for k, v in scalars.items()})
         row["time"] = time.time()
         self.file.append(row)
         if self._writer is not None:

@@ -92,12 +92,14 @@ def draw_overlay(
 
 
 def colour_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarray:
-    """Depth in metres ``[H, W]`` (0 = invalid, black) -> uint8 RGB with the turbo colour map."""
+    """Depth in metres ``[H, W]`` -> uint8 RGB with the turbo colour map from 0 (dark blue) to
+    ``max_depth`` (dark red; default: the farthest valid depth); 0 (invalid) is white, a colour
+    the map does not hold (its near end is almost black)."""
     depth = np.asarray(depth, np.float32)
     valid = depth > 0
     top = max_depth if max_depth is not None else (depth[valid].max() if valid.any() else 1.0)
     scaled = np.clip(depth / max(top, 1e-6), 0, 1)
     rgb = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
     rgb = rgb.copy()
-    rgb[~valid] = 0
+    rgb[~valid] = 255
     return rgb

@@ -16,7 +16,7 @@ checkpoint of a training run and writes, per image, ``<name>.json`` (the detecti
 score threshold: box in the image's pixels, t, t1, t2 in metres, ``t1`` null where
 ``t1_valid`` is false; strict JSON, no NaN), ``<name>_overlay.png`` (each object's projected 3D
 bounding box and axes, class and score), ``<name>_depth.png`` (the predicted depth at the
-image's size, colour-mapped, black where the network input does not cover the image) and
+image's size, colour-mapped, white where the network input does not cover the image) and
 ``<name>_depth_mm.png`` (the same depth in metres as uint16 millimetres, BOP's depth PNGs with
 ``depth_scale`` 1; 0 where not covered). A
 prediction that is not finite stops it with exit status 1, naming the image. ``--video`` writes

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from transpose_jax.atomic import write_atomic
 from transpose_jax.data.io import DatasetError
 
 log = logging.getLogger(__name__)
@@ -208,7 +209,7 @@ def save_model_info(workdir: str | pathlib.Path, models: Mapping[str, Any]) -> p
         bbox_max=points.max(axis=1).tolist(),
     )
     path = pathlib.Path(workdir) / MODEL_INFO_FILE
-    path.write_text(json.dumps(info, indent=1))
+    write_atomic(path, json.dumps(info, indent=1) + "\n")  # rewritten at every start
     return path
 
 
