@@ -6,7 +6,8 @@ Prints the versions, thread settings and XLA flags, then one table of figures:
 
 - each area script's figures (``bench_<area>.main(quick)``, run in its own subprocess so memory,
   peak RSS and compile caches stay separate), prefixed ``<area>_``;
-- the float32 matmul peak of this machine, measured in this run (``matmul_peak_gflops``);
+- the matmul peak of this machine, measured in this run (``matmul_peak_gflops``; float32, or
+  bfloat16 for ``--dtype bfloat16`` on a GPU, the dtype every peak fraction divides by);
 - per training shape (the demo ``demo_b2_320x240`` and the paper ``paper_b2_640x480``,
   ``paper_b16_640x480``; ``--quick``: the demo only): the time of one training step of the
   project's ``train.make_train_step`` (TransPose-R101, 21 classes / queries, detection loss with
@@ -207,7 +208,9 @@ def jax_train_worker(args: argparse.Namespace) -> None:
         # the peak is taken under the same drift of the machine (up to 1.5x within a suite run).
         n = 512 if args.smoke else (1024 if args.quick else 2048)
         rng = np.random.default_rng(0)
-        a, b_ = (jax.numpy.asarray(rng.standard_normal((n, n)), jax.numpy.float32) for _ in "ab")
+        # the peak of the forward's own dtype, as peak_worker takes it (bfloat16 on a GPU)
+        dtype = peak_dtype(args)
+        a, b_ = (jax.numpy.asarray(rng.standard_normal((n, n)), dtype) for _ in "ab")
         dot = jax.jit(jax.numpy.dot)
         timings = common.interleave(
             {"forward": lambda: fwd(variables, image), "matmul": lambda: dot(a, b_)}, rounds=5
@@ -266,12 +269,20 @@ def torch_train_worker(args: argparse.Namespace) -> None:
     _serve({"threads": torch.get_num_threads(), "device": device}, one, dict)
 
 
+def peak_dtype(args: argparse.Namespace) -> str:
+    """The dtype of the matmul peaks that the fractions divide by: bfloat16 for a ``--dtype
+    bfloat16`` run off the CPU (whose bfloat16 matmuls are no faster), else float32."""
+    import jax
+
+    return "bfloat16" if args.dtype == "bfloat16" and jax.default_backend() != "cpu" else "float32"
+
+
 def peak_worker(args: argparse.Namespace) -> None:
     """The matmul peak, printed as one reply."""
     import jax
 
     n = 512 if args.smoke else (1024 if args.quick else 2048)
-    dtype = "bfloat16" if args.dtype == "bfloat16" and jax.default_backend() != "cpu" else "float32"
+    dtype = peak_dtype(args)
     gflops = common.matmul_peak(n, repeats=5, dtype=dtype)
     _reply({"gflops": gflops, "n": n, "dtype": dtype, "backend": jax.default_backend()})
 

@@ -528,3 +528,18 @@ def test_quick_area_benchmarks_run_and_agree(capsys):
     assert 0.0 <= figures["synthetic_120x160_wait_fraction"]
     assert all(np.isfinite(v) for v in figures.values())
     assert "synthetic_120x160_decode_ms" in capsys.readouterr().out
+
+
+def test_peak_fractions_divide_by_a_peak_of_the_run_dtype(monkeypatch):
+    """The backbone's fraction divided a bfloat16 forward by a float32 peak while the train
+    step's took a bfloat16 one: both peaks now take one rule (bfloat16 off the CPU only)."""
+    import argparse
+
+    import jax
+
+    args = argparse.Namespace(dtype="bfloat16")
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert run.peak_dtype(args) == "bfloat16"
+    assert run.peak_dtype(argparse.Namespace(dtype="float32")) == "float32"
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    assert run.peak_dtype(args) == "float32"
