@@ -201,6 +201,45 @@ def test_allocentric_rotation_is_turned_along_the_ray_through_its_box(tiny):
         np.testing.assert_allclose(out["aux"][k], camera["aux"][k], rtol=1e-5, atol=1e-6)
 
 
+def test_per_class_rotation_heads_select_the_predicted_class(tiny):
+    """``rotation_per_class``: the shared head's last layer copied into every class's slot gives
+    every class the shared rotation; turning one class's slot changes only that class's ``R``,
+    and ``R`` is the rotation of the argmax over the object logits, in every decoder layer."""
+    _, variables, _, image, mask, shared = tiny
+    model = TransPose(**TINY, rotation_per_class=True)
+    params = jax.tree.map(np.asarray, variables["params"])
+    last = params["rotation_embed"]["layers_2"]
+    kernel = np.tile(last["kernel"], (1, 3))  # slot c at columns 6c .. 6c + 5
+    bias = np.tile(last["bias"], 3)
+    kernel[:, 12:18] *= -1.0  # class 2's slot: another rotation
+    bias[12:18] = (0.0, 1.0, 0.0, 1.0, 0.0, 0.0)
+    params["rotation_embed"]["layers_2"] = dict(kernel=kernel, bias=bias)
+    # Shift class 2's logit so that about half the queries (both layers) predict it.
+    logits = np.concatenate(
+        [np.asarray(shared["logits"])[None], np.asarray(shared["aux"]["logits"])]
+    )
+    margin = logits[..., :2].max(-1) - logits[..., 2]
+    params["class_embed"]["bias"] = params["class_embed"]["bias"].copy()
+    params["class_embed"]["bias"][2] += np.median(margin)
+    out = jax.jit(model.apply)({**variables, "params": params}, image, mask)
+    picked_2 = []
+    for R, R_classes, R_shared, logits in (
+        (out["R"], out["R_classes"], shared["R"], out["logits"]),
+        (out["aux"]["R"], out["aux"]["R_classes"], shared["aux"]["R"], out["aux"]["logits"]),
+    ):
+        assert R_classes.shape == (*R_shared.shape[:-2], 3, 3, 3)
+        for c in (0, 1):
+            np.testing.assert_allclose(R_classes[..., c, :, :], R_shared, atol=1e-5)
+        assert np.abs(np.asarray(R_classes[..., 2, :, :]) - np.asarray(R_shared)).max() > 0.1
+        label = np.argmax(np.asarray(logits)[..., :3], axis=-1)
+        picked_2.append(label == 2)
+        picked = np.take_along_axis(np.asarray(R_classes), label[..., None, None, None], -3)
+        np.testing.assert_allclose(R, picked[..., 0, :, :], atol=0)
+    assert 0 < np.mean(np.concatenate([p.ravel() for p in picked_2])) < 1  # both kinds seen
+    for k in ("boxes", "t"):
+        np.testing.assert_allclose(out[k], shared[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+
 def test_train_mode_needs_a_dropout_rng():
     model = TransPose(**TINY)
     image = jnp.zeros((1, 64, 64, 3))

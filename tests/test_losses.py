@@ -177,6 +177,31 @@ def test_rotation_matrix_term_skips_symmetric_classes(data):
         losses.hungarian_loss(final, targets, idx, weights={"rot_matrix": 1.0})
 
 
+def test_per_class_rotations_are_read_at_the_target_class(data):
+    """With ``R_classes`` (``TransPose(rotation_per_class=True)``) both rotation terms score the
+    matched query's rotation of the target's class, not ``R`` (the predicted class's)."""
+    outputs, targets, models = data
+    final = {k: v for k, v in outputs.items() if k != "aux"}
+    idx = np.array([[2, 0, 3], [1, 3, -1]], np.int32)
+    per_class = rotations(np.random.default_rng(1), B, Q, C)
+    for b, m in ((0, 0), (0, 1), (0, 2), (1, 0), (1, 1)):
+        per_class[b, idx[b, m], targets["labels"][b, m]] = targets["R"][b, m]
+    with_classes = {**final, "R_classes": per_class}
+    weights = {"class": 1.0, "patch": 1.0, "pose": 1.0, "rot_matrix": 1.0}
+    score = jax.jit(
+        lambda o, i: losses.hungarian_loss(o, targets, i, weights=weights, models=models)[1]
+    )
+    exact, shared = score(with_classes, idx), score(final, idx)
+    np.testing.assert_allclose([exact["rot"], exact["rot_matrix"]], 0.0, atol=1e-5)
+    assert shared["rot"] > 0.01 and shared["rot_matrix"] > 0.1  # R itself is far off
+    for k in ("class", "patch", "trans"):  # nothing else reads R_classes
+        np.testing.assert_allclose(exact[k], shared[k], rtol=1e-6, err_msg=k)
+    # Another class's rotation at the matched query is what an ignored label would score.
+    wrong = per_class.copy()
+    wrong[0, 2, 0] = rotations(np.random.default_rng(2), 1)[0]
+    assert score({**final, "R_classes": wrong}, idx)["rot"] > 1e-3
+
+
 def test_no_real_targets_normalises_by_one(data):
     outputs, targets, _ = data
     final = {k: v for k, v in outputs.items() if k != "aux"}

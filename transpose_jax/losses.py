@@ -125,6 +125,19 @@ def gather_matched(x: ArrayLike, indices: ArrayLike) -> jax.Array:
     return jax.vmap(lambda xb, ib: xb[ib])(x, jnp.maximum(indices, 0))
 
 
+def matched_rotation(outputs: Arrays, targets: Arrays, indices: ArrayLike) -> jax.Array:
+    """``[B, M, 3, 3]``: each target's predicted rotation. With one rotation per class
+    (``outputs["R_classes"] [B, Q, C, 3, 3]``, ``TransPose(rotation_per_class=True)``) it is the
+    one of the target's class, as Mask R-CNN trains its class-specific masks; else
+    ``outputs["R"]`` of the matched query. Unmatched targets as in :func:`gather_matched`.
+    """
+    if "R_classes" not in outputs:
+        return gather_matched(outputs["R"], indices)
+    per_class = gather_matched(outputs["R_classes"], indices)  # [B, M, C, 3, 3]
+    labels = jnp.clip(jnp.asarray(targets["labels"], jnp.int32), 0, per_class.shape[2] - 1)
+    return jnp.take_along_axis(per_class, labels[..., None, None, None], axis=2)[:, :, 0]
+
+
 def matched_mask(targets: Arrays, indices: ArrayLike) -> jax.Array:
     """``float32 [B, M]``: 1 for real targets that got a query, else 0."""
     valid = jnp.asarray(targets["valid"], bool)
@@ -372,7 +385,7 @@ def pose_term(
     # not depend on the matching, so under detection_loss's vmap over layers it stays a branch.
     rot = shape_match(
         targets["R"],
-        gather_matched(outputs["R"], indices),
+        matched_rotation(outputs, targets, indices),
         points[labels],
         symmetric[labels] & jnp.asarray(targets["valid"], bool),
     )
@@ -399,7 +412,7 @@ def rotation_matrix_term(
     symmetric = jnp.asarray(models["symmetric"], bool)
     labels = jnp.clip(jnp.asarray(targets["labels"]), 0, symmetric.shape[0] - 1)
     mask = matched_mask(targets, indices) * (~symmetric[labels]).astype(jnp.float32)
-    loss = rotation_matrix_loss(targets["R"], gather_matched(outputs["R"], indices))
+    loss = rotation_matrix_loss(targets["R"], matched_rotation(outputs, targets, indices))
     return TermValues(loss, mask)
 
 

@@ -15,7 +15,11 @@ layer (the last gives the prediction, the others the auxiliary outputs):
   reads the query alone) its input is the query's output concatenated with
   :class:`RoIRotationFeatures` of the query's box. With ``rotation_frame="allocentric"`` (an
   option) the head's rotation is read relative to the ray through the box centre and turned into
-  the camera frame (:func:`geometry.allocentric_to_egocentric`; needs ``K``);
+  the camera frame (:func:`geometry.allocentric_to_egocentric`; needs ``K``). With
+  ``rotation_per_class=True`` (an option; the paper's head is shared) the last layer gives one
+  rotation per class (PoseCNN's and Mask R-CNN's class-specific heads): ``R`` is the one of the
+  query's predicted class (argmax over the C object logits), ``R_classes`` all of them, and the
+  loss reads the one of the matched target's class;
 - ``translation_embed``: 3-layer MLP → ``t`` in metres (the paper's t2, eq. 14 fuses it with the
   depth-based t1). ``"xyz"`` (default) regresses ``t`` directly, K-free; the last bias starts at
   ``(0, 0, 1)``, 1 m in front of the camera, which the kernel's initial output moves by up to a
@@ -146,6 +150,7 @@ class TransPose(nn.Module):
       roi_coords: the ``"roi"`` head also predicts, at each of its S × S samples, the model
         coordinates of the surface seen there (output ``coords``, trained by the ``coords`` loss
         term) and passes them on to the rotation — dense correspondences as in CDPN / GDR-Net.
+      rotation_per_class: one rotation output per class (module doc; the paper: False).
       rotation_frame: ``"camera"`` (the paper: the head regresses ``R`` itself) or
         ``"allocentric"`` (it regresses the rotation relative to the viewing ray through its box
         centre, which is what the patch shows, 3D-RCNN / GDR-Net; ``R = ray_rotation(ray) · R_allo``
@@ -175,6 +180,7 @@ class TransPose(nn.Module):
     roi_blocks: int = 1
     roi_coords: bool = False
     rotation_frame: str = "camera"
+    rotation_per_class: bool = False
     translation: str = "xyz"
     dtype: str = "float32"
 
@@ -284,7 +290,9 @@ class TransPose(nn.Module):
           ``dict(logits [B, Q, C+1], boxes [B, Q, 4] (cx, cy, w, h) in [0, 1], R [B, Q, 3, 3],
           t [B, Q, 3] metres, aux=dict(same keys, each [L−1, B, ...]))``, float32; with
           ``roi_coords`` also ``coords [B, Q, S, S, 3]`` (model coordinates over the class
-          radius at the RoI samples, in ``aux`` too); with ``query_selection="encoder"`` also
+          radius at the RoI samples, in ``aux`` too); with ``rotation_per_class`` also
+          ``R_classes [B, Q, C, 3, 3]`` (every class's rotation, in ``aux`` too; ``R`` is the
+          predicted class's); with ``query_selection="encoder"`` also
           ``query_valid bool[B, Q]`` (False for a query on a padded token, whose logits are
           then fixed to "no object") and ``enc=dict(logits [B, T, C+1], boxes [B, T, 4],
           query_valid bool[B, T])``, the proposals of the T feature tokens.
@@ -351,16 +359,25 @@ class TransPose(nn.Module):
             if self.roi_coords:
                 roi, extra_out["coords"] = roi
             rot_in = jnp.concatenate([hs, roi.astype(hs.dtype)], axis=-1)
+        heads = self.num_classes if self.rotation_per_class else 1
+        size = ROTATION_SIZES[self.rotation]
         rot = MLP(
-            self.d_model, ROTATION_SIZES[self.rotation], 3, _IDENTITY[self.rotation], dt,
+            self.d_model, heads * size, 3, _IDENTITY[self.rotation] * heads, dt,
             name="rotation_embed",
         )(rot_in).astype(f32)  # fmt: skip
+        rot = rot.reshape(*rot.shape[:-1], heads, size)  # [L, B, Q, heads, size]
         if self.rotation == "6d":
             R = geometry.rot6d_to_matrix(rot)
         else:
             R = geometry.quaternion_to_matrix(rot)
         if self.rotation_frame == "allocentric":
-            R = geometry.allocentric_to_egocentric(R, _box_rays(boxes, image, mask, K))
+            rays = _box_rays(boxes, image, mask, K)[..., None, :]
+            R = geometry.allocentric_to_egocentric(R, rays)
+        if self.rotation_per_class:
+            extra_out["R_classes"] = R
+            label = jnp.argmax(jax.lax.stop_gradient(logits[..., : self.num_classes]), axis=-1)
+            R = jnp.take_along_axis(R, label[..., None, None, None], axis=-3)
+        R = R[..., 0, :, :]
         raw_t = MLP(self.d_model, 3, 3, _T_BIAS[self.translation], dt, name="translation_embed")(
             hs
         ).astype(f32)
