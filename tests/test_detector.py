@@ -221,8 +221,11 @@ def test_per_class_rotation_heads_select_the_predicted_class(tiny):
     margin = logits[..., :2].max(-1) - logits[..., 2]
     params["class_embed"]["bias"] = params["class_embed"]["bias"].copy()
     params["class_embed"]["bias"][2] += np.median(margin)
+    # ... and "no object" win on about half: R is still read at the best object class.
+    logits[..., 2] += np.median(margin)
+    params["class_embed"]["bias"][3] += np.median(logits[..., :3].max(-1) - logits[..., 3])
     out = jax.jit(model.apply)({**variables, "params": params}, image, mask)
-    picked_2 = []
+    picked_2, no_object = [], []
     for R, R_classes, R_shared, logits in (
         (out["R"], out["R_classes"], shared["R"], out["logits"]),
         (out["aux"]["R"], out["aux"]["R_classes"], shared["aux"]["R"], out["aux"]["logits"]),
@@ -233,9 +236,11 @@ def test_per_class_rotation_heads_select_the_predicted_class(tiny):
         assert np.abs(np.asarray(R_classes[..., 2, :, :]) - np.asarray(R_shared)).max() > 0.1
         label = np.argmax(np.asarray(logits)[..., :3], axis=-1)
         picked_2.append(label == 2)
+        no_object.append(np.argmax(np.asarray(logits), axis=-1) == 3)
         picked = np.take_along_axis(np.asarray(R_classes), label[..., None, None, None], -3)
         np.testing.assert_allclose(R, picked[..., 0, :, :], atol=0)
-    assert 0 < np.mean(np.concatenate([p.ravel() for p in picked_2])) < 1  # both kinds seen
+    for seen in (picked_2, no_object):  # both kinds of queries are there
+        assert 0 < np.mean(np.concatenate([p.ravel() for p in seen])) < 1
     for k in ("boxes", "t"):
         np.testing.assert_allclose(out[k], shared[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
