@@ -167,6 +167,26 @@ def test_match_cost_equals_numpy(batch):
         np.testing.assert_allclose(got[b], expected, rtol=1e-4, atol=1e-4)
 
 
+def test_match_cost_reads_each_targets_class_rotation_of_a_per_class_head(batch):
+    """``R_classes [B, Q, C, 3, 3]``: the pose cost of (q, m) compares target m's rotation with
+    query q's rotation of m's class; ``R`` (the predicted class's) is not read."""
+    outputs, targets = batch
+    q, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(2, 4, 3, 3, 3)))
+    per_class = (q * np.sign(np.linalg.det(q))[..., None, None]).astype(np.float32)
+    with_classes = {**outputs, "R_classes": per_class, "R": np.full_like(outputs["R"], np.nan)}
+    w = dict(cost_class=1.5, cost_bbox=5.0, cost_giou=2.0, cost_pose=0.7)
+    got = np.asarray(matching.match_cost(with_classes, targets, weights=w))
+    base = np.asarray(matching.match_cost(outputs, targets, weights={**w, "cost_pose": 0.0}))
+    for b in range(2):
+        trans = np.linalg.norm(outputs["t"][b][:, None] - targets["t"][b][None], axis=-1)
+        R_qm = per_class[b][:, targets["labels"][b]]  # [Q, M, 3, 3]
+        rel = np.einsum("qmji,mjk->qmik", R_qm, targets["R"][b])
+        angle = np.arccos(np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1, 1))
+        expected = base[b] + 0.7 * (trans + np.sin(angle / 2))
+        expected[:, ~targets["valid"][b]] = matching.PAD_COST
+        np.testing.assert_allclose(got[b], expected, rtol=1e-4, atol=1e-4)
+
+
 def test_match_cost_pose_term_is_off_by_default_and_needs_no_pose(batch):
     outputs, targets = batch
     no_pose = {k: v for k, v in outputs.items() if k not in ("R", "t")}

@@ -84,7 +84,9 @@ def match_cost(
 
     Args:
       outputs: ``logits [..., Q, C+1]``, ``boxes [..., Q, 4]``; ``R [..., Q, 3, 3]`` and
-        ``t [..., Q, 3]`` (m) only when ``cost_pose`` is not 0.
+        ``t [..., Q, 3]`` (m) only when ``cost_pose`` is not 0. With ``R_classes
+        [..., Q, C, 3, 3]`` (one rotation per class, ``TransPose(rotation_per_class=True)``) the
+        pose cost reads each target's class's rotation instead of ``R``.
       targets: ``labels int [..., M]`` (0..C−1), ``boxes [..., M, 4]``, ``valid bool [..., M]``;
         ``R``, ``t`` as above when ``cost_pose`` is not 0.
       weights: any of ``cost_class``, ``cost_bbox``, ``cost_giou``, ``cost_pose`` (missing ones take
@@ -124,11 +126,17 @@ def match_cost(
         _require(outputs, ("R", "t"), "outputs (cost_pose != 0)")
         _require(targets, ("R", "t"), "targets (cost_pose != 0)")
         t_pred, t_gt = jnp.asarray(outputs["t"]), jnp.asarray(targets["t"])
-        R_pred, R_gt = jnp.asarray(outputs["R"]), jnp.asarray(targets["R"])
+        R_gt = jnp.asarray(targets["R"])
+        if "R_classes" in outputs:  # one rotation per class: each target's class's  [..., Q, M]
+            R_pairs = jnp.take_along_axis(
+                jnp.asarray(outputs["R_classes"]), label_idx[..., None, None], axis=-3
+            )
+        else:
+            R_pairs = jnp.asarray(outputs["R"])[..., :, None, :, :]
         trans = jnp.linalg.norm(t_pred[..., :, None, :] - t_gt[..., None, :, :], axis=-1)
-        rot = jnp.sqrt(
-            jnp.square(R_pred[..., :, None, :, :] - R_gt[..., None, :, :, :]).sum((-2, -1))
-        ) / (2 * math.sqrt(2))
+        rot = jnp.sqrt(jnp.square(R_pairs - R_gt[..., None, :, :, :]).sum((-2, -1))) / (
+            2 * math.sqrt(2)
+        )
         cost = cost + w["cost_pose"] * (trans + rot)
     cost = jnp.where(jnp.isnan(cost), PAD_COST, jnp.clip(cost, -PAD_COST, PAD_COST))
     return jnp.where(valid[..., None, :], cost, PAD_COST)
