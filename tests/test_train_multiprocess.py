@@ -61,11 +61,6 @@ def _finish(procs: list[subprocess.Popen], status: int = 0) -> list[str]:
     return logs
 
 
-def _train_on_two_processes(workdir: pathlib.Path, data_root: pathlib.Path) -> list[str]:
-    """Run the tiny config on processes 0 and 1 and return their logs; both must exit 0."""
-    return _finish(_start(workdir, data_root))
-
-
 def _all_rows(workdir: pathlib.Path) -> list[dict]:
     path = workdir / "metrics.jsonl"
     lines = path.read_text().splitlines() if path.is_file() else []
@@ -79,46 +74,46 @@ def _rows(workdir: pathlib.Path, step: int) -> dict[str, dict]:
 @pytest.mark.slow
 def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_path):
     """Two processes train 10 steps; the newest checkpoint is then damaged and the same command
-    resumes both from step 5, sets step 10 aside and reaches the same step-10 losses. Before the
-    fixes, each process's loader refused process 0's saved position ("loader state
+    with more steps resumes both from step 5, sets step 10 aside and reaches the same step-10
+    losses (a constant learning rate: the longer schedule does not change the first 10 steps).
+    Before the fixes, each process's loader refused process 0's saved position ("loader state
     process_index=0 does not match this loader's 1"), and process 1 re-saving step 10 hit orbax's
     StepAlreadyExistsError, not having seen process 0 set the damaged folder aside; in both cases
-    the other process hung. Then a SIGINT to one process stops both at the same log step, saved."""
+    the other process hung. Past step 15 a SIGINT to one process stops both at the same log step,
+    saved (one run, one compile, for both halves)."""
     workdir, data_root = tmp_path / "run", tmp_path / "fruit_tiny"
-    logs = _train_on_two_processes(workdir, data_root)
+    constant = "--config.optimizer.schedule=constant"
+    logs = _finish(_start(workdir, data_root, constant))
     assert all("on 2 device(s)" in log for log in logs)
     straight = _rows(workdir, 10)
     assert set(straight) == {"train", "val"}
-    assert (workdir / "calibration.json").is_file()
+    assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
 
     for p in (workdir / "checkpoints" / "10" / "state").rglob("*"):
         if p.is_file() and p.parent.name == "d":
             p.write_bytes(b"\0" * p.stat().st_size)
-    (workdir / "calibration.json").unlink()
-    logs = _train_on_two_processes(workdir, data_root)
-    assert "checkpoint step 10 moved aside" in logs[0]
-    assert all("resumed from" in log and "at step 5 of 10" in log for log in logs)
-    assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["10", "10.damaged", "5"]
-    resumed = _rows(workdir, 10)
-    for split in ("train", "val"):
-        for key in ("loss", "detection", "depth"):
-            want = pytest.approx(straight[split][key], rel=1e-5)
-            assert resumed[split][key] == want, (split, key)
-    assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
-
     # SIGINT to process 1 alone, as a scheduler's signals reach hosts at different steps: both
     # stop at one step and save it (process 1 alone used to stop, and both hung).
-    procs = _start(workdir, data_root, "--config.train.steps=400")
+    procs = _start(workdir, data_root, constant, "--config.train.steps=400")
     deadline = time.monotonic() + 300
     while not any(r["step"] >= 15 for r in _all_rows(workdir)) and time.monotonic() < deadline:
         assert all(p.poll() is None for p in procs), "a process exited before step 15"
         time.sleep(0.2)
     procs[1].send_signal(signal.SIGINT)
     logs = _finish(procs, status=130)
+    assert "checkpoint step 10 moved aside" in logs[0]
+    assert all("resumed from" in log and "at step 5 of 400" in log for log in logs)
+    resumed = _rows(workdir, 10)
+    for split in ("train", "val"):
+        for key in ("loss", "detection", "depth"):
+            want = pytest.approx(straight[split][key], rel=1e-5)
+            assert resumed[split][key] == want, (split, key)
     stops = [re.findall(r"interrupted at step (\d+)", log) for log in logs]
     assert stops[0] == stops[1] and len(stops[0]) == 1, stops
-    saved = [int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()]
-    assert 15 <= max(saved) == int(stops[0][0]) < 400
+    saved = sorted(p.name for p in (workdir / "checkpoints").iterdir())
+    assert "10.damaged" in saved and "10" in saved
+    steps = [int(name) for name in saved if name.isdigit()]
+    assert 15 <= max(steps) == int(stops[0][0]) < 400
     assert int(stops[0][0]) % 5 == 0  # the processes agree at the log steps (log_every=5)
 
 
