@@ -243,6 +243,11 @@ def test_per_class_rotation_heads_select_the_predicted_class(tiny):
         assert 0 < np.mean(np.concatenate([p.ravel() for p in seen])) < 1
     for k in ("boxes", "t"):
         np.testing.assert_allclose(out[k], shared[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    # Its own initialisation starts every class at the identity bias, as the shared head.
+    own = jax.jit(model.init)(jax.random.key(0, impl="rbg"), jnp.zeros((1, 32, 32, 3)))
+    own_last = own["params"]["rotation_embed"]["layers_2"]
+    assert own_last["kernel"].shape == kernel.shape
+    np.testing.assert_array_equal(own_last["bias"], np.tile(last["bias"], 3))
 
 
 def test_train_mode_needs_a_dropout_rng():

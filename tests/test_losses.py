@@ -202,6 +202,29 @@ def test_per_class_rotations_are_read_at_the_target_class(data):
     assert score({**final, "R_classes": wrong}, idx)["rot"] > 1e-3
 
 
+def test_detection_loss_reads_every_layers_per_class_rotations(data):
+    """Through ``detection_loss`` (final and aux layers, their own matchings): with ``R_classes``
+    giving class c the rotation ``rot_c`` at every query, each layer's ShapeMatch is that of the
+    targets' class rotations, whichever query each target got (Q ≥ M: every real one is matched)."""
+    outputs, targets, models = data
+    fixed = rotations(np.random.default_rng(4), C)  # class c's rotation at every query
+
+    def per_class(layer, *lead):
+        return {**layer, "R_classes": np.broadcast_to(fixed, (*lead, B, Q, C, 3, 3)).copy()}
+
+    with_classes = per_class({k: v for k, v in outputs.items() if k != "aux"})
+    with_classes["aux"] = per_class(outputs["aux"], L - 1)
+    _, logs = jax.jit(lambda o: _loss_fn()(o, targets, models))(with_classes)
+    expected = []
+    for b, m in zip(*np.nonzero(targets["valid"]), strict=True):
+        lab = targets["labels"][b, m]
+        R_gt, pts, sym = targets["R"][b, m], models["points"][lab], models["symmetric"][lab]
+        expected.append(np_shape_match(R_gt, fixed[lab], pts, sym))
+    want = sum(expected) / targets["valid"].sum()
+    for name in ("rot", *(f"rot_aux_{i}" for i in range(L - 1))):
+        np.testing.assert_allclose(logs[name], want, rtol=1e-4, err_msg=name)
+
+
 def test_no_real_targets_normalises_by_one(data):
     outputs, targets, _ = data
     final = {k: v for k, v in outputs.items() if k != "aux"}

@@ -748,6 +748,15 @@ def test_a_checkpoint_that_does_not_fit_names_the_config_keys(tmp_path):
         f"({load_config(tiny_py).optimizer.clip_norm!r} -> 0.0)"
     )
     assert train_lib._mismatch_hint(tmp_path / "none", changed) == ""
+    # A run older than a key: named where this config sets it off the default the run had.
+    older = json.loads(load_config(tiny_py).to_json())
+    del older["model"]["rotation_per_class"], older["model"]["rotation_frame"]
+    (tmp_path / "config.json").write_text(json.dumps(older))
+    per_class = load_config(tiny_py, ("model.rotation_per_class=True",))
+    assert train_lib._mismatch_hint(tmp_path, per_class) == (
+        f"; this config differs from {tmp_path / 'config.json'} in: model.rotation_per_class "
+        "(None -> True)"
+    )
 
 
 def test_an_unwritable_workdir_is_one_error_naming_it(tmp_path, monkeypatch):

@@ -21,6 +21,7 @@ from tiny_runs import REPO
 FLAGS = (
     "--config.train.steps=10", "--config.train.checkpoint_every=5",
     "--config.train.eval_every=5", "--config.train.log_every=5",
+    "--config.train.keep_checkpoints=100",  # every saved step stays, to be listed
 )  # fmt: skip
 
 
@@ -110,11 +111,10 @@ def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_pa
             assert resumed[split][key] == want, (split, key)
     stops = [re.findall(r"interrupted at step (\d+)", log) for log in logs]
     assert stops[0] == stops[1] and len(stops[0]) == 1, stops
-    saved = sorted(p.name for p in (workdir / "checkpoints").iterdir())
-    assert "10.damaged" in saved and "10" in saved
-    steps = [int(name) for name in saved if name.isdigit()]
-    assert 15 <= max(steps) == int(stops[0][0]) < 400
-    assert int(stops[0][0]) % 5 == 0  # the processes agree at the log steps (log_every=5)
+    stop = int(stops[0][0])
+    assert 15 <= stop < 400 and stop % 5 == 0  # the processes agree at the log steps
+    saved = {p.name for p in (workdir / "checkpoints").iterdir()}
+    assert saved == {"5", "10.damaged", *(str(s) for s in range(10, stop + 1, 5))}, saved
 
 
 @pytest.mark.slow

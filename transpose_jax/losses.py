@@ -536,7 +536,9 @@ def hungarian_loss(
 
     Args:
       outputs: one layer's ``logits [B, Q, C+1]``, ``boxes [B, Q, 4]`` (normalised cxcywh),
-        ``R [B, Q, 3, 3]``, ``t [B, Q, 3]`` (m) — what the chosen terms read.
+        ``R [B, Q, 3, 3]``, ``t [B, Q, 3]`` (m) — what the chosen terms read; with
+        ``R_classes [B, Q, C, 3, 3]`` (one rotation per class) the rotation terms read the
+        target class's instead of ``R`` (:func:`matched_rotation`).
       targets: ``labels int [B, M]``, ``boxes [B, M, 4]``, ``R [B, M, 3, 3]``, ``t [B, M, 3]``,
         ``valid bool [B, M]``.
       indices: int ``[B, M]`` query of each target, −1 if none (:func:`matching.hungarian_match`).
@@ -648,8 +650,9 @@ def detection_loss(
     solved in one call) and its own :func:`hungarian_loss`. The total is the sum over layers.
 
     Args:
-      outputs: the detector's output: ``logits [B, Q, C+1]``, ``boxes``, ``R``, ``t`` and ``aux``
-        (the same keys stacked on a leading axis of the L − 1 intermediate layers; optional).
+      outputs: the detector's output: ``logits [B, Q, C+1]``, ``boxes``, ``R``, ``t`` (and
+        ``R_classes``, see :func:`hungarian_loss`) and ``aux`` (the same keys stacked on a
+        leading axis of the L − 1 intermediate layers; optional).
       targets: ``labels``, ``boxes``, ``R``, ``t``, ``valid`` (see :func:`hungarian_loss`).
       models: ``points [C, P, 3]`` (m), ``symmetric bool [C]`` (for the pose term).
       matcher: ``config.matcher`` (keys of :data:`DEFAULT_MATCHER`; missing ones take defaults).

@@ -75,7 +75,8 @@ def match_cost(
     """Matching cost between every query and every target (TransPose eq. 2, DETR's matcher).
 
     ``C[b, q, m] = cost_class · (−p̂_q(c_m)) + cost_bbox · ‖b̂_q − b_m‖₁
-    + cost_giou · (−GIoU(b̂_q, b_m)) + cost_pose · (‖t̂_q − t_m‖₂ + ‖R̂_q − R_m‖_F / (2√2))``
+    + cost_giou · (−GIoU(b̂_q, b_m)) + cost_pose · (‖t̂_q − t_m‖₂ + ‖R̂_q − R_m‖_F / (2√2))``,
+    with ``R̂_q`` query q's rotation of class ``c_m`` where the head gives one per class
 
     Boxes are normalised cxcywh (the L1 is over the four coordinates); ``‖R̂ − R‖_F / (2√2)`` is
     ``sin(θ/2)`` of the rotation angle θ between the two, in [0, 1] (it ignores object symmetry:

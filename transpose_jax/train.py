@@ -656,13 +656,20 @@ def _check_config_changes(
 
 def _mismatch_hint(workdir: pathlib.Path, config: ml_collections.ConfigDict) -> str:
     """For a checkpoint that does not fit this config's networks or optimizer: the keys in which
-    this config differs from the run's own ``config.json`` (empty when it cannot be read)."""
+    this config differs from the run's own ``config.json`` (empty when it cannot be read). A key
+    newer than the run (absent from its ``config.json``) is named where this config sets it off
+    the package default, which the run had in effect."""
     try:
         saved = json.loads((workdir / "config.json").read_text())
     except (OSError, ValueError):
         return ""
     old, new = _flat(saved), _flat(json.loads(config.to_json_best_effort()))
-    changed = [k for k in _differences(old, new) if k in old]
+    default = _flat(json.loads(config_lib.default_config().to_json_best_effort()))
+    changed = [
+        k
+        for k in _differences(old, new)
+        if k in old or (k in new and k in default and new[k] != default[k])
+    ]
     return f"; this config differs from {workdir / 'config.json'} in: {_listed(changed, old, new)}"
 
 

@@ -16,10 +16,10 @@ layer (the last gives the prediction, the others the auxiliary outputs):
   :class:`RoIRotationFeatures` of the query's box. With ``rotation_frame="allocentric"`` (an
   option) the head's rotation is read relative to the ray through the box centre and turned into
   the camera frame (:func:`geometry.allocentric_to_egocentric`; needs ``K``). With
-  ``rotation_per_class=True`` (an option; the paper's head is shared) the last layer gives one
-  rotation per class (PoseCNN's and Mask R-CNN's class-specific heads): ``R`` is the one of the
-  query's predicted class (argmax over the C object logits), ``R_classes`` all of them, and the
-  loss reads the one of the matched target's class;
+  ``rotation_per_class=True`` (an option; the paper's head is shared) the MLP's last dense layer
+  gives one rotation per class in every decoder layer (PoseCNN's and Mask R-CNN's class-specific
+  heads): ``R`` is the one of the query's predicted class (argmax over the C object logits),
+  ``R_classes`` all of them, and the loss reads the one of the matched target's class;
 - ``translation_embed``: 3-layer MLP → ``t`` in metres (the paper's t2, eq. 14 fuses it with the
   depth-based t1). ``"xyz"`` (default) regresses ``t`` directly, K-free; the last bias starts at
   ``(0, 0, 1)``, 1 m in front of the camera, which the kernel's initial output moves by up to a
