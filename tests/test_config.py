@@ -115,6 +115,7 @@ def test_wrong_type_names_key_and_type():
         ("eval.score_threshold=1.5", r"config.eval.score_threshold=1.5: must be a score in"),
         ("optimizer.lr=-1e-4", r"config.optimizer.lr=-0.0001: must be a learning rate > 0"),
         ("optimizer.clip_norm=-1", r"config.optimizer.clip_norm=-1.0: must be a gradient norm"),
+        ("optimizer.ema_decay=1", r"config.optimizer.ema_decay=1.0: must be a decay in \[0, 1\)"),
         ("train.eval_batches=0", r"config.train.eval_batches=0: must be an int ≥ 1"),
         # one of a fixed set of names, the set read from the module that reads the key
         ("data.dataset=BOP", r"config.data.dataset='BOP': must be one of 'bop', 'ycbv'"),

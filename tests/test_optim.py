@@ -22,6 +22,7 @@ CFG = dict(
     backbone_lr_mult=0.1,
     backbone_patterns=("backbone/",),
     frozen_patterns=("backbone/conv1/", "backbone/layer1_"),
+    ema_decay=0.0,
 )
 
 
@@ -193,3 +194,58 @@ def test_clipping_leaves_gradients_under_the_norm_unchanged():
     np.testing.assert_allclose(jnp.linalg.norm(out["depth"]["b"]), 1.0, rtol=1e-6)
     np.testing.assert_allclose(out["depth"]["b"], jnp.full(4, 0.5), rtol=1e-6)
     assert jax.tree.structure(out) == jax.tree.structure(grads)
+
+
+def test_the_average_of_the_parameters_follows_its_recurrence_and_leaves_the_updates():
+    """ema_n = d_n·ema_{n−1} + (1 − d_n)·θ_n with d_n = min(decay, (1 + n)/(10 + n)), of the
+    parameters AdamW makes; the updates are those of the chain without it."""
+    params = _params()
+    plain, _, _ = optim.make_optimizer(CFG, params, total_steps=10)
+    tx, _, _ = optim.make_optimizer({**CFG, "ema_decay": 0.5}, params, total_steps=10)
+    rng = np.random.default_rng(2)
+    grads_seq = [jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32),
+                              params) for _ in range(4)]  # fmt: skip
+
+    @jax.jit
+    def run(params):
+        s_plain, s_ema, seen = plain.init(params), tx.init(params), []
+        for g in grads_seq:
+            u_plain, s_plain = plain.update(g, s_plain, params)
+            u_ema, s_ema = tx.update(g, s_ema, params)
+            params = optax.apply_updates(params, u_ema)
+            seen.append((u_plain, u_ema, params))
+        return seen, s_ema
+
+    seen, state = run(params)
+    ema = jax.tree.map(np.asarray, params)
+    for n, (u_plain, u_ema, new) in enumerate(seen, start=1):
+        for a, b in zip(jax.tree.leaves(u_plain), jax.tree.leaves(u_ema), strict=True):
+            np.testing.assert_array_equal(a, b)
+        d = min(0.5, (1 + n) / (10 + n))  # 2/11, 3/12, 4/13, then 0.5
+        ema = jax.tree.map(lambda e, p, d=d: d * e + (1 - d) * np.asarray(p), ema, new)
+    got = optim.inference_params(state, seen[-1][2])
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ema), strict=True):
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-6, atol=1e-7)
+    assert not np.allclose(jax.tree.leaves(got)[-1], jax.tree.leaves(seen[-1][2])[-1])
+
+
+def test_inference_params_are_the_average_only_where_one_is_kept():
+    params = _params()
+    shifted = jax.tree.map(lambda x: x + 1.0, params)
+    off, _, _ = optim.make_optimizer(CFG, params, total_steps=10)
+    on, _, _ = optim.make_optimizer({**CFG, "ema_decay": 0.9}, params, total_steps=10)
+    # ema_decay 0 adds nothing to the state, so the checkpoints of such runs are as before
+    assert not any(isinstance(s, optim.ParamsEmaState) for s in off.init(params))
+    assert optim.inference_params(off.init(params), params) is params
+    state = optim.restart_params_ema(on.init(params), shifted)
+    average = optim.inference_params(state, params)
+    for a, b in zip(jax.tree.leaves(average), jax.tree.leaves(shifted), strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert a is not b  # its own buffers: the train step donates the state
+    assert optim.inference_params(state, params, use_ema=False) is params
+    kept, before = optim.restart_params_ema(off.init(params), shifted), off.init(params)
+    assert jax.tree.structure(kept) == jax.tree.structure(before)
+    leaves = zip(jax.tree.leaves(kept), jax.tree.leaves(before), strict=True)
+    assert all(np.array_equal(a, b) for a, b in leaves)
+    with pytest.raises(ConfigError, match="ema_decay"):
+        optim.params_ema(1.0)

@@ -14,7 +14,7 @@ import pytest
 from tiny_runs import OVERRIDES, REPO, BoxesDataset, stage_run
 
 from transpose_jax import train as train_lib
-from transpose_jax.checkpoint import Checkpointer
+from transpose_jax.checkpoint import Checkpointer, CheckpointMismatch
 from transpose_jax.config import ConfigError, load_config
 from transpose_jax.pretrained import load_pretrained
 
@@ -275,3 +275,40 @@ def test_reinitialised_heads_keep_this_networks_initialisation(tiny, tmp_path):
     for a, b in zip(jax.tree.leaves(new["transformer"]),
                     jax.tree.leaves(detr["params"]["transformer"]), strict=True):  # fmt: skip
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path):
+    """optimizer.ema_decay > 0: bin/evaluate (run_files.restore_networks) and another run's
+    init_detector read the average, not the step's parameters (eval.use_ema=False: those); the
+    new run's own average starts from the weights it loaded, not from its initialisation."""
+    from tiny_runs import saved_run
+
+    from transpose_jax import optim, run_files
+
+    settings = (*OVERRIDES, "train.stage=detector", "optimizer.ema_decay=0.9")
+    config = load_config(REPO / "configs" / "tiny.py", settings)
+    task, mesh = train_lib.build_task(config), train_lib.make_mesh()
+    state = jax.device_get(train_lib.init_state(task, mesh))
+    average = jax.tree.map(lambda x: x + 0.25, state.params)
+    state = state.replace(opt_state=optim.restart_params_ema(state.opt_state, average),
+                          step=np.int32(30))  # fmt: skip
+    run = saved_run(tmp_path / "run", config, state)
+
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in
+                   zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))  # fmt: skip
+
+    networks, step = run_files.restore_networks(config, run)
+    assert step == 30 and same(networks["detector"]["params"], average["detector"])
+    raw = load_config(REPO / "configs" / "tiny.py", (*settings, "eval.use_ema=False"))
+    assert same(
+        run_files.restore_networks(raw, run)[0]["detector"]["params"], state.params["detector"]
+    )
+    # the average is optimiser state: a config without it (a resume that turns it off) is refused
+    plain = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=detector"))
+    with pytest.raises(CheckpointMismatch, match=r"opt_state/.*params_ema.*saved, not in these"):
+        run_files.restore_networks(plain, run)
+    fresh = train_lib.init_state(task, mesh)
+    loaded = jax.device_get(load_pretrained(fresh, {"detector": str(run)}, task, mesh))
+    assert same(loaded.params, average)
+    assert same(optim.inference_params(loaded.opt_state, None), average)

@@ -216,3 +216,31 @@ def test_calibration_applies_the_depth_offset_before_fitting_w1():
     )  # fmt: skip
     assert out["depth_offset"] == pytest.approx(0.03, abs=1e-9)
     assert out["w1"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_validation_scores_the_average_of_the_parameters_where_one_is_kept(monkeypatch):
+    """optimizer.ema_decay > 0: validation (and so the calibration, which runs the same step)
+    applies the networks with the average, the weights bin/evaluate then reads."""
+    from transpose_jax import optim
+
+    config = load_config(REPO / "configs" / "tiny.py",
+                         (*OVERRIDES, "train.stage=depth", "optimizer.ema_decay=0.9"))  # fmt: skip
+    task = train_lib.build_task(config)
+    state = train_lib.abstract_state(task, train_lib.make_mesh())  # traced, nothing compiled
+    average = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), state.params)
+    state = state.replace(opt_state=optim.restart_params_ema(state.opt_state, average),
+                          rng=np.zeros(2, np.uint32))  # fmt: skip
+    seen = []
+
+    class Applied(Exception):
+        pass
+
+    def forward_losses(task, params, *args, **kwargs):
+        seen.append(params)
+        raise Applied  # the parameters the networks get are what is checked
+
+    monkeypatch.setattr(train_lib, "forward_losses", forward_losses)
+    with pytest.raises(Applied):
+        validation._eval_step(task, state, {}, {})
+    assert len(seen) == 1  # the average's zeros, not the step's (traced) parameters
+    assert all(isinstance(x, jax.Array) and not x.any() for x in jax.tree.leaves(seen[0]))

@@ -140,6 +140,9 @@ def default_config() -> ml_collections.ConfigDict:
         # a pattern that matches no parameter is an error
         backbone_patterns=("backbone/",),
         frozen_patterns=resnet.frozen_param_patterns(),  # stem + layer1 (BN is frozen)
+        # > 0: also keep an exponential moving average of the parameters (optim.params_ema),
+        # which validation, evaluation, prediction and init_<network> then use; 0: none
+        ema_decay=0.0,
     )
     c.train = dict(
         stage="detector",  # detector | depth | both (both: one step on the summed losses)
@@ -182,6 +185,9 @@ def default_config() -> ml_collections.ConfigDict:
         # model points of ADD / ADD-S; 0: the dataset's own (a YCB-Video points.xyz's 2,620 or
         # 2,621, as its toolbox scores, all cut to 2,620; a BOP reader's 2,048 surface points)
         num_points=0,
+        # a run with optimizer.ema_decay > 0: score and predict with the parameters' average
+        # (False: the last step's own)
+        use_ema=True,
     )
     return c
 
@@ -427,6 +433,10 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "optimizer.backbone_lr_mult": ("a number ≥ 0, finite", lambda v: _finite(v) and v >= 0),
     "optimizer.backbone_patterns": ("a list of regexes (strings)", lambda v: _strings(v)),
     "optimizer.frozen_patterns": ("a list of regexes (strings)", lambda v: _strings(v)),
+    "optimizer.ema_decay": (
+        "a decay in [0, 1) (0: no average of the parameters)",
+        lambda v: _number(v) and 0 <= v < 1,
+    ),
     "optimizer.decay_factor": ("a number > 0, finite", lambda v: _finite(v) and v > 0),
     "optimizer.decay_at": (
         "a fraction of train.steps in (0, 1)",

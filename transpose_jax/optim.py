@@ -21,13 +21,19 @@ outside the optimiser.
 Clipping is by global norm per network (the top-level keys of the params tree, ``detector`` and
 ``depth``), so training both networks together gives each the same updates as training it alone
 on the same batches.
+
+With ``ema_decay`` > 0 the optimiser state also holds an exponential moving average of the
+parameters (:func:`params_ema`, Polyak averaging as RT-DETR and the YOLO trainers keep it), which
+validation, ``bin/evaluate``, ``bin/predict`` and another run's ``train.init_<network>`` use in
+place of the last step's parameters (:func:`inference_params`; ``config.eval.use_ema=False``
+scores the raw ones).
 """
 
 from __future__ import annotations
 
 import re
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -180,6 +186,77 @@ def clip_by_global_norm_per_network(max_norm: float) -> optax.GradientTransforma
     return optax.GradientTransformation(init, update)
 
 
+class ParamsEmaState(NamedTuple):
+    """:func:`params_ema`'s state: ``count`` (int32, updates averaged) and ``params_ema`` (the
+    averaged parameters, the params tree's structure and dtypes)."""
+
+    count: jax.Array
+    params_ema: Any
+
+
+def params_ema(decay: float) -> optax.GradientTransformation:
+    """An exponential moving average of the parameters after each update; updates pass unchanged.
+
+    ``ema_n = d_n · ema_{n-1} + (1 − d_n) · θ_n`` with ``θ_n = θ_{n-1} + u_n`` (the parameters the
+    update makes), ``d_n = min(decay, (1 + n) / (10 + n))`` (the warm-up of TensorFlow's
+    ``ExponentialMovingAverage``: early averages forget the initialisation fast) and
+    ``ema_0 = θ_0``. It reads the final updates, so it goes last in a chain.
+
+    Args:
+      decay: in (0, 1); about ``1 / (1 − decay)`` recent steps carry the average.
+    """
+    if not 0.0 < decay < 1.0:
+        raise ConfigError(f"config.optimizer.ema_decay must be in (0, 1) to average, got {decay}")
+
+    def init(params: Any) -> ParamsEmaState:
+        return ParamsEmaState(jnp.zeros((), jnp.int32), jax.tree.map(jnp.array, params))
+
+    def update(updates: Any, state: ParamsEmaState, params: Any = None) -> tuple[Any, Any]:
+        if params is None:
+            raise ValueError("params_ema needs the parameters: tx.update(updates, state, params)")
+        count = state.count + 1
+        n = count.astype(jnp.float32)
+        d = jnp.minimum(decay, (1.0 + n) / (10.0 + n))
+        new = optax.apply_updates(params, updates)
+        ema = jax.tree.map(
+            lambda e, p: (d * e + (1.0 - d) * p).astype(e.dtype), state.params_ema, new
+        )
+        return updates, ParamsEmaState(count, ema)
+
+    return optax.GradientTransformation(init, update)
+
+
+def _ema_state(opt_state: Any) -> ParamsEmaState | None:
+    found = [
+        s
+        for s in jax.tree.leaves(opt_state, is_leaf=lambda x: isinstance(x, ParamsEmaState))
+        if isinstance(s, ParamsEmaState)
+    ]
+    return found[0] if found else None
+
+
+def inference_params(opt_state: Any, params: Any, *, use_ema: bool = True) -> Any:
+    """The parameters to predict with: :func:`params_ema`'s average where ``opt_state`` holds
+    one (``config.optimizer.ema_decay`` > 0) and ``use_ema``, else ``params``."""
+    ema = _ema_state(opt_state)
+    return ema.params_ema if use_ema and ema is not None else params
+
+
+def restart_params_ema(opt_state: Any, params: Any) -> Any:
+    """``opt_state`` with its average (if any) started again at a copy of ``params`` (its own
+    buffers: a train step donates both): weights loaded into a fresh state after the optimiser
+    was initialised (``train.init_<network>``)."""
+    return jax.tree.map(
+        lambda s: (
+            s._replace(params_ema=jax.tree.map(jnp.copy, params))
+            if isinstance(s, ParamsEmaState)
+            else s
+        ),
+        opt_state,
+        is_leaf=lambda x: isinstance(x, ParamsEmaState),
+    )
+
+
 def make_optimizer(
     cfg: Mapping[str, Any], params: Any, total_steps: int
 ) -> tuple[optax.GradientTransformation, Any, optax.Schedule]:
@@ -223,4 +300,6 @@ def make_optimizer(
     if float(cfg["clip_norm"]) > 0:
         chain.append(clip_by_global_norm_per_network(float(cfg["clip_norm"])))
     chain.append(optax.multi_transform({k: v for k, v in groups.items() if k in present}, labels))
+    if float(cfg["ema_decay"]) > 0:
+        chain.append(params_ema(float(cfg["ema_decay"])))
     return optax.chain(*chain), labels, schedule

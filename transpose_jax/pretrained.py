@@ -30,7 +30,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from transpose_jax import config as config_lib
-from transpose_jax import run_files
+from transpose_jax import optim, run_files
 from transpose_jax.checkpoint import Checkpointer
 
 if TYPE_CHECKING:
@@ -350,4 +350,5 @@ def load_pretrained(
                  meta.get("model"), fresh_note)  # fmt: skip
     sharding = NamedSharding(mesh, P())
     params, batch_stats = jax.device_put((params, batch_stats), sharding)
-    return state.replace(params=params, batch_stats=batch_stats)
+    opt_state = optim.restart_params_ema(state.opt_state, params)  # averaged from the weights
+    return state.replace(params=params, batch_stats=batch_stats, opt_state=opt_state)

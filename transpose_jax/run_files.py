@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from transpose_jax import optim
 from transpose_jax.atomic import write_atomic
 from transpose_jax.data.io import DatasetError
 
@@ -57,7 +58,9 @@ def restore_networks(
     config: Any, workdir: str | pathlib.Path, step: int | None = None
 ) -> tuple[dict[str, dict[str, Any]], int]:
     """``({network: dict(params, batch_stats)}, step)`` of the newest (or ``step``) checkpoint of
-    the run in ``workdir``, for the networks ``config.train.stage`` builds.
+    the run in ``workdir``, for the networks ``config.train.stage`` builds. A run that kept an
+    average of its parameters (``config.optimizer.ema_decay`` > 0) gives the average, unless
+    ``config.eval.use_ema`` is False.
 
     Raises:
       FileNotFoundError: ``workdir`` holds no checkpoint (or not at ``step``).
@@ -83,8 +86,14 @@ def restore_networks(
         ) from None
     finally:
         ckpt.close()
+    use_ema = bool(config.eval.use_ema)
+    params = optim.inference_params(state.opt_state, state.params, use_ema=use_ema)
+    if params is not state.params:
+        log.info("%s step %d: the parameters' average (optimizer.ema_decay=%s; "
+                 "--config.eval.use_ema=False for the step's own)", workdir, int(state.step),
+                 config.optimizer.ema_decay)  # fmt: skip
     networks = {
-        name: dict(params=state.params[name], batch_stats=state.batch_stats[name])
+        name: dict(params=params[name], batch_stats=state.batch_stats[name])
         for name in task.modules
     }
     return networks, int(state.step)

@@ -114,7 +114,9 @@ class TrainState:
     Attributes:
       params: ``{"detector": ..., "depth": ...}`` (the networks of the stage), float32.
       batch_stats: the frozen batch-norm tensors, same keys; never trained.
-      opt_state: the optax state of :func:`optim.make_optimizer`.
+      opt_state: the optax state of :func:`optim.make_optimizer` (with
+        ``config.optimizer.ema_decay`` > 0 also the parameters' average, which validation and
+        the run's readers use: :func:`optim.inference_params`).
       step: int32 scalar, steps taken.
       rng: uint32 ``[2]`` raw key; step ``s`` uses ``fold_in(rng, s)`` for dropout, so a resumed
         run draws what an uninterrupted one would.

@@ -28,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from transpose_jax import optim
 from transpose_jax import train as train_lib
 from transpose_jax.train import Task, TrainState
 
@@ -124,8 +125,9 @@ def _refinement_inputs(
 
 def _eval_step(task: Task, state: TrainState, batch: Mapping[str, jax.Array], models: Any):
     rng = jax.random.wrap_key_data(state.rng)
+    params = optim.inference_params(state.opt_state, state.params)  # the average, if kept
     _, metrics, outputs = train_lib.forward_losses(
-        task, state.params, state.batch_stats, batch, models, rng, train=False
+        task, params, state.batch_stats, batch, models, rng, train=False
     )
     per_item = {}
     if "detector" in outputs:
