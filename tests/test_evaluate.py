@@ -442,11 +442,14 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
     cv2.imwrite(str(depth_files[0]), np.zeros((64, 64), np.uint16))
     config = load_config(REPO / "configs" / "tiny.py", ["data.dataset=bop", f"data.root={root}",
                          "train.stage=both", "eval.score_threshold=0.25"])  # fmt: skip
-    monkeypatch.setattr(evaluate, "load_run", lambda config, workdir: {})
+    steps = []
+    monkeypatch.setattr(evaluate, "load_run", lambda cfg, workdir, step: steps.append(step) or {})
     monkeypatch.setattr(evaluate.predict, "make_predict_fn", _stand_in_predict_fn)
     monkeypatch.setattr(eval_plots, "write_plots", lambda *a, **k: None)
     with caplog.at_level("WARNING", logger="transpose_jax.evaluate"):
-        results = evaluate.evaluate(config, tmp_path / "run", split="test", out_dir=tmp_path / "e")
+        results = evaluate.evaluate(config, tmp_path / "run", split="test", step=7)
+    # bin/evaluate --step 7: that checkpoint, its results beside the newest one's, not over them
+    assert steps == [7] and (tmp_path / "run" / "eval_test_step7" / "results.json").is_file()
     counts = results["counts"]
     assert counts["images"] == 2 and counts["depth_images"] == 1
     assert counts["depth_images_without_gt"] == 1 and counts["score_threshold"] == 0.25
@@ -461,7 +464,7 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
     with pytest.raises(ConfigError, match="evaluate runs in one process, this is process 0 of 2"):
         evaluate.evaluate(config, tmp_path / "run", split="test", out_dir=tmp_path / "e2")
     monkeypatch.undo()
-    monkeypatch.setattr(evaluate, "load_run", lambda config, workdir: {})
+    monkeypatch.setattr(evaluate, "load_run", lambda config, workdir, step: {})
     # a split folder without images: one error naming it, not the loader's traceback
     (root / "empty").mkdir()
     with pytest.raises(ConfigError, match=r"split 'empty' of config.data.root=.* has no images"):
@@ -472,7 +475,6 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
 
     models = pipeline.build_dataset(config.data.to_dict(), "test").models
     names = list(models["names"])
-    (tmp_path / "run").mkdir()
     run_files.save_model_info(tmp_path / "run", {**models, "names": names[::-1]})
     message = re.escape(f"models.json: the run's detector was trained on the classes "
                         f"{names[::-1]}, the 'test' split's data has {names}")  # fmt: skip
@@ -552,3 +554,12 @@ def test_bop_results_write_R_row_major_and_t_in_millimetres(tmp_path):
     assert line[:3] == ["2", "48", "1"]
     np.testing.assert_allclose(np.array(line[4].split(), float).reshape(3, 3), R, atol=1e-6)
     np.testing.assert_allclose(np.array(line[5].split(), float), [100.0, 0.0, 500.0])
+
+
+def test_bin_evaluate_step_scores_that_checkpoint(tmp_path, monkeypatch):
+    """``--step N`` reaches the evaluation (the run's config.json read as without it)."""
+    (tmp_path / "config.json").write_text(load_config(REPO / "configs" / "tiny.py").to_json())
+    calls = []
+    monkeypatch.setattr(evaluate, "evaluate", lambda config, workdir, **kw: calls.append(kw))
+    assert evaluate.main(["--workdir", str(tmp_path), "--step", "40", "--split", "val"]) == 0
+    assert calls == [dict(split="val", max_images=None, out_dir=None, step=40)]

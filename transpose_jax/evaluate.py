@@ -341,9 +341,12 @@ def evaluate(
     split: str | None = None,
     max_images: int | None = None,
     out_dir: str | pathlib.Path | None = None,
+    step: int | None = None,
 ) -> dict[str, Any]:
-    """Evaluate the newest checkpoint of ``workdir`` on ``split`` (default: the config's test
-    split) and write the results, tables and plots; returns the ``results.json`` content.
+    """Evaluate the newest checkpoint of ``workdir`` (or the one of ``step``) on ``split``
+    (default: the config's test split) and write the results, tables and plots to ``out_dir``
+    (default: ``workdir/eval_<split>``, ``eval_<split>_step<step>`` for a chosen step); returns
+    the ``results.json`` content.
 
     A run of ``train.stage=both`` gets Tables I–III with and without the refinement; a
     ``detector`` run Tables II–III of its regressed t2 (``counts.refinement`` False); a ``depth``
@@ -356,7 +359,8 @@ def evaluate(
     Raises:
       ConfigError: ``max_images`` below 1; more than one JAX process; the config's errors
         (``pipeline.build_dataset``).
-      FileNotFoundError: ``workdir`` holds no run.
+      FileNotFoundError: ``workdir`` holds no run, or no checkpoint of ``step`` (naming the
+        steps it holds).
     """
     from tqdm import tqdm
 
@@ -382,8 +386,9 @@ def evaluate(
     split = split or data_cfg["splits"][2]
     # a split with scenes ('train_pbr:45-49') names a folder without the colon (not a file name
     # character on Windows or SMB shares)
-    out_dir = pathlib.Path(out_dir) if out_dir else workdir / f"eval_{split.replace(':', '_')}"
-    variables = load_run(config, workdir)  # first: a wrong --workdir fails at once
+    name = f"eval_{split.replace(':', '_')}" + ("" if step is None else f"_step{step}")
+    out_dir = pathlib.Path(out_dir) if out_dir else workdir / name
+    variables = load_run(config, workdir, step)  # first: a wrong --workdir fails at once
     dataset = pipeline.build_dataset(data_cfg, split)
     if len(dataset) == 0:
         raise config_lib.ConfigError(
@@ -861,7 +866,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default=None, help="split to evaluate (default: data.splits[2])")
     p.add_argument("--max-images", type=int, default=None, help="evaluate the first N images only")
     p.add_argument(
-        "--out", default=None, help="output folder (default: WORKDIR/eval_<split>, ':' as '_')"
+        "--out",
+        default=None,
+        help="output folder (default: WORKDIR/eval_<split>, ':' as '_'; with --step, "
+        "WORKDIR/eval_<split>_step<STEP>)",
+    )
+    p.add_argument(
+        "--step",
+        type=int,
+        default=None,
+        help="the checkpoint step to score (default: the newest; the folders in "
+        "WORKDIR/checkpoints)",
     )
     return p
 
@@ -877,9 +892,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, config = config_lib.parse_args(parser, argv)
     logs.setup_logging(args.verbosity)
     try:
-        evaluate(
-            config, args.workdir, split=args.split, max_images=args.max_images, out_dir=args.out
-        )
+        evaluate(config, args.workdir, split=args.split, max_images=args.max_images,
+                 out_dir=args.out, step=args.step)  # fmt: skip
     except config_lib.USER_ERRORS as e:
         parser.error(str(e))
     except NonFinitePredictionError as e:
