@@ -988,6 +988,36 @@ def test_accumulated_micro_batches_make_the_whole_batchs_update():
         train_lib.micro_batches({"image": jnp.zeros((4, 2))}, 3)
 
 
+@pytest.mark.parametrize("k", [1, 2])
+def test_each_micro_batch_draws_its_own_dropout_key(monkeypatch, k):
+    """Step s draws from fold_in(rng, s), micro-batch i from fold_in(that, i): the micro-batches'
+    dropout differs, and a resumed run (same rng and step) draws the same. A stand-in loss
+    w·u with u uniform from its key makes the update −mean(u_i) under SGD at lr 1."""
+    import optax
+
+    def forward_losses(task, params, batch_stats, batch, models, rng, *, train):
+        loss = jnp.sum(params["w"] * jax.random.uniform(rng, (3,)))
+        return loss, {"loss": loss}, {}
+
+    monkeypatch.setattr(train_lib, "forward_losses", forward_losses)
+    tx = optax.sgd(1.0)
+    task = train_lib.Task(modules={}, tx=tx, labels={"w": "default"},
+                          schedule=optax.constant_schedule(1.0), matcher={}, loss={},
+                          depth_loss={}, image_size=(1, 1), seed=0, refine_window=1,
+                          accumulate=k)  # fmt: skip
+    params = {"w": jnp.zeros(3)}
+    raw = jax.random.key_data(jax.random.key(7))
+    state = train_lib.TrainState(params=params, batch_stats={}, opt_state=tx.init(params),
+                                 step=jnp.int32(5), rng=raw)  # fmt: skip
+    new, _ = jax.jit(lambda s, b: train_lib._train_step(task, s, b, {}))(
+        state, {"image": jnp.zeros((4, 1))}
+    )
+    step_key = jax.random.fold_in(jax.random.wrap_key_data(raw), 5)
+    keys = [jax.random.fold_in(step_key, i) for i in range(k)] if k > 1 else [step_key]
+    want = -np.mean([jax.random.uniform(key, (3,)) for key in keys], axis=0)
+    np.testing.assert_allclose(new.params["w"], want, rtol=1e-6)
+
+
 def test_an_unwritable_workdir_of_a_multi_host_run_stops_this_process_alone(
     tiny, tmp_path, monkeypatch
 ):
