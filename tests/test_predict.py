@@ -440,7 +440,10 @@ def test_a_run_of_one_network_predicts_what_it_has(stage, tmp_path, capsys):
     out = tmp_path / "out"
     argv = ["--workdir", str(run), "--input", str(tmp_path / "im.png"), "--intrinsics",
             str(tmp_path / "cam.json"), "--out", str(out), "--score-threshold", "0"]  # fmt: skip
-    assert predict.main(argv) == 0
+    with pytest.raises(SystemExit):  # --step: that checkpoint, or an error naming those present
+        predict.main([*argv, "--step", "7"])
+    assert "no checkpoint at step 7 in " in capsys.readouterr().err
+    assert predict.main([*argv, "--step", "40"]) == 0
     record = json.loads((out / "im.json").read_text())
     assert record["networks"] == [stage]
     written = {p.name for p in out.iterdir()}

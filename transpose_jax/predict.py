@@ -165,9 +165,17 @@ class Predictor:
       config: the run's config (``config_lib.load_config``).
       workdir: the training run folder (checkpoints, ``calibration.json``, ``models.json``).
       score_threshold: detections below it are dropped from :meth:`__call__`'s list.
+      step: the checkpoint to predict with (default: the newest).
     """
 
-    def __init__(self, config: Any, workdir: str | pathlib.Path, *, score_threshold: float = 0.5):
+    def __init__(
+        self,
+        config: Any,
+        workdir: str | pathlib.Path,
+        *,
+        score_threshold: float = 0.5,
+        step: int | None = None,
+    ):
         from transpose_jax.models.depth import DepthNetwork
         from transpose_jax.models.detector import TransPose
 
@@ -186,7 +194,7 @@ class Predictor:
         self.networks = ("detector", "depth") if stage == "both" else (stage,)
         detector = "detector" in self.networks
         self.info = load_model_info(workdir, int(config.model.num_classes)) if detector else None
-        self.variables = load_run(config, workdir)
+        self.variables = load_run(config, workdir, step)
         self.fn = make_predict_fn(
             TransPose(**config.model.to_dict()) if detector else None,
             DepthNetwork(**config.depth.to_dict()) if "depth" in self.networks else None,
@@ -451,6 +459,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="drop detections scoring below this (default 0.5)",
     )
     p.add_argument(
+        "--step",
+        type=int,
+        default=None,
+        help="the checkpoint step to predict with (default: the newest; the folders in "
+        "WORKDIR/checkpoints)",
+    )
+    p.add_argument(
         "--max-frames",
         type=int,
         default=0,
@@ -545,7 +560,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         names = output_names(inputs)
         _check_no_input_overwritten(inputs, names, out_dir)
         _check_scene_camera(inputs, pathlib.Path(args.intrinsics))
-        predictor = Predictor(config, args.workdir, score_threshold=args.score_threshold)
+        predictor = Predictor(config, args.workdir, score_threshold=args.score_threshold,
+                              step=args.step)  # fmt: skip
         if args.input:
             for path, name in zip(inputs, names, strict=True):
                 image = read_rgb(path)
