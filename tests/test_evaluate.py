@@ -450,6 +450,12 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
         results = evaluate.evaluate(config, tmp_path / "run", split="test", step=7)
     # bin/evaluate --step 7: that checkpoint, its results beside the newest one's, not over them
     assert steps == [7] and (tmp_path / "run" / "eval_test_step7" / "results.json").is_file()
+    # and a run's step's own parameters beside those of their average (eval.use_ema=False)
+    settings = ["data.dataset=bop", f"data.root={root}", "train.stage=both"]
+    raw = load_config(REPO / "configs" / "tiny.py",
+                      [*settings, "optimizer.ema_decay=0.9", "eval.use_ema=False"])  # fmt: skip
+    evaluate.evaluate(raw, tmp_path / "run", split="test", step=7)
+    assert (tmp_path / "run" / "eval_test_step7_raw" / "results.json").is_file()
     counts = results["counts"]
     assert counts["images"] == 2 and counts["depth_images"] == 1
     assert counts["depth_images_without_gt"] == 1 and counts["score_threshold"] == 0.25

@@ -227,6 +227,9 @@ def test_the_average_of_the_parameters_follows_its_recurrence_and_leaves_the_upd
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ema), strict=True):
         np.testing.assert_allclose(np.asarray(a), b, rtol=1e-6, atol=1e-7)
     assert not np.allclose(jax.tree.leaves(got)[-1], jax.tree.leaves(seen[-1][2])[-1])
+    frozen = ("detector", "backbone", "conv1", "kernel")  # no update: its average stays exact
+    np.testing.assert_array_equal(got[frozen[0]][frozen[1]][frozen[2]][frozen[3]],
+                                  params[frozen[0]][frozen[1]][frozen[2]][frozen[3]])  # fmt: skip
 
 
 def test_inference_params_are_the_average_only_where_one_is_kept():

@@ -277,7 +277,7 @@ def test_reinitialised_heads_keep_this_networks_initialisation(tiny, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path):
+def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, caplog):
     """optimizer.ema_decay > 0: bin/evaluate (run_files.restore_networks) and another run's
     init_detector read the average, not the step's parameters (eval.use_ema=False: those); the
     new run's own average starts from the weights it loaded, not from its initialisation."""
@@ -301,9 +301,10 @@ def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path):
     networks, step = run_files.restore_networks(config, run)
     assert step == 30 and same(networks["detector"]["params"], average["detector"])
     raw = load_config(REPO / "configs" / "tiny.py", (*settings, "eval.use_ema=False"))
-    assert same(
-        run_files.restore_networks(raw, run)[0]["detector"]["params"], state.params["detector"]
-    )
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.run_files"):
+        got = run_files.restore_networks(raw, run)[0]["detector"]["params"]
+    assert same(got, state.params["detector"])
+    assert "the step's own parameters, not their average" in caplog.text
     # the average is optimiser state: a config without it (a resume that turns it off) is refused
     plain = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=detector"))
     with pytest.raises(CheckpointMismatch, match=r"opt_state/.*params_ema.*saved, not in these"):

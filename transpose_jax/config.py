@@ -185,8 +185,8 @@ def default_config() -> ml_collections.ConfigDict:
         # model points of ADD / ADD-S; 0: the dataset's own (a YCB-Video points.xyz's 2,620 or
         # 2,621, as its toolbox scores, all cut to 2,620; a BOP reader's 2,048 surface points)
         num_points=0,
-        # a run with optimizer.ema_decay > 0: score and predict with the parameters' average
-        # (False: the last step's own)
+        # a run with optimizer.ema_decay > 0: bin/evaluate and bin/predict use the parameters'
+        # average (False: the step's own; training's validation always scores the average)
         use_ema=True,
     )
     return c

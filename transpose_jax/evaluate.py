@@ -345,8 +345,9 @@ def evaluate(
 ) -> dict[str, Any]:
     """Evaluate the newest checkpoint of ``workdir`` (or the one of ``step``) on ``split``
     (default: the config's test split) and write the results, tables and plots to ``out_dir``
-    (default: ``workdir/eval_<split>``, ``eval_<split>_step<step>`` for a chosen step); returns
-    the ``results.json`` content.
+    (default: ``workdir/eval_<split>``, ``eval_<split>_step<step>`` for a chosen step, and
+    ``_raw`` after it for the step's own parameters of a run that kept their average,
+    ``config.eval.use_ema=False``); returns the ``results.json`` content.
 
     A run of ``train.stage=both`` gets Tables I–III with and without the refinement; a
     ``detector`` run Tables II–III of its regressed t2 (``counts.refinement`` False); a ``depth``
@@ -387,6 +388,8 @@ def evaluate(
     # a split with scenes ('train_pbr:45-49') names a folder without the colon (not a file name
     # character on Windows or SMB shares)
     name = f"eval_{split.replace(':', '_')}" + ("" if step is None else f"_step{step}")
+    if float(config.optimizer.ema_decay) > 0 and not config.eval.use_ema:
+        name += "_raw"  # the step's own parameters: beside the average's results, not over them
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / name
     variables = load_run(config, workdir, step)  # first: a wrong --workdir fails at once
     dataset = pipeline.build_dataset(data_cfg, split)

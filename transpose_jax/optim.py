@@ -218,8 +218,9 @@ def params_ema(decay: float) -> optax.GradientTransformation:
         n = count.astype(jnp.float32)
         d = jnp.minimum(decay, (1.0 + n) / (10.0 + n))
         new = optax.apply_updates(params, updates)
+        # e + (1 − d)(p − e): exact where p == e (a frozen parameter stays bit-identical)
         ema = jax.tree.map(
-            lambda e, p: (d * e + (1.0 - d) * p).astype(e.dtype), state.params_ema, new
+            lambda e, p: (e + (1.0 - d) * (p - e)).astype(e.dtype), state.params_ema, new
         )
         return updates, ParamsEmaState(count, ema)
 

@@ -92,6 +92,10 @@ def restore_networks(
         log.info("%s step %d: the parameters' average (optimizer.ema_decay=%s; "
                  "--config.eval.use_ema=False for the step's own)", workdir, int(state.step),
                  config.optimizer.ema_decay)  # fmt: skip
+    elif optim.inference_params(state.opt_state, state.params) is not state.params:
+        log.warning("%s step %d: the step's own parameters, not their average "
+                    "(eval.use_ema=False); the refinement's calibration.json was fitted with "
+                    "the average", workdir, int(state.step))  # fmt: skip
     networks = {
         name: dict(params=params[name], batch_stats=state.batch_stats[name])
         for name in task.modules
