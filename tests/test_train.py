@@ -1034,3 +1034,42 @@ def test_an_unwritable_workdir_of_a_multi_host_run_stops_this_process_alone(
     with pytest.raises(train_lib.config_lib.ConfigError, match="cannot write the run") as e:
         train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
     assert e.value.__notes__ == [f"process 0 of 2 {train_lib._ALONE}"]
+
+
+def test_the_jitted_step_keeps_the_average_across_a_save_and_resume(tmp_path):
+    """optimizer.ema_decay through the donated, jitted step: the average follows its recurrence
+    (d_1 = 2/11, d_2 = 3/12 at decay 0.5) of the parameters the steps make, and a step from a
+    saved and restored state gives the uninterrupted one's parameters, average and count."""
+    from transpose_jax import optim
+
+    config = load_config(REPO / "configs" / "tiny.py",
+                         (*OVERRIDES, "train.stage=depth", "optimizer.ema_decay=0.5"))  # fmt: skip
+    task, mesh = train_lib.build_task(config), train_lib.make_mesh()
+    ds = BoxesDataset(n=2)
+    with pipeline.build_loader(ds, config.data.to_dict(), train=False) as loader:
+        batch = train_lib.device_batch(next(iter(loader)), mesh)
+    models = train_lib.device_models(pipeline.model_arrays(ds.models, 64, 0), mesh)
+    step = train_lib.make_train_step(config, task=task, mesh=mesh)
+    # as bin/train starts a fresh run: through load_pretrained, which restarts the average
+    state = train_lib.load_pretrained(train_lib.init_state(task, mesh), {}, task, mesh)
+    thetas = [jax.device_get(state.params)]
+    for _ in range(2):
+        state, _ = step(state, batch, models)
+        thetas.append(jax.device_get(state.params))
+    want = thetas[0]
+    for n, theta in enumerate(thetas[1:], start=1):
+        d = (1 + n) / (10 + n)
+        want = jax.tree.map(lambda e, p, d=d: e + (1 - d) * (p - e), want, theta)
+    average = jax.device_get(optim.inference_params(state.opt_state, state.params))
+    for a, b in zip(jax.tree.leaves(average), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    ck = Checkpointer(tmp_path / "ck", keep=2, async_save=False)
+    ck.save(2, state, {"step": 2})
+    restored, _ = ck.restore(train_lib.abstract_state(task, mesh))
+    ck.close()
+    on, _ = step(state, batch, models)
+    resumed, _ = step(restored, batch, models)
+    for a, b in zip(jax.tree.leaves(jax.device_get(on)), jax.tree.leaves(jax.device_get(resumed)),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    assert int(optim._ema_state(resumed.opt_state).count) == 3
