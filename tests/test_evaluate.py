@@ -1,13 +1,14 @@
 """The YCB-Video protocol: detection picking, per-object errors and the per-class summary, on the
 real YCB-Video frames (ground truth as predictions gives 100; known offsets give known ADD)."""
 
+import json
 import pathlib
 import re
 
 import numpy as np
 import pytest
 
-from transpose_jax import evaluate, metrics
+from transpose_jax import evaluate, metrics, run_files
 from transpose_jax.config import ConfigError, load_config
 from transpose_jax.data.ycbv import YCBVideo
 
@@ -134,8 +135,6 @@ def test_overlays_draw_the_detection_scored_for_each_object(monkeypatch, tmp_pat
 def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_path):
     """Class b's every object is missed: its rotation figures have no object. results.json
     and the table JSON hold null there (strict JSON), not the NaN token json.dumps writes."""
-    import json
-
     n = 4
     rows = dict(
         image=np.arange(n), id=np.array([f"000001/{i:06d}" for i in range(n)]),
@@ -443,13 +442,24 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
     config = load_config(REPO / "configs" / "tiny.py", ["data.dataset=bop", f"data.root={root}",
                          "train.stage=both", "eval.score_threshold=0.25"])  # fmt: skip
     steps = []
-    monkeypatch.setattr(evaluate, "load_run", lambda cfg, workdir, step: steps.append(step) or {})
+
+    def load_run(cfg, workdir, step):
+        steps.append(step)
+        return {}, run_files.RestoredCheckpoint(step=step, parameters="average")
+
+    monkeypatch.setattr(evaluate, "load_run", load_run)
     monkeypatch.setattr(evaluate.predict, "make_predict_fn", _stand_in_predict_fn)
     monkeypatch.setattr(eval_plots, "write_plots", lambda *a, **k: None)
     with caplog.at_level("WARNING", logger="transpose_jax.evaluate"):
         results = evaluate.evaluate(config, tmp_path / "run", split="test", step=7)
     # bin/evaluate --step 7: that checkpoint, its results beside the newest one's, not over them
     assert steps == [7] and (tmp_path / "run" / "eval_test_step7" / "results.json").is_file()
+    # which checkpoint and whose parameters the figures are of: in results.json and the tables
+    saved = json.loads((tmp_path / "run" / "eval_test_step7" / "results.json").read_text())
+    assert saved["checkpoint"] == {"step": 7, "parameters": "average"}
+    tables = (tmp_path / "run" / "eval_test_step7" / "tables.md").read_text()
+    assert tables.rstrip().endswith("Checkpoint step 7, parameters: their moving average "
+                                    "(optimizer.ema_decay)")  # fmt: skip
     # and a run's step's own parameters beside those of their average (eval.use_ema=False)
     settings = ["data.dataset=bop", f"data.root={root}", "train.stage=both"]
     raw = load_config(REPO / "configs" / "tiny.py",
@@ -470,13 +480,13 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
     with pytest.raises(ConfigError, match="evaluate runs in one process, this is process 0 of 2"):
         evaluate.evaluate(config, tmp_path / "run", split="test", out_dir=tmp_path / "e2")
     monkeypatch.undo()
-    monkeypatch.setattr(evaluate, "load_run", lambda config, workdir, step: {})
+    newest = run_files.RestoredCheckpoint(step=0, parameters="own")
+    monkeypatch.setattr(evaluate, "load_run", lambda config, workdir, step: ({}, newest))
     # a split folder without images: one error naming it, not the loader's traceback
     (root / "empty").mkdir()
     with pytest.raises(ConfigError, match=r"split 'empty' of config.data.root=.* has no images"):
         evaluate.evaluate(config, tmp_path / "run", split="empty", out_dir=tmp_path / "e3")
     # a run trained on the classes in another order: every output would score another object
-    from transpose_jax import run_files
     from transpose_jax.data import pipeline
 
     models = pipeline.build_dataset(config.data.to_dict(), "test").models

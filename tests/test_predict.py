@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from transpose_jax import geometry, predict
+from transpose_jax import geometry, predict, run_files
 from transpose_jax.config import load_config
 
 K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]], np.float32)
@@ -200,6 +200,7 @@ def _stand_in_predictor(corrupt=None):
     p = predict.Predictor.__new__(predict.Predictor)
     p.image_size, p.resize_mode, p.score_threshold = (48, 64), "fit", 0.0
     p.networks = ("detector", "depth")
+    p.checkpoint = run_files.RestoredCheckpoint(step=0, parameters="own")
     p.info = dict(names=["a", "b"], bbox_min=[[-0.02] * 3] * 2, bbox_max=[[0.02] * 3] * 2)
     p.variables = dict(
         detector=FixedDetector().init({"params": jax.random.key(0)}, jnp.zeros((1, 48, 64, 3))),
@@ -446,6 +447,7 @@ def test_a_run_of_one_network_predicts_what_it_has(stage, tmp_path, capsys):
     assert predict.main([*argv, "--step", "40"]) == 0
     record = json.loads((out / "im.json").read_text())
     assert record["networks"] == [stage]
+    assert record["checkpoint"] == {"step": 40, "parameters": "own"}
     written = {p.name for p in out.iterdir()}
     if stage == "depth":
         assert written == {"im.json", "im_depth.png", "im_depth_mm.png"}

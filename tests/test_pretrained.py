@@ -298,12 +298,12 @@ def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, ca
         return all(np.array_equal(x, y) for x, y in
                    zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))  # fmt: skip
 
-    networks, step = run_files.restore_networks(config, run)
-    assert step == 30 and same(networks["detector"]["params"], average["detector"])
+    networks, restored = run_files.restore_networks(config, run)
+    assert restored == (30, "average") and same(networks["detector"]["params"], average["detector"])
     raw = load_config(REPO / "configs" / "tiny.py", (*settings, "eval.use_ema=False"))
     with caplog.at_level(logging.WARNING, logger="transpose_jax.run_files"):
-        got = run_files.restore_networks(raw, run)[0]["detector"]["params"]
-    assert same(got, state.params["detector"])
+        got, restored = run_files.restore_networks(raw, run)
+    assert restored == (30, "own") and same(got["detector"]["params"], state.params["detector"])
     assert "the step's own parameters, not their average" in caplog.text
     # the average is optimiser state: a config without it (a resume that turns it off) is refused
     plain = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=detector"))

@@ -404,8 +404,9 @@ def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):
     ckpt.close()
     saved = load_run_config(workdir)
     assert saved.loss.weights.centre == 2.0
-    variables = run_files.load_run(saved, workdir)
+    variables, restored = run_files.load_run(saved, workdir)
     assert {"detector", "depth", "w1", "depth_offset"} <= set(variables)
+    assert restored == run_files.RestoredCheckpoint(step=0, parameters="own")
 
     other = load_config(REPO / "configs" / "tiny.py", ("model.d_model=16",))
     with pytest.raises(CheckpointMismatch, match=r"step 0: the saved state does not fit") as info:
@@ -468,7 +469,8 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
     calibration = json.loads((tmp_path / "ab" / "calibration.json").read_text())
     assert calibration["objects"] > 0 and calibration["step"] == 0
     assert run_files.load_model_info(tmp_path / "ab", 5)["names"] == BoxesDataset().class_names
-    loaded = run_files.load_run(config0, tmp_path / "ab")
+    loaded, restored = run_files.load_run(config0, tmp_path / "ab")
+    assert restored.step == 0
     for network, want in (("detector", det_state), ("depth", dep_state)):
         for got, ref in ((loaded[network]["params"], want.params[network]),
                          (loaded[network]["batch_stats"], want.batch_stats[network])):  # fmt: skip

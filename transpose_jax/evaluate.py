@@ -15,7 +15,8 @@ the ground-truth depth with the Eigen errors (Table I).
 Everything goes to ``RUN/eval_<split>/``: ``results.json`` (keys ``refined`` / ``unrefined`` ->
 ``classes`` / ``class_mean`` / ``pooled`` with ``add_auc``, ``add_s_auc``, ``add_or_add_s_auc``,
 ``add_01d`` in percent, ``class_mean_interval`` with the 95 % bootstrap interval of the class-mean
-ADD and ADD-S AUC over resampled test images, and ``depth``; strict JSON, ``null`` for a figure
+ADD and ADD-S AUC over resampled test images, ``depth``, ``counts``, and ``checkpoint`` with the
+``step`` scored and its ``parameters``, ``average`` or ``own``; strict JSON, ``null`` for a figure
 of no object), the tables as Markdown, CSV and JSON, the plots (accuracy curves, per-class
 translation and quaternion traces, overlays, depth maps) and ``bop_results.csv`` in the BOP
 challenge format (not for the original YCB-Video layout, whose model frame is not BOP's).
@@ -391,7 +392,7 @@ def evaluate(
     if float(config.optimizer.ema_decay) > 0 and not config.eval.use_ema:
         name += "_raw"  # the step's own parameters: beside the average's results, not over them
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / name
-    variables = load_run(config, workdir, step)  # first: a wrong --workdir fails at once
+    variables, restored = load_run(config, workdir, step)  # first: a wrong --workdir fails now
     dataset = pipeline.build_dataset(data_cfg, split)
     if len(dataset) == 0:
         raise config_lib.ConfigError(
@@ -546,6 +547,7 @@ def evaluate(
             log.warning("%d of %d classes have no ground-truth object in the %d images scored, "
                         "so the class means leave them out: %s", len(absent),
                         len(models["names"]), n_images, ", ".join(absent))  # fmt: skip
+    results["checkpoint"] = restored._asdict()
     _write_all(out_dir, results, rows_np, models, samples, dataset, split)
     log.info("evaluation of %d images (%.1f frames/s) written to %s", n_images, fps, out_dir)
     return results
@@ -755,7 +757,7 @@ def format_tables(results: Mapping[str, Any]) -> str:
     c = results["counts"]
     if "refined" not in results:  # a depth network's run
         parts.append(f"{c['images']} images, {c['frames_per_second']:.1f} frames/s")
-        return "\n\n".join(parts)
+        return "\n\n".join(parts + _checkpoint_line(results))
     for title, metric in (
         ("Table II: ADD AUC (%)", "add_auc"),
         ("Table III: ADD-S AUC (%)", "add_s_auc"),
@@ -783,7 +785,17 @@ def format_tables(results: Mapping[str, Any]) -> str:
         f"{c['images']} images, {c['objects']} objects, {c['misses']} missed, "
         f"{fallbacks}{c['frames_per_second']:.1f} frames/s"
     )
-    return "\n\n".join(parts)
+    return "\n\n".join(parts + _checkpoint_line(results))
+
+
+def _checkpoint_line(results: Mapping[str, Any]) -> list[str]:
+    """The tables' last line: the checkpoint step scored and whose parameters (none for results
+    written before ``results.json`` recorded them)."""
+    ckpt = results.get("checkpoint")
+    if not ckpt:
+        return []
+    whose = {"average": "their moving average (optimizer.ema_decay)", "own": "the step's own"}
+    return [f"Checkpoint step {ckpt['step']}, parameters: {whose[ckpt['parameters']]}"]
 
 
 def _write_all(out_dir, results, rows, models, samples, dataset, split) -> None:

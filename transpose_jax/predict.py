@@ -20,7 +20,7 @@ image's size, colour-mapped, white where the network input does not cover the im
 ``<name>_depth_mm.png`` (the same depth in metres as uint16 millimetres, BOP's depth PNGs with
 ``depth_scale`` 1; 0 where not covered). A run of one network (``train.stage``) gives what it
 has: a detector's JSON and overlay with t = t2, a depth network's depth pictures (the JSON
-``networks`` names them). A
+``networks`` names them, and ``checkpoint`` the step that predicted and whose parameters). A
 prediction that is not finite stops it with exit status 1, naming the image. ``--video`` writes
 ``overlay.mp4`` at the source's frame rate (30 where the source gives none).
 """
@@ -34,7 +34,7 @@ import logging
 import os
 import pathlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import cv2
@@ -194,7 +194,9 @@ class Predictor:
         self.networks = ("detector", "depth") if stage == "both" else (stage,)
         detector = "detector" in self.networks
         self.info = load_model_info(workdir, int(config.model.num_classes)) if detector else None
-        self.variables = load_run(config, workdir, step)
+        self.variables, restored = load_run(config, workdir, step)
+        #: which checkpoint predicts (``RestoredCheckpoint``: its step, and whose parameters)
+        self.checkpoint = restored
         self.fn = make_predict_fn(
             TransPose(**config.model.to_dict()) if detector else None,
             DepthNetwork(**config.depth.to_dict()) if "depth" in self.networks else None,
@@ -502,12 +504,13 @@ def _write_depth_mm(path: pathlib.Path, depth: np.ndarray) -> None:
 
 def _write(
     out_dir: pathlib.Path, name: str, image, K, dets, depth, info, note, score_threshold=None,
-    networks: Sequence[str] = ("detector", "depth"),
+    networks: Sequence[str] = ("detector", "depth"), checkpoint: Mapping[str, Any] | None = None,
 ) -> None:  # fmt: skip
     """Write ``<name>.json``, ``<name>_overlay.png``, ``<name>_depth.png`` (colour-mapped) and
     ``<name>_depth_mm.png`` (millimetres) into ``out_dir``: the overlay only with a detector, the
     depth pictures only with a depth network (``networks``, which the JSON names); the JSON
-    records the ``score_threshold`` its detections passed, where given.
+    records the ``score_threshold`` its detections passed and the ``checkpoint`` (step, whose
+    parameters) that predicted them, where given.
 
     Raises:
       OSError: a file that cannot be written, naming it.
@@ -516,6 +519,8 @@ def _write(
     record = dict(image=name, K=np.asarray(K).tolist(), networks=list(networks), detections=dets)
     if score_threshold is not None:
         record["score_threshold"] = float(score_threshold)
+    if checkpoint is not None:
+        record["checkpoint"] = dict(checkpoint)
     if note:
         record["note"] = note
     try:  # NaN is no JSON (the Predictor refuses non-finite predictions before this)
@@ -574,6 +579,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 _write(
                     out_dir, name, image, K, dets, depth, predictor.info, note,
                     predictor.score_threshold, predictor.networks,
+                    predictor.checkpoint._asdict(),
                 )  # fmt: skip
                 if "detector" not in predictor.networks:
                     log.info("%s: depth written%s", path.name, f" ({note})" if note else "")

@@ -128,10 +128,10 @@ def _run_variables(
         log.warning("%s: that run trained at data.image_size=%s, this config has %s", where,
                     trained_size, tuple(task.image_size))  # fmt: skip
     try:
-        networks, step = run_files.restore_networks(run_config, path)
+        networks, restored = run_files.restore_networks(run_config, path)
     except (FileNotFoundError, ValueError) as e:  # CheckpointMismatch is a ValueError
         raise config_lib.ConfigError(f"{where}: {e}") from None
-    return networks[name], step
+    return networks[name], restored.step
 
 
 #: ``bin/convert-weights`` flags of the detector settings a DETR checkpoint does not store.

@@ -14,7 +14,7 @@ import json
 import logging
 import pathlib
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,10 +31,23 @@ log = logging.getLogger(__name__)
 MODEL_INFO_FILE = "models.json"
 
 
-def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) -> dict[str, Any]:
-    """The inference variables of a training run: ``dict(detector, depth, w1, depth_offset)``,
+class RestoredCheckpoint(NamedTuple):
+    """Which checkpoint of a run was read: its ``step`` and whose ``parameters``, ``"average"``
+    (the moving average of a run with ``optimizer.ema_decay`` > 0) or ``"own"`` (the step's own:
+    a run without the average, or ``eval.use_ema=False``). ``bin/evaluate`` records it in
+    ``results.json`` and ``bin/predict`` in each image's JSON (``._asdict()``)."""
+
+    step: int
+    parameters: str
+
+
+def load_run(
+    config: Any, workdir: str | pathlib.Path, step: int | None = None
+) -> tuple[dict[str, Any], RestoredCheckpoint]:
+    """The inference variables of a training run, ``dict(detector, depth, w1, depth_offset)``,
     with only the networks the run trained (``config.train.stage``) and the refinement's
-    ``w1`` / ``depth_offset`` only when it trained both.
+    ``w1`` / ``depth_offset`` only when it trained both, and which checkpoint they are
+    (:class:`RestoredCheckpoint`).
 
     Restores the newest (or ``step``) checkpoint of ``workdir`` and the refinement calibration
     (``w1`` and ``depth_offset`` per class) from ``workdir/calibration.json``, written at the end
@@ -47,20 +60,20 @@ def load_run(config: Any, workdir: str | pathlib.Path, step: int | None = None) 
       CheckpointMismatch: the checkpoint is of other networks than ``config`` builds.
     """
     workdir = pathlib.Path(workdir)
-    out, step_restored = restore_networks(config, workdir, step)
+    out, restored = restore_networks(config, workdir, step)
     if "detector" in out and "depth" in out:
-        w1, offset = _calibration(config, workdir, int(config.model.num_classes), step_restored)
+        w1, offset = _calibration(config, workdir, int(config.model.num_classes), restored.step)
         out.update(w1=jnp.asarray(w1, jnp.float32), depth_offset=jnp.asarray(offset, jnp.float32))
-    return out
+    return out, restored
 
 
 def restore_networks(
     config: Any, workdir: str | pathlib.Path, step: int | None = None
-) -> tuple[dict[str, dict[str, Any]], int]:
-    """``({network: dict(params, batch_stats)}, step)`` of the newest (or ``step``) checkpoint of
-    the run in ``workdir``, for the networks ``config.train.stage`` builds. A run that kept an
-    average of its parameters (``config.optimizer.ema_decay`` > 0) gives the average, unless
-    ``config.eval.use_ema`` is False.
+) -> tuple[dict[str, dict[str, Any]], RestoredCheckpoint]:
+    """``({network: dict(params, batch_stats)}, RestoredCheckpoint)`` of the newest (or
+    ``step``) checkpoint of the run in ``workdir``, for the networks ``config.train.stage``
+    builds. A run that kept an average of its parameters (``config.optimizer.ema_decay`` > 0)
+    gives the average, unless ``config.eval.use_ema`` is False.
 
     Raises:
       FileNotFoundError: ``workdir`` holds no checkpoint (or not at ``step``).
@@ -100,7 +113,8 @@ def restore_networks(
         name: dict(params=params[name], batch_stats=state.batch_stats[name])
         for name in task.modules
     }
-    return networks, int(state.step)
+    whose = "own" if params is state.params else "average"
+    return networks, RestoredCheckpoint(step=int(state.step), parameters=whose)
 
 
 def _newest_step(workdir: pathlib.Path) -> int | None:
