@@ -307,7 +307,8 @@ def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, ca
     assert "the step's own parameters, not their average" in caplog.text
     # the average is optimiser state: a config without it (a resume that turns it off) is refused
     plain = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=detector"))
-    with pytest.raises(CheckpointMismatch, match=r"opt_state/.*params_ema.*saved, not in these"):
+    refused = r"opt_state/.*params_ema.*saved, not in this config's optimiser state"
+    with pytest.raises(CheckpointMismatch, match=refused):
         run_files.restore_networks(plain, run)
     fresh = train_lib.init_state(task, mesh)
     loaded = jax.device_get(load_pretrained(fresh, {"detector": str(run)}, task, mesh))

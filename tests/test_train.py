@@ -412,6 +412,9 @@ def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):
     with pytest.raises(CheckpointMismatch, match=r"step 0: the saved state does not fit") as info:
         run_files.load_run(other, workdir)
     assert "leave out --config" in str(info.value) and str(workdir) in str(info.value)
+    shallower = load_config(REPO / "configs" / "tiny.py", ("model.num_decoder_layers=1",))
+    with pytest.raises(CheckpointMismatch, match=r"decoder.*: saved, not in these networks"):
+        run_files.load_run(shallower, workdir)
     with pytest.raises(FileNotFoundError, match="is --workdir a training run"):
         run_files.load_run(saved, tmp_path / "typo")
     assert not (tmp_path / "typo").exists()

@@ -228,7 +228,7 @@ class Checkpointer:
             return
         have, want = _shapes(saved), _shapes(abstract)
         problems = [f"{k}: not in the checkpoint" for k in sorted(set(want) - set(have))]
-        problems += [f"{k}: saved, not in these networks" for k in sorted(set(have) - set(want))]
+        problems += [f"{k}: saved, not in {_whose(k)}" for k in sorted(set(have) - set(want))]
         problems += [
             f"{k}: shape {have[k]} saved, {want[k]} here"
             for k in sorted(set(have) & set(want))
@@ -250,6 +250,12 @@ class Checkpointer:
         """Finish the save in flight and release the manager."""
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+def _whose(path: str) -> str:
+    """What a saved entry missing here belongs to: the optimiser's state (set by the config's
+    ``optimizer`` keys, such as ``ema_decay``) or the networks (``model``, ``depth``)."""
+    return "this config's optimiser state" if path.startswith("opt_state/") else "these networks"
 
 
 def _from_orbax(exc: BaseException | None) -> bool:
