@@ -278,3 +278,61 @@ def test_a_damaged_step_names_the_newest_older_step_that_restores(tmp_path):
     assert meta == {"step": 1} and int(state["step"]) == 1
     np.testing.assert_array_equal(state["params"]["w"], _state(1)["params"]["w"])
     reader.close()
+
+
+def test_a_partial_restore_reads_only_the_arrays_asked_for(tmp_path):
+    """``only=``: inference reads the parameters and the average, not Adam's moments (orbax
+    placeholders come back). The whole tree is still compared with the saved one, the same
+    reader restores in full after it, and a damaged step is still named."""
+    import orbax.checkpoint as ocp
+
+    from transpose_jax.checkpoint import CheckpointDamaged, CheckpointMismatch
+
+    def full(seed):
+        rng = np.random.default_rng(seed + 100)
+        moments = {"mu": jnp.asarray(rng.normal(size=(4, 3)), jnp.float32)}
+        average = {"w": jnp.asarray(rng.normal(size=(4, 3)), jnp.float32)}
+        return {**_state(seed), "opt_state": [moments, {"params_ema": average}]}
+
+    directory = tmp_path / "ck"
+    ck = Checkpointer(directory, keep=3, async_save=False)
+    for s in (1, 2):
+        ck.save(s, full(s), {"step": s})
+    ck.close()
+    reader = Checkpointer(directory, keep=3, read_only=True)
+    asked = []
+
+    def only(path):
+        asked.append(path)
+        return not path.startswith("opt_state/") or "/params_ema/" in path
+
+    state, meta = reader.restore(full(0), only=only)
+    assert meta == {"step": 2} and int(state["step"]) == 2
+    assert sorted(asked) == [
+        "opt_state/0/mu",
+        "opt_state/1/params_ema/w",
+        "params/w",
+        "rng",
+        "step",
+    ]
+    assert state["opt_state"][0]["mu"] is ocp.PLACEHOLDER
+    for got, want in ((state["params"]["w"], full(2)["params"]["w"]),
+                      (state["opt_state"][1]["params_ema"]["w"],
+                       full(2)["opt_state"][1]["params_ema"]["w"])):  # fmt: skip
+        assert isinstance(got, jax.Array)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    whole, _ = reader.restore(full(0), step=1)  # the full read after a partial one, same reader
+    np.testing.assert_array_equal(whole["opt_state"][0]["mu"], full(1)["opt_state"][0]["mu"])
+    # an array it does not read must still fit: another optimiser's state is refused
+    other = full(0)
+    other["opt_state"][0]["mu"] = jnp.zeros((5, 3))
+    with pytest.raises(CheckpointMismatch, match=r"opt_state/0/mu: shape \(4, 3\) saved"):
+        reader.restore(other, only=only)
+    reader.close()
+    shutil.rmtree(directory / "2" / "meta")
+    reader = Checkpointer(directory, keep=3, read_only=True)
+    with pytest.raises(
+        CheckpointDamaged, match=r"ck/2: checkpoint step 2 cannot be read.*step 1 restores"
+    ):
+        reader.restore(full(0), only=only)
+    reader.close()

@@ -277,13 +277,32 @@ def test_reinitialised_heads_keep_this_networks_initialisation(tiny, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, caplog):
+def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, caplog, monkeypatch):
     """optimizer.ema_decay > 0: bin/evaluate (run_files.restore_networks) and another run's
     init_detector read the average, not the step's parameters (eval.use_ema=False: those); the
-    new run's own average starts from the weights it loaded, not from its initialisation."""
+    new run's own average starts from the weights it loaded, not from its initialisation.
+    Neither reads Adam's moments from the checkpoint."""
+    import orbax.checkpoint as ocp
     from tiny_runs import saved_run
 
     from transpose_jax import optim, run_files
+    from transpose_jax.checkpoint import Checkpointer
+
+    reads = []
+    read_arrays = Checkpointer._read_arrays
+
+    def spy(self, step, abstract, only):
+        reads.append(read_arrays(self, step, abstract, only))
+        return reads[-1]
+
+    monkeypatch.setattr(Checkpointer, "_read_arrays", spy)
+
+    def arrays_read(state):  # how many parameters, opt_state arrays and of those the average's
+        def read(tree):
+            return sum(x is not ocp.PLACEHOLDER for x in jax.tree.leaves(tree))
+
+        ema = optim.inference_params(state.opt_state, None)
+        return read(state.params), read(state.opt_state), read(ema)
 
     settings = (*OVERRIDES, "train.stage=detector", "optimizer.ema_decay=0.9")
     config = load_config(REPO / "configs" / "tiny.py", settings)
@@ -300,10 +319,13 @@ def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, ca
 
     networks, restored = run_files.restore_networks(config, run)
     assert restored == (30, "average") and same(networks["detector"]["params"], average["detector"])
+    n_average = len(jax.tree.leaves(average))
+    assert arrays_read(reads[-1]) == (0, n_average, n_average)  # the average and no more
     raw = load_config(REPO / "configs" / "tiny.py", (*settings, "eval.use_ema=False"))
     with caplog.at_level(logging.WARNING, logger="transpose_jax.run_files"):
         got, restored = run_files.restore_networks(raw, run)
     assert restored == (30, "own") and same(got["detector"]["params"], state.params["detector"])
+    assert arrays_read(reads[-1]) == (n_average, 0, 0)
     assert "the step's own parameters, not their average" in caplog.text
     # the average is optimiser state: a config without it (a resume that turns it off) is refused
     plain = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.stage=detector"))

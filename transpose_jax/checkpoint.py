@@ -23,7 +23,7 @@ import pathlib
 import sys
 import types
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
@@ -96,13 +96,23 @@ class Checkpointer:
         )
         log.debug("checkpoint %d: save started in %s", step, self.directory)
 
-    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
+    def restore(
+        self,
+        abstract_state: Any,
+        step: int | None = None,
+        *,
+        only: Callable[[str], bool] | None = None,
+    ) -> tuple[Any, dict[str, Any]]:
         """Read ``step`` (default: the newest) into the structure, dtypes and shardings given.
 
         Args:
           abstract_state: the state pytree or its ``jax.ShapeDtypeStruct`` leaves (with
             ``sharding`` set to place the restored arrays).
           step: which step; None for the newest.
+          only: read just the arrays whose path (``"params/detector/…/kernel"``,
+            ``"opt_state/3/params_ema/…"``) it accepts; the others are not read and come back
+            as ``orbax.checkpoint.PLACEHOLDER`` (inference needs no Adam moments). The whole
+            tree is still compared with the saved one.
         Returns:
           (state, meta).
         Raises:
@@ -121,9 +131,9 @@ class Checkpointer:
             )
         abstract = jax.tree.map(_abstract, abstract_state)
         try:
-            return self._restore(step, abstract)
+            return self._restore(step, abstract, only)
         except CheckpointDamaged as e:
-            older = self._newest_intact(abstract, below=step)
+            older = self._newest_intact(abstract, below=step, only=only)
             hint = (
                 f"step {older} restores: move {self.directory / str(step)} aside to use it "
                 "(rerunning the training command resumes from it by itself)"
@@ -163,19 +173,29 @@ class Checkpointer:
             f"no checkpoint in {self.directory} can be read: " + " | ".join(damaged)
         )
 
-    def _restore(self, step: int, abstract: Any) -> tuple[Any, dict[str, Any]]:
-        """One step's ``(state, meta)``; :class:`CheckpointMismatch` or
-        :class:`CheckpointDamaged` (naming the step folder) when it cannot be read."""
+    def _restore(
+        self, step: int, abstract: Any, only: Callable[[str], bool] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """One step's ``(state, meta)`` (the arrays ``only`` accepts, :meth:`restore`);
+        :class:`CheckpointMismatch` or :class:`CheckpointDamaged` (naming the step folder) when
+        it cannot be read."""
         self._check_shapes(step, abstract)
         _silence_orbax_leftovers()
         try:
-            out = self._manager.restore(
-                step,
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-                ),
-            )
-            meta = dict(out.meta)
+            if only is None:
+                out = self._manager.restore(
+                    step,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                    ),
+                )
+                state, meta = out.state, dict(out.meta)
+            else:
+                state = self._read_arrays(step, abstract, only)
+                out = self._manager.restore(
+                    step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+                )
+                meta = dict(out.meta)
         except Exception as e:  # orbax raises ValueError, KeyError, OSError, plain Exception
             # the shapes and tree agree with the saved metadata (or it cannot be read): the
             # step's files are what fails
@@ -189,13 +209,39 @@ class Checkpointer:
                 f"{self.directory / str(step)}: checkpoint step {step} cannot be read, its files "
                 f"are damaged or incomplete ({type(e).__name__}: {detail})"
             ) from e
-        return out.state, meta
+        return state, meta
 
-    def _newest_intact(self, abstract: Any, below: int) -> int | None:
+    def _read_arrays(self, step: int, abstract: Any, only: Callable[[str], bool]) -> Any:
+        """The arrays of step ``step`` that ``only`` accepts, the others orbax placeholders. Read
+        by a handler of its own: the manager's item ``state`` is bound to the handler of full
+        restores (``StandardRestore``), which cannot skip arrays."""
+        item = jax.tree_util.tree_map_with_path(
+            lambda path, x: x if only(_path_name(path)) else ocp.PLACEHOLDER, abstract
+        )
+        restore_args = jax.tree.map(
+            lambda x: (
+                x
+                if x is ocp.PLACEHOLDER
+                else ocp.ArrayRestoreArgs(dtype=x.dtype, sharding=x.sharding)
+            ),
+            item,
+        )
+        handler = ocp.PyTreeCheckpointHandler()
+        try:
+            return handler.restore(
+                self.directory / str(step) / "state",
+                args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args),
+            )
+        finally:
+            handler.close()
+
+    def _newest_intact(
+        self, abstract: Any, below: int, only: Callable[[str], bool] | None = None
+    ) -> int | None:
         """The newest step under ``below`` that restores, or None."""
         for step in reversed([s for s in self.all_steps() if s < below]):
             try:
-                self._restore(step, abstract)
+                self._restore(step, abstract, only)
             except (CheckpointDamaged, CheckpointMismatch):
                 continue
             return step
@@ -316,9 +362,9 @@ def _silence_orbax_leftovers() -> None:
     )
 
 
-def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
-    """``"params/detector/…/kernel" -> shape`` for every array of a pytree (dict keys, attribute
-    names and sequence indices alike, so a saved tree and a live one compare)."""
+def _path_name(path: tuple[Any, ...]) -> str:
+    """``"params/detector/…/kernel"``: a pytree key path with dict keys, attribute names and
+    sequence indices alike, so a saved tree and a live one compare."""
 
     def name(key: Any) -> str:
         for attr in ("key", "name", "idx"):
@@ -326,8 +372,13 @@ def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
                 return str(getattr(key, attr))
         return str(key)
 
+    return "/".join(name(k) for k in path)
+
+
+def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+    """``"params/detector/…/kernel" -> shape`` for every array of a pytree."""
     return {
-        "/".join(name(k) for k in path): tuple(getattr(leaf, "shape", ()))
+        _path_name(path): tuple(getattr(leaf, "shape", ()))
         for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
     }
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import pathlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import jax
@@ -89,9 +89,14 @@ def restore_networks(
         )
     task = train_lib.build_task(config, for_training=False)
     mesh = train_lib.make_mesh(jax.local_devices()[:1])
+    use_ema = bool(config.eval.use_ema)
     ckpt = Checkpointer(workdir / "checkpoints", keep=1000, async_save=False, read_only=True)
     try:
-        state, _ = ckpt.restore(train_lib.abstract_state(task, mesh), step)
+        state, _ = ckpt.restore(
+            train_lib.abstract_state(task, mesh),
+            step,
+            only=_for_inference(use_ema and float(config.optimizer.ema_decay) > 0),
+        )
     except CheckpointMismatch as e:
         raise CheckpointMismatch(
             f"{e}. A run evaluates with its own config: leave out --config (then "
@@ -99,7 +104,6 @@ def restore_networks(
         ) from None
     finally:
         ckpt.close()
-    use_ema = bool(config.eval.use_ema)
     params = optim.inference_params(state.opt_state, state.params, use_ema=use_ema)
     if params is not state.params:
         log.info("%s step %d: the parameters' average (optimizer.ema_decay=%s; "
@@ -115,6 +119,22 @@ def restore_networks(
     }
     whose = "own" if params is state.params else "average"
     return networks, RestoredCheckpoint(step=int(state.step), parameters=whose)
+
+
+def _for_inference(average: bool) -> Callable[[str], bool]:
+    """Which checkpoint arrays inference reads (``Checkpointer.restore``'s ``only``): the step,
+    the batch statistics, and either the parameters or, with ``average``, their average
+    (``optim.ParamsEmaState.params_ema``); never Adam's moments nor the key. Of the paper's
+    ``ycbv_paper`` state that is a third, or a quarter with ``optimizer.ema_decay``."""
+
+    def wanted(path: str) -> bool:
+        if path == "step" or path.startswith("batch_stats/"):
+            return True
+        if average:
+            return path.startswith("opt_state/") and "/params_ema/" in path
+        return path.startswith("params/")
+
+    return wanted
 
 
 def _newest_step(workdir: pathlib.Path) -> int | None:
