@@ -328,11 +328,30 @@ def test_a_partial_restore_reads_only_the_arrays_asked_for(tmp_path):
     other["opt_state"][0]["mu"] = jnp.zeros((5, 3))
     with pytest.raises(CheckpointMismatch, match=r"opt_state/0/mu: shape \(4, 3\) saved"):
         reader.restore(other, only=only)
+    with pytest.raises(KeyError, match="a fault of the predicate"):  # not "damaged files"
+        reader.restore(full(0), only=lambda path: {}["a fault of the predicate"])
     reader.close()
-    shutil.rmtree(directory / "2" / "meta")
+    # a step whose tree metadata is gone (an older orbax's) is read whole, not refused
+    (directory / "1" / "state" / "_METADATA").unlink()
     reader = Checkpointer(directory, keep=3, read_only=True)
-    with pytest.raises(
-        CheckpointDamaged, match=r"ck/2: checkpoint step 2 cannot be read.*step 1 restores"
-    ):
-        reader.restore(full(0), only=only)
+    old, _ = reader.restore(full(0), step=1, only=only)
+    np.testing.assert_array_equal(old["opt_state"][0]["mu"], full(1)["opt_state"][0]["mu"])
     reader.close()
+    # damaged files are named, whichever part of the step is gone
+    for damage in ("meta", "data", "state"):
+        directory = tmp_path / f"ck_{damage}"
+        ck = Checkpointer(directory, keep=3, async_save=False)
+        for s in (1, 2):
+            ck.save(s, full(s), {"step": s})
+        ck.close()
+        if damage == "data":  # the OCDBT data files zeroed
+            for f in (directory / "2" / "state").rglob("*"):
+                if f.is_file() and f.parent.name == "d":
+                    f.write_bytes(b"\0" * f.stat().st_size)
+        else:
+            shutil.rmtree(directory / "2" / damage)
+        reader = Checkpointer(directory, keep=3, read_only=True)
+        with pytest.raises(CheckpointDamaged, match=r"/2: checkpoint step 2 cannot be read.*"
+                           r"step 1 restores"):  # fmt: skip
+            reader.restore(full(0), only=only)
+        reader.close()

@@ -445,7 +445,8 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
 
     def load_run(cfg, workdir, step):
         steps.append(step)
-        return {}, run_files.RestoredCheckpoint(step=step, parameters="average")
+        whose = "average" if cfg.eval.use_ema else "own"
+        return {}, run_files.RestoredCheckpoint(step=step, parameters=whose)
 
     monkeypatch.setattr(evaluate, "load_run", load_run)
     monkeypatch.setattr(evaluate.predict, "make_predict_fn", _stand_in_predict_fn)
@@ -465,7 +466,14 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
     raw = load_config(REPO / "configs" / "tiny.py",
                       [*settings, "optimizer.ema_decay=0.9", "eval.use_ema=False"])  # fmt: skip
     evaluate.evaluate(raw, tmp_path / "run", split="test", step=7)
-    assert (tmp_path / "run" / "eval_test_step7_raw" / "results.json").is_file()
+    saved = json.loads((tmp_path / "run" / "eval_test_step7_raw" / "results.json").read_text())
+    assert saved["checkpoint"] == {"step": 7, "parameters": "own"}
+    depth_only = dict(depth={k: 0.1 for k in evaluate.DEPTH_METRICS},
+                      counts=dict(images=2, frames_per_second=3.0),
+                      checkpoint=saved["checkpoint"])  # fmt: skip
+    assert evaluate.format_tables(depth_only).endswith(
+        "Checkpoint step 7, parameters: the step's own"
+    )
     counts = results["counts"]
     assert counts["images"] == 2 and counts["depth_images"] == 1
     assert counts["depth_images_without_gt"] == 1 and counts["score_threshold"] == 0.25

@@ -291,8 +291,8 @@ def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, ca
     reads = []
     read_arrays = Checkpointer._read_arrays
 
-    def spy(self, step, abstract, only):
-        reads.append(read_arrays(self, step, abstract, only))
+    def spy(self, step, item):
+        reads.append(read_arrays(self, step, item))
         return reads[-1]
 
     monkeypatch.setattr(Checkpointer, "_read_arrays", spy)

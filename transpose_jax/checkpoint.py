@@ -180,9 +180,24 @@ class Checkpointer:
         :class:`CheckpointMismatch` or :class:`CheckpointDamaged` (naming the step folder) when
         it cannot be read."""
         self._check_shapes(step, abstract)
+        # a step without orbax's tree metadata (an older orbax's) is read whole: the reader of
+        # such steps cannot skip arrays
+        partial = (
+            only is not None and (self.directory / str(step) / "state" / "_METADATA").is_file()
+        )
+        if partial:  # outside the try: a fault of the caller's predicate is not damaged files
+            item = jax.tree_util.tree_map_with_path(
+                lambda path, x: x if only(_path_name(path)) else ocp.PLACEHOLDER, abstract
+            )
         _silence_orbax_leftovers()
         try:
-            if only is None:
+            if partial:  # the small meta/ first: a step without it reads no array
+                out = self._manager.restore(
+                    step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+                )
+                meta = dict(out.meta)
+                state = self._read_arrays(step, item)
+            else:
                 out = self._manager.restore(
                     step,
                     args=ocp.args.Composite(
@@ -190,12 +205,6 @@ class Checkpointer:
                     ),
                 )
                 state, meta = out.state, dict(out.meta)
-            else:
-                state = self._read_arrays(step, abstract, only)
-                out = self._manager.restore(
-                    step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
-                )
-                meta = dict(out.meta)
         except Exception as e:  # orbax raises ValueError, KeyError, OSError, plain Exception
             # the shapes and tree agree with the saved metadata (or it cannot be read): the
             # step's files are what fails
@@ -211,13 +220,10 @@ class Checkpointer:
             ) from e
         return state, meta
 
-    def _read_arrays(self, step: int, abstract: Any, only: Callable[[str], bool]) -> Any:
-        """The arrays of step ``step`` that ``only`` accepts, the others orbax placeholders. Read
-        by a handler of its own: the manager's item ``state`` is bound to the handler of full
-        restores (``StandardRestore``), which cannot skip arrays."""
-        item = jax.tree_util.tree_map_with_path(
-            lambda path, x: x if only(_path_name(path)) else ocp.PLACEHOLDER, abstract
-        )
+    def _read_arrays(self, step: int, item: Any) -> Any:
+        """Step ``step``'s arrays of ``item``, whose other leaves are orbax placeholders (left
+        unread). Read by a handler of its own: the manager's item ``state`` is bound to the
+        handler of full restores (``StandardRestore``), which cannot skip arrays."""
         restore_args = jax.tree.map(
             lambda x: (
                 x
