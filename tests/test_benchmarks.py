@@ -564,6 +564,20 @@ def test_quick_area_benchmarks_run_and_agree(capsys):
     assert "synthetic_120x160_decode_ms" in capsys.readouterr().out
 
 
+def test_restore_benchmark_reads_what_inference_uses(capsys):
+    """bench_restore --quick on configs/tiny.py: a partial restore returns the parameters (or
+    their average) and the batch statistics only, a third of the state without the average and
+    a quarter with it (Adam's moments, and the other copy, unread)."""
+    import bench_restore
+
+    figures = bench_restore.main(True, rounds=1)
+    assert 0.3 < figures["tiny_read_fraction"] < 0.36
+    assert 0.23 < figures["tiny_ema_read_fraction"] < 0.27
+    assert figures["tiny_inference_mib"] == figures["tiny_ema_inference_mib"]
+    assert all(np.isfinite(v) and v > 0 for v in figures.values())
+    assert "read fraction" in capsys.readouterr().out
+
+
 def test_peak_fractions_divide_by_a_peak_of_the_run_dtype(monkeypatch):
     """The backbone's fraction divided a bfloat16 forward by a float32 peak while the train
     step's took a bfloat16 one: both peaks now take one rule (bfloat16 off the CPU only)."""

@@ -95,7 +95,7 @@ def restore_networks(
         state, _ = ckpt.restore(
             train_lib.abstract_state(task, mesh),
             step,
-            only=_for_inference(use_ema and float(config.optimizer.ema_decay) > 0),
+            only=inference_arrays(use_ema and float(config.optimizer.ema_decay) > 0),
         )
     except CheckpointMismatch as e:
         raise CheckpointMismatch(
@@ -121,7 +121,7 @@ def restore_networks(
     return networks, RestoredCheckpoint(step=int(state.step), parameters=whose)
 
 
-def _for_inference(average: bool) -> Callable[[str], bool]:
+def inference_arrays(average: bool) -> Callable[[str], bool]:
     """Which checkpoint arrays inference reads (``Checkpointer.restore``'s ``only``): the step,
     the batch statistics, and either the parameters or, with ``average``, their average
     (``optim.ParamsEmaState.params_ema``); never Adam's moments nor the key. Of the paper's
