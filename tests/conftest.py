@@ -11,6 +11,7 @@ the same loss).
 from __future__ import annotations
 
 import importlib.util
+import logging
 import os
 import pathlib
 
@@ -32,6 +33,19 @@ IN_CI = os.environ.get("CI", "").lower() == "true"
 def pytest_sessionstart(session: pytest.Session) -> None:
     if IN_CI and importlib.util.find_spec("torch") is None:
         raise pytest.UsageError("CI=true: torch is not installed (.ci/run installs its CPU build)")
+
+
+@pytest.fixture(autouse=True)
+def _no_log_handler_left_on_a_closed_stream():
+    """The bin/* mains call ``logs.setup_logging``, whose ``logging.basicConfig`` gives the root
+    logger a handler on the test's captured stderr. Left there, every later test's log record
+    printed a '--- Logging error ---' traceback (the capture closed) into failure reports."""
+    root = logging.getLogger()
+    before = set(root.handlers)
+    yield
+    for handler in list(root.handlers):
+        if type(handler) is logging.StreamHandler and handler not in before:
+            root.removeHandler(handler)
 
 
 @pytest.fixture(scope="session")

@@ -138,6 +138,9 @@ def test_a_run_of_one_network_evaluates(run, tmp_path, stage):
     results = evaluate.evaluate(config, tmp_path / "run", split="test", max_images=2)
     out = tmp_path / "run" / "eval_test"
     tables = (out / "tables.md").read_text()
+    # the figures say which checkpoint they are of: the step the run ended at, its own parameters
+    assert results["checkpoint"] == {"step": 0, "parameters": "own"}
+    assert tables.rstrip().endswith("Checkpoint step 0, parameters: the step's own")
     if stage == "detector":
         assert results["counts"]["refinement"] is False and results["depth"] == {}
         assert results["refined"]["class_mean"] == results["unrefined"]["class_mean"]
@@ -147,7 +150,8 @@ def test_a_run_of_one_network_evaluates(run, tmp_path, stage):
         assert (out / "bop_results.csv").is_file() and (out / "overlays.png").is_file()
         assert not (out / "depth.png").exists()
     else:
-        assert set(results) == {"depth", "counts"} and results["counts"]["depth_images"] == 2
+        assert set(results) == {"depth", "counts", "checkpoint"}
+        assert results["counts"]["depth_images"] == 2
         assert set(results["depth"]) == set(evaluate.DEPTH_METRICS)
         assert "Table I:" in tables and "Table II" not in tables
         assert (out / "table_depth.csv").is_file() and (out / "depth.png").is_file()
