@@ -219,6 +219,7 @@ TWO_DEVICE_SAVE = textwrap.dedent(
     """
     import sys
     import jax, jax.numpy as jnp, numpy as np
+    import orbax.checkpoint as ocp
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
     from transpose_jax.checkpoint import Checkpointer
 
@@ -234,14 +235,21 @@ TWO_DEVICE_SAVE = textwrap.dedent(
                            "step": jax.ShapeDtypeStruct((), jnp.int32, sharding=whole)})
     assert state["w"].sharding == whole, state["w"].sharding
     np.testing.assert_array_equal(np.asarray(state["w"]), np.arange(8.0).reshape(4, 2))
+    # a partial read places what it reads as asked too: split again, the step left unread
+    state, _ = ck.restore({"w": jax.ShapeDtypeStruct((4, 2), jnp.float32, sharding=split),
+                           "step": jax.ShapeDtypeStruct((), jnp.int32, sharding=whole)},
+                          only=lambda path: path == "w")
+    assert state["w"].sharding == split and state["step"] is ocp.PLACEHOLDER, state
+    np.testing.assert_array_equal(np.asarray(state["w"]), np.arange(8.0).reshape(4, 2))
     print("RESHARDED")
     """
 )
 
 
 def test_restore_into_another_mesh(tmp_path):
-    """A state saved split over a 2-device mesh restores replicated on that mesh, and on the
-    one device of this process (a run trained on several devices, evaluated on one)."""
+    """A state saved split over a 2-device mesh restores replicated on that mesh, split by a
+    partial read, and on the one device of this process (a run trained on several devices,
+    evaluated on one), in full and partially."""
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
     proc = subprocess.run(
         [sys.executable, "-c", TWO_DEVICE_SAVE, str(tmp_path / "ck")],
@@ -257,6 +265,8 @@ def test_restore_into_another_mesh(tmp_path):
     assert meta == {"step": 1} and int(state["step"]) == 1
     assert state["w"].sharding == device
     np.testing.assert_array_equal(np.asarray(state["w"]), np.arange(8.0).reshape(4, 2))
+    state, _ = ck.restore(abstract, only=lambda path: path == "w")
+    assert state["w"].sharding == device and int(state["w"].sum()) == 28
     ck.close()
 
 
