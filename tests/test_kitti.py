@@ -161,7 +161,7 @@ def raw_root(tmp_path, obj_root) -> pathlib.Path:
     image = f"2011_09_26/{DRIVE}/image_02/data/{FRAME}.png"
     (tmp_path / "eigen_test_files_with_gt.txt").write_text(
         f"{image} {DRIVE}/proj_depth/groundtruth/image_02/{FRAME}.png 721.5377\n"
-        f"{image} None 721.5377\n"
+        f"2011_09_26/{DRIVE}/image_02/data/0000000070.png None 721.5377\n"
     )
     (tmp_path / "test_files.txt").write_text(f"2011_09_26/{DRIVE} 69 l\n")
     return tmp_path
@@ -271,11 +271,21 @@ def test_bad_calib_scan_and_image(raw_root):
         KITTIDepth(raw_root, files=split)[0]
     cam.write_text(text)
     scan = raw_root / "2011_09_26" / DRIVE / "velodyne_points" / "data" / f"{FRAME}.bin"
-    scan.write_bytes(scan.read_bytes()[:-4])
-    with pytest.raises(
-        DatasetError, match=r"\.bin: Velodyne scan has \d+ floats, not a multiple of 4"
-    ):
+    points = scan.read_bytes()
+    # Cut inside a float (np.fromfile would drop it silently), inside a point, or to nothing.
+    for cut in (points[:-1], points[:-4], points[: len(points) // 2 + 3], b""):
+        scan.write_bytes(cut)
+        with pytest.raises(
+            DatasetError,
+            match=rf"\.bin: Velodyne scan is {len(cut)} bytes, not a non-zero multiple of 16",
+        ):
+            KITTIDepth(raw_root, files=split, source="velodyne")[0]
+    # float64 written where float32 is meant: the same bytes read as absurd coordinates.
+    scan.write_bytes(np.frombuffer(points, np.float32).astype(np.float64).tobytes())
+    with pytest.raises(DatasetError, match=r"\.bin: \d+ of \d+ points are not finite or lie"):
         KITTIDepth(raw_root, files=split, source="velodyne")[0]
+    scan.write_bytes(points)
+    assert (KITTIDepth(raw_root, files=split, source="velodyne")[0]["depth"] > 0).sum() > 100
     image = raw_root / "2011_09_26" / DRIVE / "image_02" / "data" / f"{FRAME}.png"
     image.write_bytes(image.read_bytes()[:200])
     with pytest.raises(DatasetError, match=rf"{FRAME}\.png: cannot decode the image"):
@@ -363,6 +373,21 @@ def test_a_list_that_selects_no_frame_is_named(obj_root, raw_root, tmp_path):
     with pytest.raises(DatasetError, match=r"none\.txt: none of its 1 entries has a depth PNG"):
         KITTIDepth(raw_root, files=tmp_path / "none.txt")
     assert len(KITTIDepth(raw_root, files=tmp_path / "none.txt", source="velodyne")) == 1
+
+
+def test_a_frame_listed_twice_is_refused(obj_root, raw_root, tmp_path):
+    """A repeated list entry would be trained on twice an epoch and count twice in every depth
+    metric (per-image means); the list and both entries are named."""
+    (tmp_path / "twice.txt").write_text("000001\n000002\n000001\n")
+    with pytest.raises(DatasetError, match=r"twice\.txt: frame id 000001 is listed twice "
+                                           r"\(entries 1 and 3\)"):  # fmt: skip
+        KITTIDepth(obj_root, files=tmp_path / "twice.txt")
+    with pytest.raises(DatasetError, match=r"data\.split_files\['val'\]: frame id 000002 is"):
+        KITTIDepth(obj_root, files=["000002", "000002"], split="val")
+    line = f"2011_09_26/{DRIVE}/image_02/data/{FRAME}.png None 721.5377\n"
+    (tmp_path / "raw_twice.txt").write_text(line + line)
+    with pytest.raises(DatasetError, match=rf"raw_twice\.txt: image .*{FRAME}\.png is listed"):
+        KITTIDepth(raw_root, files=tmp_path / "raw_twice.txt", source="velodyne")
 
 
 def test_nearest_point_wins_whatever_the_scan_order():

@@ -250,6 +250,26 @@ def int_keys(mapping: Mapping[str, Any], *, file: PathLike, what: str) -> dict[i
     return out
 
 
+def refuse_repeats(names: Sequence[str], *, source: PathLike, what: str) -> None:
+    """Refuse a list that names one entry twice: it would be trained on twice an epoch and count
+    twice in every table.
+
+    Args:
+      names: the entries in list order.
+      source: the list's file, or the config field that gave it (named in the error).
+      what: what an entry is (``frame``, ``image``), named in the error.
+    Raises:
+      DatasetError: naming the first repeated entry and the 1-based positions of both listings.
+    """
+    first: dict[str, int] = {}
+    for i, name in enumerate(names, 1):
+        if name in first:
+            raise DatasetError(
+                f"{source}: {what} {name} is listed twice (entries {first[name]} and {i})"
+            )
+        first[name] = i
+
+
 def check_camera_matrix(
     K: np.ndarray, *, file: PathLike, field: str, where: str = ""
 ) -> np.ndarray:

@@ -111,10 +111,22 @@ def read_scan(path: PathLike) -> np.ndarray:
     path = pathlib.Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: Velodyne scan not found")
-    data = np.fromfile(path, dtype=np.float32)
-    if data.size % 4:
-        raise DatasetError(f"{path}: Velodyne scan has {data.size} floats, not a multiple of 4")
-    return data.reshape(-1, 4)
+    size = path.stat().st_size
+    if size == 0 or size % 16:  # checked on the bytes: np.fromfile drops a partial float
+        raise DatasetError(
+            f"{path}: Velodyne scan is {size} bytes, not a non-zero multiple of 16 "
+            "(float32 x, y, z, reflectance a point): truncated or empty"
+        )
+    data = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    # A Velodyne HDL-64E reaches 120 m; float64 or other data read as float32 gives values far
+    # beyond that (or NaN), which would project to a handful of pixels of absurd depth.
+    far = ~(np.abs(data[:, :3]) < 1000.0).all(axis=1)
+    if far.any():
+        raise DatasetError(
+            f"{path}: {int(far.sum())} of {len(data)} points are not finite or lie beyond 1 km "
+            f"(first {data[far][0, :3].tolist()}): not float32 x, y, z, reflectance in metres"
+        )
+    return data
 
 
 def benchmark_depth_path(image: str) -> str:
@@ -289,9 +301,10 @@ class KITTIDepth:
             ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
         else:
             ids = [str(f) for f in files]
+        source = files if isinstance(files, str | pathlib.Path) else where
         if not ids:
-            raise DatasetError(f"{files if isinstance(files, str | pathlib.Path) else where}: "
-                               "lists no frame ids (one a line, e.g. 000042)")  # fmt: skip
+            raise DatasetError(f"{source}: lists no frame ids (one a line, e.g. 000042)")
+        io.refuse_repeats(ids, source=source, what="frame id")
         return [
             dict(id=i, image=self.root / "image_2" / f"{i}.png",
                  scan=self.root / "velodyne" / f"{i}.bin", calib=self.root / "calib" / f"{i}.txt")
@@ -307,6 +320,8 @@ class KITTIDepth:
                        for f in files]  # fmt: skip
         if not entries:
             raise DatasetError(f"{name}: lists no frames")
+        io.refuse_repeats([str(pathlib.PurePosixPath(e[0])) for e in entries], source=name,
+                          what="image")  # fmt: skip
         roots = [r for d in depth_dirs for r in (d, d / "train", d / "val")]
         items, no_depth, missing = [], 0, []
         for image_rel, depth_rel in entries:

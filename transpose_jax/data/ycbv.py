@@ -299,11 +299,7 @@ class YCBVideo:
             if isinstance(frames, str | pathlib.Path):
                 frames = read_frame_list(frames)
             self._frames = list(frames)
-            seen: set[str] = set()
-            for f in self._frames:  # a frame listed twice would count twice in every table
-                if f in seen:
-                    raise DatasetError(f"{source}: frame {f} is listed twice")
-                seen.add(f)
+            io.refuse_repeats(self._frames, source=source, what="frame")
             missing = [f for f in self._frames if not (self._data / f"{f}-meta.mat").is_file()]
             if missing:
                 raise DatasetError(
