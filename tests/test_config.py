@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import logging
 import pathlib
 import textwrap
 
@@ -520,3 +521,30 @@ def test_paths_are_accepted_where_a_reader_takes_a_path(tmp_path):
     c.data.root = ""
     with pytest.raises(cfg.ConfigError, match=r"config.data.root='': must be a folder path"):
         cfg.check_values(c)
+
+
+def test_a_config_file_that_is_not_the_runs_own_is_named_key_by_key(tmp_path, caplog):
+    """bin/predict --config FILE used FILE's data.image_size and resize_mode over the run's own
+    (a crop run predicted in fit mode at another size) without a word: only a parameter's shape
+    is caught by the restore. The overrides given by name are not reported."""
+    crop = ["--config.data.image_size=96,96", "--config.data.resize_mode=crop"]
+    trained = cfg.load_config(TINY, crop)
+    (tmp_path / "config.json").write_text(trained.to_json_best_effort(indent=2))
+    given = cfg.load_config(TINY)
+    assert cfg.differences_from_run(given, tmp_path) == [
+        "data.image_size: (96, 96) -> (64, 64)",
+        "data.resize_mode: 'crop' -> 'fit'",
+    ]
+    asked = ["--config.data.resize_mode=fit"]
+    assert cfg.differences_from_run(given, tmp_path, asked) == [
+        "data.image_size: (96, 96) -> (64, 64)"
+    ]
+    assert cfg.differences_from_run(trained, tmp_path) == []
+    assert cfg.differences_from_run(given, tmp_path / "elsewhere") == []  # named by the load
+    args = argparse.Namespace(config="tiny.py", workdir=str(tmp_path), overrides=[])
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.config"):
+        cfg.warn_if_run_differs(args, given)
+        cfg.warn_if_run_differs(argparse.Namespace(config=None, workdir=str(tmp_path)), given)
+    assert caplog.text.count("differs from the run's") == 1
+    assert "in 2 keys (saved -> used): data.image_size: (96, 96) -> (64, 64); data.resize_mode" \
+        in caplog.text  # fmt: skip

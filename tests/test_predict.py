@@ -11,6 +11,8 @@ import pytest
 from transpose_jax import geometry, predict, run_files
 from transpose_jax.config import load_config
 
+#: the class itself, kept where a test replaces ``predict.Predictor`` with a stand-in's factory
+PREDICTOR = predict.Predictor
 K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]], np.float32)
 
 
@@ -78,6 +80,22 @@ def test_refined_translation_fuses_depth_and_regression(outputs):
     r = int(np.argmin(np.abs(t2[:, 2] - 0.8)))
     assert not valid[r]
     np.testing.assert_array_equal(t[r], t2[r])
+
+
+def test_a_folder_lists_every_image_suffix_and_says_what_it_skips(tmp_path, caplog):
+    """.webp and .ppm images were left out of a folder without a word (given alone, each
+    predicted); the files skipped are counted by kind."""
+    import cv2
+
+    for name in ("a.webp", "b.png", "c.ppm", "b_overlay.png", "b_depth.png"):
+        cv2.imwrite(str(tmp_path / name), np.zeros((8, 8, 3), np.uint8))
+    (tmp_path / "notes.md").write_text("x")
+    (tmp_path / "b.json").write_text("{}")
+    with caplog.at_level(logging.INFO, logger="transpose_jax.predict"):
+        names = [p.name for p in predict.list_inputs(str(tmp_path))]
+    assert names == ["a.webp", "b.png", "c.ppm"]
+    assert "2 files skipped, not images (suffixes .json, .md)" in caplog.text
+    assert "2 of its images skipped as this command's own outputs" in caplog.text
 
 
 def test_list_inputs(tmp_path):
@@ -197,7 +215,7 @@ def _stand_in_predictor(corrupt=None):
     ``corrupt(out) -> out`` applied to the jitted function's outputs."""
     import jax
 
-    p = predict.Predictor.__new__(predict.Predictor)
+    p = object.__new__(PREDICTOR)
     p.image_size, p.resize_mode, p.score_threshold = (48, 64), "fit", 0.0
     p.networks = ("detector", "depth")
     p.checkpoint = run_files.RestoredCheckpoint(step=0, parameters="own")
@@ -389,23 +407,137 @@ def test_the_predictor_refuses_a_threshold_outside_0_1(tmp_path):
 
 
 def test_an_output_that_would_overwrite_an_input_image_is_refused(tmp_path, capsys):
-    """--out the inputs' folder, holding a.png and a_depth.png (or a first run's outputs): a's
-    depth picture would replace the input a_depth.png. Refused before the run loads."""
+    """--out the inputs' folder, a list naming a.png and a_depth.png: a's depth picture would
+    replace the input a_depth.png, refused before the run loads, --overwrite or not. (A folder
+    skips a_depth.png as this command's own picture; its outputs existing is refused below.)"""
     import cv2
 
     images = tmp_path / "images"
     images.mkdir()
     for name in ("a.png", "a_depth.png"):
         cv2.imwrite(str(images / name), np.zeros((8, 8, 3), np.uint8))
+    (images / "list.txt").write_text("a.png\na_depth.png\n")
     (tmp_path / "cam.json").write_text('{"fx": 10, "fy": 10, "cx": 4, "cy": 4}')
     argv = ["--config", str(pathlib.Path(__file__).parents[1] / "configs" / "tiny.py"),
-            "--workdir", str(tmp_path / "run"), "--input", str(images),
+            "--workdir", str(tmp_path / "run"), "--input", str(images / "list.txt"),
             "--intrinsics", str(tmp_path / "cam.json"), "--out", str(images)]  # fmt: skip
-    with pytest.raises(SystemExit) as e:
-        predict.main(argv)
-    assert e.value.code == 2
-    assert "a_depth.png would overwrite that input image" in capsys.readouterr().err
-    assert sorted(p.name for p in images.iterdir()) == ["a.png", "a_depth.png"]
+    for extra in ([], ["--overwrite"]):
+        with pytest.raises(SystemExit) as e:
+            predict.main(argv + extra)
+        assert e.value.code == 2
+        assert "a_depth.png would overwrite that input image" in capsys.readouterr().err
+    assert sorted(p.name for p in images.iterdir()) == ["a.png", "a_depth.png", "list.txt"]
+
+
+def _cli(tmp_path, monkeypatch, images, intrinsics, out, *extra):
+    """``predict.main`` on the stand-in networks (threshold 0) for ``images`` (name -> array),
+    written into ``tmp_path / 'in'``; returns (exit code, the --out folder)."""
+    import cv2
+
+    stand_in = _stand_in_predictor()
+    monkeypatch.setattr(predict, "Predictor", lambda *a, **k: stand_in)
+    (tmp_path / "in").mkdir(exist_ok=True)
+    for name, array in images.items():
+        cv2.imwrite(str(tmp_path / "in" / name), array)
+    argv = ["--config", str(pathlib.Path(__file__).parents[1] / "configs" / "tiny.py"),
+            "--workdir", str(tmp_path / "run"), "--input", str(tmp_path / "in"),
+            "--intrinsics", str(intrinsics), "--out", str(tmp_path / out),
+            "--score-threshold", "0", *extra]  # fmt: skip
+    try:
+        return predict.main(argv), tmp_path / out
+    except SystemExit as e:
+        return e.code, tmp_path / out
+
+
+def test_existing_outputs_are_kept_unless_overwrite_is_given(tmp_path, monkeypatch, capsys):
+    """A LabelMe a.json beside a.png, --out that folder: the annotation was replaced by the
+    prediction without a word; and a second run into one --out replaced the first's results."""
+    import json
+
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "a.json").write_text('{"shapes": []}')  # the user's annotation
+    image = {"a.png": np.full((48, 64, 3), 90, np.uint8)}
+    code, out = _cli(tmp_path, monkeypatch, image, tmp_path / "cam.json", "in")
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "1 of the files this run writes exist already (first a.json); " \
+        "give --overwrite" in err, err  # fmt: skip
+    assert (tmp_path / "in" / "a.json").read_text() == '{"shapes": []}'
+    code, out = _cli(tmp_path, monkeypatch, image, tmp_path / "cam.json", "out")
+    assert code == 0 and (out / "a_overlay.png").is_file()
+    code, _ = _cli(tmp_path, monkeypatch, image, tmp_path / "cam.json", "out")
+    assert code == 2 and "4 of the files this run writes exist already" in capsys.readouterr().err
+    (out / "a.json").write_text("stale")
+    code, _ = _cli(tmp_path, monkeypatch, image, tmp_path / "cam.json", "out", "--overwrite")
+    assert code == 0 and json.loads((out / "a.json").read_text())["image"] == "a"
+    # predicted into its own folder and predicted again: its pictures are not read as photos
+    code, _ = _cli(tmp_path, monkeypatch, image, tmp_path / "cam.json", "in", "--overwrite")
+    assert code == 0 and (tmp_path / "in" / "a_depth_mm.png").is_file()
+    assert [p.name for p in predict.list_inputs(str(tmp_path / "in"))] == ["a.png"]
+
+
+def test_each_image_takes_its_own_camera_file_from_a_folder(tmp_path, monkeypatch, capsys):
+    """KITTI's image_2/ holds frames of two sizes and calibrations; one --intrinsics file gave
+    every frame the first's K without a word. One file for two sizes is refused; a folder of
+    per-image files gives each its own."""
+    import json
+
+    images = {"a.png": np.full((48, 64, 3), 90, np.uint8),
+              "b.png": np.full((40, 60, 3), 90, np.uint8)}  # fmt: skip
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    code, out = _cli(tmp_path, monkeypatch, images, tmp_path / "cam.json", "one")
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "cam.json: one camera matrix for images of two sizes (a.png 64x48, b.png 60x40)" in err
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    (calib / "a.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    code, out = _cli(tmp_path, monkeypatch, images, calib, "two")
+    assert code == 2 and "--intrinsics" in (err := capsys.readouterr().err)
+    assert "calib: no camera file for b.png" in err and not out.joinpath("a.json").exists()
+    (calib / "b.json").write_text('{"fx": 70, "fy": 70, "cx": 29.5, "cy": 19.5}')
+    code, out = _cli(tmp_path, monkeypatch, images, calib, "two")
+    assert code == 0
+    for name, fx in (("a", 80.0), ("b", 70.0)):
+        assert json.loads((out / f"{name}.json").read_text())["K"][0][0] == fx
+    # a YCB-Video frame's -meta.mat is found for its -color.png
+    (calib / "000001-meta.mat").write_bytes(b"")
+    assert predict.intrinsics_file(calib, calib / "000001-color.png").name == "000001-meta.mat"
+    (calib / "b.yaml").write_text("")
+    with pytest.raises(predict.IntrinsicsError, match=r"2 camera files for b\.png"):
+        predict.intrinsics_file(calib, tmp_path / "in" / "b.png")
+
+
+def test_the_predictor_checks_its_image_and_camera_matrix():
+    """The Python API took a float image in [0, 1] or a uint16 one into a uint8 buffer and
+    predicted on the wreck; a 9-vector or transposed K failed deep inside, or not at all."""
+    from transpose_jax.data.io import DatasetError
+
+    p = _stand_in_predictor()
+    rgb = np.full((48, 64, 3), 90, np.uint8)
+    dets, _ = p(rgb, K.tolist())  # a list is a matrix too
+    assert len(dets) == 3
+    grey, _ = p(rgb[..., 0], K)
+    rgba, _ = p(np.concatenate([rgb, np.zeros((48, 64, 1), np.uint8)], -1), K)
+    assert [d["box"] for d in grey] == [d["box"] for d in rgba] == [d["box"] for d in dets]
+    with pytest.raises(DatasetError, match=r"Predictor: image dtype is float64, expected uint8 "
+                                           r"\(a float image in \[0, 1\]"):  # fmt: skip
+        p(rgb / 255.0, K)
+    with pytest.raises(DatasetError, match=r"Predictor: image dtype is uint16, expected uint8$"):
+        p(rgb.astype(np.uint16) * 256, K)
+    with pytest.raises(DatasetError, match=r"Predictor: image has 2 channels, expected 3"):
+        p(rgb[..., :2], K)
+    with pytest.raises(DatasetError, match=r"field 'K' .*\(shape \(9,\), expected \(3, 3\)"):
+        p(rgb, K.ravel())
+    with pytest.raises(DatasetError, match=r"field 'K' .* looks transposed"):
+        p(rgb, K.T)
+
+
+def test_a_list_that_is_not_text_is_named(tmp_path):
+    (tmp_path / "list.txt").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    with pytest.raises(ValueError, match=r"--input .*list\.txt: not a text list of image paths"):
+        predict.list_inputs(str(tmp_path / "list.txt"))
 
 
 def test_a_scene_camera_json_is_refused_for_another_scenes_images(tmp_path):

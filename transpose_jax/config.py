@@ -26,6 +26,7 @@ import difflib
 import importlib.util
 import inspect
 import json
+import logging
 import math
 import os
 import pathlib
@@ -36,6 +37,8 @@ from typing import Any
 import ml_collections
 
 from transpose_jax.data.io import DatasetError
+
+log = logging.getLogger(__name__)
 
 PREFIX = "--config."
 
@@ -831,6 +834,7 @@ def parse_args(
         (overrides if item.startswith(PREFIX) else unknown).append(item)
     if unknown:
         parser.error(f"unrecognised arguments: {' '.join(unknown)}")
+    args.overrides = overrides
     try:
         if args.config is None:
             config = load_run_config(args.workdir, overrides)
@@ -839,3 +843,52 @@ def parse_args(
     except ConfigError as e:
         parser.error(str(e))
     return args, config
+
+
+def differences_from_run(
+    config: ml_collections.ConfigDict, workdir: str | pathlib.Path, overrides: Sequence[str] = ()
+) -> list[str]:
+    """Where ``config`` differs from the run's saved ``workdir/config.json``, leaving out the
+    keys that ``overrides`` set (``--config.KEY=VALUE``: asked for by name).
+
+    ``bin/evaluate`` and ``bin/predict`` log these when ``--config FILE`` is given: a file that
+    is not the one the run trained with changes what the networks see (``data.image_size``,
+    ``data.resize_mode``, ``refine.*``) without changing a parameter's shape, which only the
+    checkpoint's restore would catch.
+
+    Returns:
+      ``"KEY: SAVED -> GIVEN"`` per differing leaf, in key order; empty where the run has no
+      readable config.json.
+    """
+    try:
+        saved = load_run_config(workdir)
+    except ConfigError:
+        return []  # the entry point's own load names a missing or damaged config.json
+    asked = [item[len(PREFIX) :].split("=", 1)[0] for item in overrides]
+    given, kept = config.to_dict(), saved.to_dict()
+
+    def walk(a: Any, b: Any, key: str) -> list[str]:
+        if any(key == k or key.startswith(k + ".") for k in asked):
+            return []
+        if isinstance(a, dict) and isinstance(b, dict):
+            return [d for k in sorted(set(a) | set(b))
+                    for d in walk(a.get(k), b.get(k), f"{key}.{k}" if key else k)]  # fmt: skip
+        same = a == b or (isinstance(a, tuple | list) and isinstance(b, tuple | list)
+                          and list(a) == list(b))  # fmt: skip
+        return [] if same else [f"{key}: {b!r} -> {a!r}"]
+
+    return walk(given, kept, "")
+
+
+def warn_if_run_differs(args: argparse.Namespace, config: ml_collections.ConfigDict) -> None:
+    """Log a warning naming each key where ``--config FILE`` (``args.config``) differs from the
+    run's saved config beyond the ``--config.KEY=VALUE`` overrides (:func:`differences_from_run`);
+    nothing without ``--config``, where the saved config is used."""
+    if getattr(args, "config", None) is None:
+        return
+    diffs = differences_from_run(config, args.workdir, getattr(args, "overrides", ()))
+    if diffs:
+        shown = "; ".join(diffs[:8]) + (f"; and {len(diffs) - 8} more" if len(diffs) > 8 else "")
+        log.warning("--config %s differs from the run's %s in %d keys (saved -> used): %s. "
+                    "Leave --config out to use the run's own", args.config,
+                    pathlib.Path(args.workdir) / "config.json", len(diffs), shown)  # fmt: skip

@@ -906,6 +906,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args, config = config_lib.parse_args(parser, argv)
     logs.setup_logging(args.verbosity)
+    config_lib.warn_if_run_differs(args, config)
     try:
         evaluate(config, args.workdir, split=args.split, max_images=args.max_images,
                  out_dir=args.out, step=args.step)  # fmt: skip

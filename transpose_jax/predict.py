@@ -22,7 +22,9 @@ image's size, colour-mapped, white where the network input does not cover the im
 has: a detector's JSON and overlay with t = t2, a depth network's depth pictures (the JSON
 ``networks`` names them, and ``checkpoint`` the step that predicted and whose parameters). A
 prediction that is not finite stops it with exit status 1, naming the image. ``--video`` writes
-``overlay.mp4`` at the source's frame rate (30 where the source gives none).
+``overlay.mp4`` at the source's frame rate (30 where the source gives none). ``--intrinsics``
+may name a folder of per-image camera files (:func:`intrinsics_file`); one file for images of
+two sizes is refused. Outputs that exist already are refused unless ``--overwrite`` is given.
 """
 
 from __future__ import annotations
@@ -50,12 +52,18 @@ from transpose_jax.run_files import load_model_info, load_run
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+#: The image files a folder or pattern of ``--input`` yields (what ``cv2.imread`` decodes).
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm",
+                  ".pnm", ".pbm", ".jp2")  # fmt: skip
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 #: Name endings of the images a dataset's folder holds beside its photos, skipped in a folder:
-#: YCB-Video's depth and label PNGs (``000001-depth.png``). (This command's own outputs are not
-#: skipped: an ``--out`` that would overwrite an input is refused.)
+#: YCB-Video's depth and label PNGs (``000001-depth.png``).
 COMPANION_ENDINGS = ("-depth", "-label")
+#: What this command writes per input (``<name>.json``, ``<name>_overlay.png``, …).
+OUTPUT_SUFFIXES = (".json", "_overlay.png", "_depth.png", "_depth_mm.png")
+#: Name endings of this command's own pictures, skipped in a folder: a folder predicted into
+#: itself (``--out`` the inputs' folder) and predicted again is not read back as photos.
+OUTPUT_ENDINGS = ("_overlay", "_depth", "_depth_mm")
 
 
 def make_predict_fn(
@@ -238,8 +246,9 @@ class Predictor:
         """Detections (above the threshold, best first) and the depth map of one RGB image.
 
         Args:
-          image: uint8 ``[H, W, 3]`` RGB, any size (resized to the config's, K adjusted).
-          K: ``[3, 3]`` intrinsics of ``image``.
+          image: uint8 ``[H, W, 3]`` RGB, any size (resized to the config's, K adjusted); grey
+            ``[H, W]`` or RGBA is taken as :func:`transpose_jax.data.io.read_rgb` takes it.
+          K: ``[3, 3]`` intrinsics of ``image`` (pixels).
         Returns:
           (a list of dicts with class, label, score, box (xyxy pixels of ``image``), R,
           quaternion (w, x, y, z), t, t1, t2 (metres; t1 None where t1_valid is False, t is then
@@ -248,12 +257,16 @@ class Predictor:
           A run of the depth network alone gives no detections, one of the detector alone no
           depth map (None) and t = t2.
         Raises:
+          DatasetError: (a ValueError) an image that is not uint8 grey, RGB or RGBA, or a K
+            that is no camera matrix (a transposed one, a 9-vector).
           NonFinitePredictionError: (:mod:`transpose_jax.evaluate`) a score, the depth map, or
             a kept detection's R, t, t2 or valid t1 holds NaN or inf.
         """
-        from transpose_jax.data import pipeline
+        from transpose_jax.data import io, pipeline
         from transpose_jax.evaluate import NonFinitePredictionError
 
+        image = io.as_rgb(image, what="Predictor")
+        K = io.check_camera_matrix(K, file="Predictor", field="K")
         example = self.prepare(image, K)
         out = self.fn(
             self.variables, example["image"][None], example["K"][None], example["mask"][None]
@@ -312,27 +325,37 @@ class Predictor:
 def list_inputs(spec: str) -> list[pathlib.Path]:
     """An image, a folder of images, a glob pattern (``'data/0049/*-color.png'``), or a text
     file listing one image path per line. A folder's images ending in :data:`COMPANION_ENDINGS`
-    (a YCB-Video frame's ``-depth.png`` and ``-label.png``) are skipped, with a log line, and a
-    pattern's matches are filtered as a folder's.
+    (a YCB-Video frame's ``-depth.png`` and ``-label.png``) or :data:`OUTPUT_ENDINGS` (this
+    command's own pictures) are skipped, and so are its files of other suffixes, each kind with
+    a log line; a pattern's matches are filtered as a folder's.
 
     Raises:
       FileNotFoundError: naming ``--input``: no such path, a folder without images, a list
         without entries, or listed images that do not exist.
-      ValueError: a video file (:data:`VIDEO_SUFFIXES`), which ``--video`` reads.
+      ValueError: a video file (:data:`VIDEO_SUFFIXES`), which ``--video`` reads; a ``.txt``
+        list that is not text.
     """
     path = pathlib.Path(spec)
     pattern = not path.exists() and any(c in spec for c in "*?[")
     if pattern or path.is_dir():
-        found = glob.glob(spec) if pattern else path.iterdir()
-        images = sorted(
-            pathlib.Path(p) for p in found
-            if pathlib.Path(p).suffix.lower() in IMAGE_SUFFIXES and pathlib.Path(p).is_file()
-        )  # fmt: skip
+        found = [pathlib.Path(p) for p in (glob.glob(spec) if pattern else path.iterdir())]
+        found = [p for p in found if p.is_file() and not p.name.startswith(".")]
+        images = sorted(p for p in found if p.suffix.lower() in IMAGE_SUFFIXES)
+        others = sorted({p.suffix.lower() or "(none)" for p in found} - set(IMAGE_SUFFIXES))
+        if others:
+            log.info("--input %s: %d files skipped, not images (suffixes %s)", spec,
+                     len(found) - len(images), ", ".join(others))  # fmt: skip
         files = [p for p in images if not p.stem.endswith(COMPANION_ENDINGS)]
         if len(files) < len(images):
             log.info("--input %s: %d of its images skipped as depth or label images (names "
                      "ending in %s)", spec, len(images) - len(files),
                      ", ".join(COMPANION_ENDINGS))  # fmt: skip
+        photos = [p for p in files if not p.stem.endswith(OUTPUT_ENDINGS)]
+        if len(photos) < len(files):
+            log.info("--input %s: %d of its images skipped as this command's own outputs "
+                     "(names ending in %s)", spec, len(files) - len(photos),
+                     ", ".join(OUTPUT_ENDINGS))  # fmt: skip
+        files = photos
         if not files:
             what = "the pattern matches" if pattern else "folder holds"
             raise FileNotFoundError(f"--input {spec}: {what} no image ({IMAGE_SUFFIXES})")
@@ -342,7 +365,12 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
     if path.suffix.lower() in VIDEO_SUFFIXES:
         raise ValueError(f"--input {spec}: a video; give it as --video {spec}")
     if path.suffix.lower() == ".txt":
-        lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+        try:
+            text = path.read_text()
+        except UnicodeDecodeError:
+            raise ValueError(f"--input {spec}: not a text list of image paths (not UTF-8 "
+                             "text); an image must have an image suffix") from None  # fmt: skip
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
         if not lines:
             raise FileNotFoundError(f"--input {spec}: the list names no image (one path a line)")
         files = [
@@ -387,23 +415,58 @@ def output_names(paths: Sequence[pathlib.Path]) -> list[str]:
     return names
 
 
-OUTPUT_SUFFIXES = (".json", "_overlay.png", "_depth.png", "_depth_mm.png")
-
-
-def _check_no_input_overwritten(
-    inputs: Sequence[pathlib.Path], names: Sequence[str], out_dir: pathlib.Path
+def _check_outputs(
+    inputs: Sequence[pathlib.Path],
+    names: Sequence[str],
+    out_dir: pathlib.Path,
+    *,
+    video: bool = False,
+    overwrite: bool = False,
 ) -> None:
     """Refuse an ``--out`` where an output would replace an input image (``a_depth.png`` beside
-    ``a.png`` with ``--out`` their folder)."""
+    ``a.png`` with ``--out`` their folder), or, without ``--overwrite``, any file already there
+    (an earlier run's results, a LabelMe ``a.json`` beside ``a.png``).
+
+    Raises:
+      ValueError: naming the folder, how many outputs exist and the first of them.
+    """
     sources = {p.resolve() for p in inputs}
-    for name in names:
-        for suffix in OUTPUT_SUFFIXES:
-            target = (out_dir / f"{name}{suffix}").resolve()
-            if target in sources:
-                raise ValueError(
-                    f"--out {out_dir}: {target.name} would overwrite that input image; give an "
-                    "output folder apart from the inputs"
-                )
+    targets = [out_dir / "overlay.mp4"] if video else []
+    targets += [out_dir / f"{name}{suffix}" for name in names for suffix in OUTPUT_SUFFIXES]
+    for target in targets:
+        if target.resolve() in sources:
+            raise ValueError(
+                f"--out {out_dir}: {target.name} would overwrite that input image; give an "
+                "output folder apart from the inputs"
+            )
+    existing = [t for t in targets if t.exists()]
+    if existing and not overwrite:
+        raise ValueError(
+            f"--out {out_dir}: {len(existing)} of the files this run writes exist already "
+            f"(first {existing[0].name}); give --overwrite to replace them, or another folder"
+        )
+
+
+def intrinsics_file(spec: str | pathlib.Path, image: pathlib.Path) -> pathlib.Path:
+    """The camera file of ``image`` under ``--intrinsics``: the file itself, or in a folder of
+    per-image files the one named as the image (``calib/000042.txt`` for KITTI's
+    ``image_2/000042.png``; a YCB-Video frame's ``000042-meta.mat`` for ``000042-color.png``).
+
+    Raises:
+      IntrinsicsError: a folder with no file, or several files, for the image.
+    """
+    spec = pathlib.Path(spec)
+    if not spec.is_dir():
+        return spec
+    stems = {image.stem, image.stem.removesuffix("-color") + "-meta"}
+    found = sorted(p for p in spec.iterdir() if p.is_file() and p.stem in stems and p != image)
+    if len(found) != 1:
+        what = "no camera file" if not found else f"{len(found)} camera files"
+        raise IntrinsicsError(
+            f"--intrinsics {spec}: {what} for {image.name} (a folder of per-image files is "
+            f"searched for {' or '.join(sorted(s + '.*' for s in stems))})"
+        )
+    return found[0]
 
 
 def _check_scene_camera(inputs: Sequence[pathlib.Path], intrinsics: pathlib.Path) -> None:
@@ -451,9 +514,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--intrinsics",
         required=True,
         help=f"camera matrix: {FORMATS} (a scene_camera.json's entry chosen by the "
-        "image's numeric stem)",
+        "image's numeric stem); or a folder of one such file per image, named as the image "
+        "(KITTI's calib/, a YCB-Video frame's -meta.mat)",
     )
     p.add_argument("--out", required=True, help="output folder (JSON, overlay and depth PNGs)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace outputs that exist in --out already (refused otherwise)",
+    )
     p.add_argument(
         "--score-threshold",
         type=float,
@@ -547,6 +616,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args, config = config_lib.parse_args(parser, argv)
     logs.setup_logging(args.verbosity)
+    config_lib.warn_if_run_differs(args, config)
     if not 0.0 <= args.score_threshold <= 1.0:  # NaN too: nothing scores below it
         parser.error(f"--score-threshold {args.score_threshold}: must lie in [0, 1]")
     if args.max_frames < 0:
@@ -554,8 +624,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     out_dir = pathlib.Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         parser.error(f"--out {args.out}: exists and is not a folder; give an output folder")
-    if not pathlib.Path(args.intrinsics).is_file():  # before the run loads and compiles
-        parser.error(f"--intrinsics {args.intrinsics}: no such file")
+    intrinsics = pathlib.Path(args.intrinsics)
+    if not intrinsics.exists():  # before the run loads and compiles
+        parser.error(f"--intrinsics {args.intrinsics}: no such file or folder")
+    if args.video and intrinsics.is_dir():
+        parser.error(f"--intrinsics {args.intrinsics}: a folder; --video needs one camera file")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -563,14 +636,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         inputs = list_inputs(args.input) if args.input else []
         names = output_names(inputs)
-        _check_no_input_overwritten(inputs, names, out_dir)
-        _check_scene_camera(inputs, pathlib.Path(args.intrinsics))
+        _check_outputs(inputs, names, out_dir, video=bool(args.video), overwrite=args.overwrite)
+        cameras = {path: intrinsics_file(intrinsics, path) for path in inputs}
+        for path, camera in cameras.items():
+            _check_scene_camera([path], camera)
         predictor = Predictor(config, args.workdir, score_threshold=args.score_threshold,
                               step=args.step)  # fmt: skip
         if args.input:
+            sizes: dict[pathlib.Path, tuple[pathlib.Path, tuple[int, int]]] = {}
             for path, name in zip(inputs, names, strict=True):
                 image = read_rgb(path)
-                K = load_intrinsics(args.intrinsics, _image_id(path), image.shape[:2])
+                camera = cameras[path]
+                first, hw = sizes.setdefault(camera, (path, image.shape[:2]))
+                if hw != image.shape[:2] and camera.name != "scene_camera.json":
+                    raise IntrinsicsError(
+                        f"--intrinsics {camera}: one camera matrix for images of two sizes "
+                        f"({first.name} {hw[1]}x{hw[0]}, {path.name} "
+                        f"{image.shape[1]}x{image.shape[0]}); give each image its own, "
+                        "--intrinsics a folder of files named as the images"
+                    )
+                K = load_intrinsics(camera, _image_id(path), image.shape[:2])
                 note = _resize_note(image.shape[:2], predictor.image_size, predictor.resize_mode)
                 try:
                     dets, depth = predictor(image, K)

@@ -47,15 +47,35 @@ def read_rgb(path: PathLike) -> np.ndarray:
     colour image is rejected.
     """
     image = _decode(path, cv2.IMREAD_UNCHANGED, "image")
+    if image.ndim == 3 and image.shape[2] in (3, 4):  # cv2's BGR(A)
+        image = image[..., [2, 1, 0, 3][: image.shape[2]]]
+    return as_rgb(image, what=str(path))
+
+
+def as_rgb(image: Any, *, what: str) -> np.ndarray:
+    """An RGB(A) or grey ``uint8`` array as ``uint8 [H, W, 3]`` RGB: grey (``[H, W]`` or
+    ``[H, W, 1]``) repeated over the three channels, an alpha channel dropped.
+
+    Raises:
+      DatasetError: naming ``what``: another dtype (a float image in [0, 1], 16 bits), or
+        another shape.
+    """
+    image = np.asarray(image)
     if image.dtype != np.uint8:
-        raise DatasetError(f"{path}: image dtype is {image.dtype}, expected uint8")
+        hint = " (a float image in [0, 1]: (image * 255).round().astype(np.uint8))"
+        raise DatasetError(f"{what}: image dtype is {image.dtype}, expected uint8"
+                           + (hint if image.dtype.kind == "f" else ""))  # fmt: skip
     if image.ndim == 2:
-        return np.repeat(image[..., None], 3, axis=-1)
+        image = image[..., None]
+    if image.ndim != 3 or min(image.shape[:2]) < 1:
+        raise DatasetError(f"{what}: image shape {image.shape}, expected [H, W, 3] RGB")
+    if image.shape[2] == 1:
+        return np.repeat(image, 3, axis=-1)
     if image.shape[2] == 4:
         image = image[..., :3]
     if image.shape[2] != 3:
-        raise DatasetError(f"{path}: image has {image.shape[2]} channels, expected 3")
-    return np.ascontiguousarray(image[..., ::-1])
+        raise DatasetError(f"{what}: image has {image.shape[2]} channels, expected 3")
+    return np.ascontiguousarray(image)
 
 
 def read_uint16_png(
