@@ -365,3 +365,28 @@ def test_a_partial_restore_reads_only_the_arrays_asked_for(tmp_path):
                            r"step 1 restores"):  # fmt: skip
             reader.restore(full(0), only=only)
         reader.close()
+
+
+def test_a_failed_background_save_is_raised_at_the_next_check_naming_the_newest_step(tmp_path):
+    """A save that fails in orbax's thread (a full disk; here a meta that JSON cannot write) was
+    noticed only at the next save, one interval late, and the messages named the step whose save
+    had merely started."""
+    import time
+
+    from transpose_jax.checkpoint import CheckpointSaveError
+
+    ck = Checkpointer(tmp_path / "ck", keep=3)
+    ck.save(1, _state(1), {"step": 1})
+    ck.wait()
+    ck.save(2, _state(2), {"step": object()})
+    message = (r"ck: the save of step 2 failed \(TypeError: Object of type object is not JSON "
+               r"serializable\); the newest complete checkpoint is step 1: free space")  # fmt: skip
+    with pytest.raises(CheckpointSaveError, match=message):
+        for _ in range(300):  # the thread ends within a second or so
+            ck.check()
+            time.sleep(0.1)
+    assert ck.all_steps() == [1] and ck.newest_complete() == 1
+    ck.check()  # raised once
+    ck.save(3, _state(3), {"step": 3})
+    assert ck.newest_complete() == 3
+    ck.close()

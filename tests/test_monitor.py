@@ -12,6 +12,7 @@ import types
 import pytest
 
 from transpose_jax import monitor
+from transpose_jax.config import ConfigError
 
 
 def test_metrics_file_resume_and_plots(tmp_path):
@@ -38,7 +39,7 @@ def test_tensorboard_without_a_writer_names_the_flag():
             pytest.skip(f"{module} is installed")
         except ImportError:
             pass
-    with pytest.raises(RuntimeError, match=r"config\.train\.tensorboard=True"):
+    with pytest.raises(ConfigError, match=r"config\.train\.tensorboard=True"):
         monitor.tensorboard_writer("unused")
 
 

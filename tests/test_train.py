@@ -260,11 +260,16 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
     at_stop = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, *extra,
                           f"train.steps={saved[0]}"))  # fmt: skip
     rows_before = (workdir / "metrics.jsonl").read_text()
+    config_before = (workdir / "config.json").read_text()
     train_lib.build_task(at_stop)  # bin/train's task: its schedule builds, the warmup unfinished
     result = train_lib.train(at_stop, workdir, task=task, datasets=boxes_data())
     assert result["status"] == "done" and result["step"] == saved[0]
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
     assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained
+    # nor did it rewrite config.json: the steps on disk trained with train.steps=20's schedule
+    # (a resume that trains nothing used to leave its own config there, which bin/evaluate,
+    # bin/predict and init_* then read as the run's)
+    assert (workdir / "config.json").read_text() == config_before
     (workdir / "calibration.json").unlink()
 
     # Validation reads each val image at steps 10 and 20; the third read is the calibration's.
@@ -280,6 +285,64 @@ def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, 
     assert result["status"] == "done" and result["step"] == 20
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
     assert (workdir / "metrics.jsonl").read_text() == rows_before  # no step trained again
+
+
+def test_a_failed_background_save_stops_the_run_at_the_next_log_step(tiny, tmp_path, monkeypatch):
+    """The save of step 10 fails in orbax's thread (a full disk; here a meta JSON cannot write):
+    the run stops at the log step after it with the step and the newest complete checkpoint
+    named, trying no further save, instead of training on to the next save (or the end)."""
+    from transpose_jax.checkpoint import CheckpointSaveError
+
+    config, task = tiny
+    real = train_lib.Checkpointer.save
+
+    def save(self, step, state, meta):
+        real(self, step, state, {**meta, "broken": object()} if step == 10 else meta)
+
+    monkeypatch.setattr(train_lib.Checkpointer, "save", save)
+    message = (
+        r"the save of step 10 failed \(TypeError: .*\); the newest complete checkpoint is step 5"
+    )
+    with pytest.raises(CheckpointSaveError, match=message):
+        train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
+    ck = Checkpointer(tmp_path / "run" / "checkpoints", keep=3)
+    assert ck.all_steps() == [5]
+    ck.close()
+    rows = [json.loads(ln) for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert max(r["step"] for r in rows) <= 15  # not trained on to step 20
+    monkeypatch.setattr(train_lib, "train", lambda *a, **k: (_ for _ in ()).throw(
+        CheckpointSaveError("ck: the save of step 10 failed")))  # fmt: skip
+    assert train_lib.main(["--config", str(REPO / "configs" / "tiny.py"),
+                           "--workdir", str(tmp_path / "x")]) == 1  # fmt: skip
+
+
+def test_a_workdir_takes_one_training_process_at_a_time(tiny, tmp_path):
+    """A second bin/train on a run folder cleaned up the first's save in flight (orbax removes
+    unfinished saves when it starts) and wrote over its metrics.jsonl; the first then died on
+    orbax's FileNotFoundError, printed as a usage error."""
+    config, task = tiny
+    (tmp_path / "run").mkdir()
+    held = train_lib._lock_workdir(tmp_path / "run")
+    message = rf"--workdir {tmp_path / 'run'}: another bin/train \(pid {os.getpid()}\) is training"
+    with pytest.raises(train_lib.config_lib.ConfigError, match=message):
+        train_lib._lock_workdir(tmp_path / "run")
+    with pytest.raises(train_lib.config_lib.ConfigError, match=message):
+        train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
+    assert not (tmp_path / "run" / "config.json").exists()
+    held.close()
+    train_lib._lock_workdir(tmp_path / "run").close()  # free again
+
+
+def test_a_tensorboard_flag_without_a_writer_is_refused_before_the_run_folder(
+    tiny, tmp_path, monkeypatch
+):
+    config, task = tiny
+    for module in ("tensorboardX", "torch", "torch.utils.tensorboard"):
+        monkeypatch.setitem(sys.modules, module, None)  # importing it raises ImportError
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.tensorboard=True"))
+    with pytest.raises(train_lib.config_lib.ConfigError, match=r"train\.tensorboard=True needs"):
+        train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_failed_transfer_saves_the_data_position_of_the_saved_step(tiny, tmp_path, monkeypatch):
@@ -775,6 +838,11 @@ def test_an_unwritable_workdir_is_one_error_naming_it(tmp_path, monkeypatch):
     blocker.write_text("")
     with pytest.raises(train_lib.config_lib.ConfigError, match=r"--workdir .*file/run: cannot"):
         train_lib._make_workdir(blocker / "run")
+    (tmp_path / "odd").mkdir()
+    (tmp_path / "odd" / "checkpoints").write_text("")  # a 137-line orbax traceback before
+    odd = r"--workdir .*odd: cannot write the run there \(File exists"
+    with pytest.raises(train_lib.config_lib.ConfigError, match=odd):
+        train_lib._make_workdir(tmp_path / "odd")
 
     def read_only(self, data):
         raise OSError(errno.EROFS, "Read-only file system", str(self))

@@ -167,4 +167,4 @@ def test_an_error_on_one_of_several_processes_saves_nothing(monkeypatch, caplog)
         )  # fmt: skip
     assert calls == []
     assert "OSError on process 1: no checkpoint saved after it" in caplog.text
-    assert "the newest is step 500" in caplog.text
+    assert "the newest started is step 500" in caplog.text

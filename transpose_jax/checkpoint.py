@@ -13,6 +13,10 @@ with a warning, and renames the damaged folder ``<step>.damaged``; an explicit
 :meth:`Checkpointer.restore` (evaluation, prediction, another run's init) refuses, naming the
 older step that restores. That error is all a failed read prints: the traceback orbax leaves
 behind for each array it could not read is dropped (:func:`_silence_orbax_leftovers`).
+
+A save runs in a background thread; one that fails there (a full disk) is raised as
+:class:`CheckpointSaveError` at the next :meth:`Checkpointer.check`, :meth:`~Checkpointer.save`
+or :meth:`~Checkpointer.wait`, naming the step, the reason and the newest complete step.
 """
 
 from __future__ import annotations
@@ -37,6 +41,11 @@ log = logging.getLogger(__name__)
 
 class CheckpointMismatch(ConfigError):
     """A saved state whose tree or shapes differ from the networks it is restored into."""
+
+
+class CheckpointSaveError(RuntimeError):
+    """A save that did not reach the disk (no space, no permission); the message names the
+    checkpoint folder, the step, the reason and the newest complete step, which still restores."""
 
 
 class CheckpointDamaged(ConfigError):
@@ -67,6 +76,8 @@ class Checkpointer:
             raise ConfigError(f"config.train.keep_checkpoints must be >= 1, got {keep}")
         self.directory = pathlib.Path(directory).absolute()
         self._read_only = read_only
+        self._in_flight: int | None = None  # the step of the newest save started
+        _silence_orbax_leftovers()  # a failed save leaves its traces as a failed read does
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
@@ -86,15 +97,59 @@ class Checkpointer:
         return sorted(self._manager.all_steps())
 
     def save(self, step: int, state: Any, meta: Mapping[str, Any]) -> None:
-        """Start saving ``state`` (a pytree of arrays) and ``meta`` (JSON-able) as ``step``."""
-        self._manager.save(
-            int(step),
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(dict(meta))
-            ),
-            force=True,
+        """Start saving ``state`` (a pytree of arrays) and ``meta`` (JSON-able) as ``step``
+        (after the save in flight, whose failure is raised here).
+
+        Raises:
+          CheckpointSaveError: the previous save, or this one's start, failed.
+        """
+        args = ocp.args.Composite(
+            state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(dict(meta))
         )
+        self._guard(lambda: self._manager.wait_until_finished())
+        self._in_flight = int(step)
+        self._guard(lambda: self._manager.save(int(step), args=args, force=True))
         log.debug("checkpoint %d: save started in %s", step, self.directory)
+
+    def check(self) -> None:
+        """Raise the failure of a background save that has ended, without waiting for one in
+        flight (cheap: the training loop asks at each log step).
+
+        Raises:
+          CheckpointSaveError: naming the step that failed and the newest complete step.
+        """
+        self._guard(lambda: self._manager.check_for_errors())
+        if not self._manager.is_saving_in_progress():  # ended: joins at once, raising a failure
+            self.wait()  # that only the finalize thread holds
+
+    def newest_complete(self) -> int | None:
+        """The newest step on disk once the save in flight has ended, whether it failed or not
+        (for messages naming the step a rerun resumes from)."""
+        try:
+            self.wait()
+        except CheckpointSaveError:
+            pass
+        return self._on_disk()
+
+    def _on_disk(self) -> int | None:
+        self._manager.reload()  # the cached list may count a step whose save failed
+        return self._manager.latest_step()
+
+    def _guard(self, action: Callable[[], Any]) -> Any:
+        try:
+            return action()
+        except Exception as e:
+            step, self._in_flight = self._in_flight, None
+            try:
+                newest = self._on_disk()
+            except Exception:  # the folder itself unreadable: the reason above says why
+                newest = None
+            raise CheckpointSaveError(
+                f"{self.directory}: the save of step {step} failed ({type(e).__name__}: "
+                f"{_reason(e)}); the newest complete checkpoint is "
+                f"{'none yet' if newest is None else f'step {newest}'}: free space there (or "
+                "give another --workdir) and run the same command again to resume"
+            ) from None
 
     def restore(
         self,
@@ -295,13 +350,29 @@ class Checkpointer:
             )
 
     def wait(self) -> None:
-        """Block until the save in flight (if any) is on disk."""
-        self._manager.wait_until_finished()
+        """Block until the save in flight (if any) is on disk.
+
+        Raises:
+          CheckpointSaveError: it failed.
+        """
+        self._guard(lambda: self._manager.wait_until_finished())
 
     def close(self) -> None:
-        """Finish the save in flight and release the manager."""
-        self._manager.wait_until_finished()
+        """Finish the save in flight and release the manager (a failed save, already raised or
+        not, is logged here rather than raised over the error being handled)."""
+        try:
+            self.wait()
+        except CheckpointSaveError as e:
+            log.error("%s", e)
         self._manager.close()
+
+
+def _reason(error: BaseException) -> str:
+    """The first line of the innermost explicit cause's message (``raise … from``: orbax wraps
+    a thread's error in its own; the implicit context may be an unrelated error being handled)."""
+    while error.__cause__ is not None:
+        error = error.__cause__
+    return str(error).splitlines()[0] if str(error) else type(error).__name__
 
 
 def _whose(path: str) -> str:
@@ -336,6 +407,17 @@ class _DropOrbaxLeftovers(logging.Filter):
         return not _from_orbax(record.exc_info[1] if record.exc_info else None)
 
 
+class _ShortenOrbaxErrors(logging.Filter):
+    """orbax's own error records (through absl) of a failed background save, each with the
+    thread's whole traceback (four of ~80 lines for one full disk): kept as their one line, the
+    traceback dropped (:class:`CheckpointSaveError` names the reason)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and _from_orbax(record.exc_info[1]):
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
 _silenced = False
 
 
@@ -360,6 +442,7 @@ def _silence_orbax_leftovers() -> None:
 
     sys.unraisablehook = hook
     logging.getLogger("asyncio").addFilter(_DropOrbaxLeftovers())
+    logging.getLogger("absl").addFilter(_ShortenOrbaxErrors())
     warnings.filterwarnings(
         "ignore",
         r"coroutine '(_read_array_index_and_device_put|Store\._get_array_metadatas)' was never "

@@ -427,7 +427,12 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         "a fraction in [0, 1] (0 scores every ground-truth object)",
         lambda v: _number(v) and 0 <= v <= 1,
     ),
-    "optimizer.lr": ("a learning rate > 0, finite", lambda v: _finite(v) and v > 0),
+    # float32 is what the step computes in: 1e39 is inf there, 1e-50 is 0 (the run would not
+    # move), both known only after the compile.
+    "optimizer.lr": (
+        "a learning rate float32 holds, 1e-30 to 3e38",
+        lambda v: _finite(v) and 1e-30 <= v <= 3e38,
+    ),
     "optimizer.weight_decay": ("a number ≥ 0, finite", lambda v: _finite(v) and v >= 0),
     "optimizer.clip_norm": (
         "a gradient norm ≥ 0, finite (0 disables clipping)",

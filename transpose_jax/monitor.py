@@ -28,6 +28,8 @@ import tqdm
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from transpose_jax.config import ConfigError
+
 #: Train-row keys drawn on the loss plot when present (the detector's and the depth network's).
 LOSS_KEYS = ("loss", "class", "patch", "pose", "depth", "depth_l1", "depth_gradient")
 #: Validation keys drawn on the accuracy plot when present (percent).
@@ -119,14 +121,13 @@ def plot_curves(rows: Sequence[Mapping[str, Any]], out_dir: str | pathlib.Path) 
     return written
 
 
-def tensorboard_writer(log_dir: str | pathlib.Path, purge_step: int | None = None) -> Any:
-    """A TensorBoard ``SummaryWriter`` from an installed, maintained package; with
-    ``purge_step`` (a resumed run's first new step) TensorBoard drops the earlier run's events
-    from that step on, as ``metrics.jsonl`` is cut back, so no step shows twice.
+def summary_writer_class() -> type:
+    """TensorBoard's ``SummaryWriter`` from an installed, maintained package: ``tensorboardX``,
+    or ``torch.utils.tensorboard`` (with ``tensorboard``). ``bin/train`` asks before it makes the
+    run folder.
 
     Raises:
-      RuntimeError: neither ``tensorboardX`` nor ``torch.utils.tensorboard`` (with ``tensorboard``)
-        can be imported; the message names the flag that asked for it.
+      ConfigError: neither can be imported; the message names the flag that asked for it.
     """
     try:
         from tensorboardX import SummaryWriter  # type: ignore[import-not-found]
@@ -134,12 +135,23 @@ def tensorboard_writer(log_dir: str | pathlib.Path, purge_step: int | None = Non
         try:
             from torch.utils.tensorboard import SummaryWriter  # type: ignore[import-not-found]
         except ImportError:
-            raise RuntimeError(
+            raise ConfigError(
                 "config.train.tensorboard=True needs an event writer: install tensorboardX "
                 "(or tensorboard with torch), or leave the flag off; metrics.jsonl and "
                 "plots/*.png are written either way"
             ) from None
-    return SummaryWriter(str(log_dir), purge_step=purge_step)
+    return SummaryWriter
+
+
+def tensorboard_writer(log_dir: str | pathlib.Path, purge_step: int | None = None) -> Any:
+    """A TensorBoard ``SummaryWriter`` (:func:`summary_writer_class`); with ``purge_step`` (a
+    resumed run's first new step) TensorBoard drops the earlier run's events from that step on,
+    as ``metrics.jsonl`` is cut back, so no step shows twice.
+
+    Raises:
+      ConfigError: no writer is installed.
+    """
+    return summary_writer_class()(str(log_dir), purge_step=purge_step)
 
 
 class Monitor:

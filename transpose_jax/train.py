@@ -81,8 +81,8 @@ from jax.sharding import PartitionSpec as P
 from transpose_jax import config as config_lib
 from transpose_jax import host_memory, logs, optim
 from transpose_jax.atomic import write_atomic
-from transpose_jax.checkpoint import Checkpointer, CheckpointMismatch
-from transpose_jax.monitor import Monitor
+from transpose_jax.checkpoint import Checkpointer, CheckpointMismatch, CheckpointSaveError
+from transpose_jax.monitor import Monitor, summary_writer_class
 from transpose_jax.pretrained import load_pretrained
 from transpose_jax.run_files import save_model_info
 
@@ -989,10 +989,24 @@ def train(
         devices, a validation split smaller than one batch, a training or
         validation split without a target object (BOP layout).
     """
+    lock: list[Any] = []  # the run folder's lock, held until the run returns or raises
+    try:
+        return _train(config, pathlib.Path(workdir), task, datasets, lock)
+    finally:
+        for handle in lock:
+            handle.close()  # releases the flock
+
+
+def _train(
+    config: ml_collections.ConfigDict,
+    workdir: pathlib.Path,
+    task: Task | None,
+    datasets: Mapping[str, Any] | None,
+    lock: list[Any],
+) -> dict[str, Any]:
     from transpose_jax import validation  # it builds on this module's task and state
     from transpose_jax.data import pipeline
 
-    workdir = pathlib.Path(workdir)
     primary = jax.process_index() == 0
     steps = int(config.train.steps)
     every = _intervals(config)
@@ -1029,9 +1043,12 @@ def train(
             init_state(task, mesh), inits, task, mesh, class_names=class_names,
             complete=steps == 0,
         )  # fmt: skip
+    if primary and config.train.tensorboard:
+        summary_writer_class()  # installed, or a ConfigError before the run folder is made
     if primary:  # after the checks: a refused config leaves no run folder behind
         try:
             _make_workdir(workdir)
+            lock.append(_lock_workdir(workdir))
         except config_lib.ConfigError as error:  # the others go on to the first collectives
             if jax.process_count() > 1:
                 error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
@@ -1055,8 +1072,13 @@ def train(
         log.warning("config.optimizer.warmup_steps=%d >= config.train.steps=%d: the learning "
                     "rate ramps for the whole run and ends at %.0f %% of config.optimizer.lr",
                     warmup, steps, 100.0 * steps / warmup)  # fmt: skip
-    if primary:  # after a successful restore: a refused resume leaves the run's own files
+    # config.json is what bin/evaluate, bin/predict and init_* read as the config the run
+    # trained with: written with the first checkpoint this call saves (a resume that trains
+    # nothing, or stops on its first step, leaves the one of the steps on disk)
+    config_written = not primary
+    if primary and not (workdir / "config.json").is_file():  # fresh (or the file was removed)
         write_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
+    if primary:  # after a successful restore: a refused resume leaves the run's own files
         if models_np:
             save_model_info(workdir, {**train_ds.models, **models_np,
                                       "names": train_ds.models["names"]})  # fmt: skip
@@ -1085,8 +1107,9 @@ def train(
         if bad:
             hint = " (every loss term is finite; the gradients are not)" if bad == [
                 "grad_norm"] else ""  # fmt: skip
-            kept = (f"The newest checkpoint, step {saved_step} in {ckpt.directory}, is kept"
-                    if saved_step is not None else f"No checkpoint was saved yet in "
+            newest = ckpt.newest_complete()  # on disk, not merely started
+            kept = (f"The newest checkpoint, step {newest} in {ckpt.directory}, is kept"
+                    if newest is not None else f"No checkpoint was saved yet in "
                     f"{ckpt.directory}")  # fmt: skip
             raise NonFiniteLossError(
                 f"step {pending.step}: non-finite {', '.join(bad)}{hint} (batch {pending.ids}); "
@@ -1104,11 +1127,14 @@ def train(
             last["train"] = monitor.write_train(resolved[0], {})
 
     def save(step: int, extra: Mapping[str, Any] = ()) -> None:
-        nonlocal saved_step
+        nonlocal saved_step, config_written
         meta = {"step": step, "data": position, "config": json.loads(
             config.to_json_best_effort()), **dict(extra)}  # fmt: skip
         ckpt.save(step, _host_copy(state), meta)
         saved_step = step
+        if not config_written:
+            write_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
+            config_written = True
 
     def run_validation(step: int) -> None:
         t0 = time.perf_counter()
@@ -1138,6 +1164,7 @@ def train(
                 if step % every["log_every"] == 0 or step == steps:
                     resolve()
                     last["train"] = monitor.write_train(step, {})
+                    ckpt.check()  # a background save that failed stops the run now
                 if every["eval_every"] > 0 and (step % every["eval_every"] == 0 or step == steps):
                     resolve()
                     run_validation(step)
@@ -1196,16 +1223,43 @@ def _make_workdir(workdir: pathlib.Path) -> None:
     """
     try:
         workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / "checkpoints").mkdir(exist_ok=True)  # a file of that name: FileExistsError
         for folder in (workdir, workdir / "checkpoints"):
-            if folder.is_dir():
-                probe = folder / f".write-probe-{os.getpid()}"
-                probe.write_bytes(b"")
-                probe.unlink()
+            probe = folder / f".write-probe-{os.getpid()}"
+            probe.write_bytes(b"")
+            probe.unlink()
     except OSError as e:
         raise config_lib.ConfigError(
             f"--workdir {workdir}: cannot write the run there ({e.strerror or e}"
             f"{': ' + str(e.filename) if e.filename else ''}); give a writable folder"
         ) from None
+
+
+def _lock_workdir(workdir: pathlib.Path) -> Any:
+    """Take the run folder's lock (``workdir/train.lock``, an exclusive ``flock``, released when
+    the returned file is closed or the process ends): a second ``bin/train`` on the folder would
+    clean up the first's save in flight and write over its ``metrics.jsonl``.
+
+    Raises:
+      ConfigError: another process holds it, naming the folder and that process's id.
+    """
+    import fcntl
+
+    handle = open(workdir / "train.lock", "a+")  # held past this function: no `with`
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.seek(0)
+        holder = handle.read().strip() or "?"
+        handle.close()
+        raise config_lib.ConfigError(
+            f"--workdir {workdir}: another bin/train (pid {holder}) is training in it; wait "
+            "for it to stop, or give another folder"
+        ) from None
+    handle.truncate(0)
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    return handle
 
 
 def _latest_step(directory: pathlib.Path) -> int | None:
@@ -1235,13 +1289,18 @@ def _save_after_failure(
     A multi-host run saves nothing here: the save is collective, and an error of one process
     (an unreadable image of its shard) leaves the others in the next step's collectives, so the
     save would hang them all; the run resumes from its newest periodic checkpoint instead.
-    ``saved_step``: the newest checkpoint's step, None if there is none."""
-    newest = "none yet" if saved_step is None else f"step {saved_step}"
-    if jax.process_count() > 1:
-        log.error("%s on process %d: no checkpoint saved after it (a save needs every process); "
-                  "the newest is %s", type(error).__name__, jax.process_index(),
-                  newest)  # fmt: skip
+    ``saved_step``: the newest step whose save started, None if none did. A failed save
+    (:class:`CheckpointSaveError`) is not tried again: its message names the newest complete
+    step."""
+    if isinstance(error, CheckpointSaveError):
         return
+    if jax.process_count() > 1:  # waiting on the save could block on the others here
+        log.error("%s on process %d: no checkpoint saved after it (a save needs every process); "
+                  "the newest started is %s", type(error).__name__, jax.process_index(),
+                  "none" if saved_step is None else f"step {saved_step}")  # fmt: skip
+        return
+    on_disk = ckpt.newest_complete()
+    newest = "none yet" if on_disk is None else f"step {on_disk}"
     try:
         resolve()  # the last dispatched step's metrics must be finite before it is saved
         done = int(jax.device_get(state.step))
@@ -1325,7 +1384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as e:
         if any(_ALONE in note for note in getattr(e, "__notes__", ())):
             _exit_alone(e, parser.prog)
-        if isinstance(e, NonFiniteLossError):
+        if isinstance(e, NonFiniteLossError | CheckpointSaveError):
             log.error("%s", e)
             return 1
         if isinstance(e, config_lib.USER_ERRORS):
