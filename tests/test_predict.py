@@ -608,3 +608,19 @@ def test_the_quarter_resolution_depth_map_registers_to_the_image():
     np.testing.assert_allclose(depth[:34], 0.9, rtol=1e-6)  # rows well above the corner
     np.testing.assert_allclose(depth[:, :46], 0.9, rtol=1e-6)  # columns left of it
     np.testing.assert_array_equal(depth[38:, 50:], 0.0)  # inside it
+
+
+def test_an_unreadable_image_of_a_folder_is_named_and_the_others_predicted(
+    tmp_path, monkeypatch, capsys
+):
+    """One damaged file stopped a folder run part-way, the images after it unpredicted."""
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "a.png").write_bytes(b"\x89PNG\r\n\x1a\n cut short")
+    images = {"b.png": np.full((48, 64, 3), 90, np.uint8)}
+    code, out = _cli(tmp_path, monkeypatch, images, tmp_path / "cam.json", "out")
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "a.png: cannot decode the image" in err and "; skipped" in err, err
+    assert "1 of 2 images could not be read and have no outputs: a.png" in err
+    assert (out / "b.json").is_file() and not (out / "a.json").exists()

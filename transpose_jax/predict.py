@@ -606,11 +606,12 @@ def _write(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``bin/predict``: predict every input image or video frame and write its JSON, overlay and
-    depth picture; the exit code (0; 1 for a non-finite prediction, naming the image; or 2 with a
-    one-line error naming the flag or file)."""
+    depth picture; the exit code (0; 1 for a non-finite prediction, naming the image, or for
+    input images that cannot be decoded, each named and skipped while the others are predicted;
+    or 2 with a one-line error naming the flag or file)."""
     from transpose_jax import config as config_lib
     from transpose_jax import logs
-    from transpose_jax.data.io import read_rgb
+    from transpose_jax.data.io import DatasetError, read_rgb
     from transpose_jax.evaluate import NonFinitePredictionError
 
     parser = build_parser()
@@ -644,8 +645,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                               step=args.step)  # fmt: skip
         if args.input:
             sizes: dict[pathlib.Path, tuple[pathlib.Path, tuple[int, int]]] = {}
+            unreadable: list[str] = []
             for path, name in zip(inputs, names, strict=True):
-                image = read_rgb(path)
+                try:
+                    image = read_rgb(path)
+                except DatasetError as e:  # one damaged file of a folder: the others go on
+                    log.error("%s; skipped", e)
+                    unreadable.append(path.name)
+                    continue
                 camera = cameras[path]
                 first, hw = sizes.setdefault(camera, (path, image.shape[:2]))
                 if hw != image.shape[:2] and camera.name != "scene_camera.json":
@@ -674,6 +681,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                         "lower threshold shows the weaker ones)")  # fmt: skip
                 log.info("%s: %d detections%s%s", path.name, len(dets), hint,
                          f" ({note})" if note else "")  # fmt: skip
+            if unreadable:
+                log.error("%d of %d images could not be read and have no outputs: %s",
+                          len(unreadable), len(inputs), ", ".join(unreadable[:10]))  # fmt: skip
+                return 1
             return 0
         if "detector" not in predictor.networks:
             raise ValueError(
