@@ -333,6 +333,21 @@ def test_a_workdir_takes_one_training_process_at_a_time(tiny, tmp_path):
     train_lib._lock_workdir(tmp_path / "run").close()  # free again
 
 
+def test_a_file_system_without_locks_trains_with_a_warning(tmp_path, monkeypatch, caplog):
+    """flock fails with ENOLCK on some NFS mounts: that is no other bin/train, and the run goes
+    on unguarded, saying so."""
+    import errno
+    import fcntl
+
+    def no_locks(*args):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
+        train_lib._lock_workdir(tmp_path).close()
+    assert "cannot lock" in caplog.text and "No locks available" in caplog.text
+
+
 def test_a_tensorboard_flag_without_a_writer_is_refused_before_the_run_folder(
     tiny, tmp_path, monkeypatch
 ):

@@ -1248,7 +1248,7 @@ def _lock_workdir(workdir: pathlib.Path) -> Any:
     handle = open(workdir / "train.lock", "a+")  # held past this function: no `with`
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except BlockingIOError:
         handle.seek(0)
         holder = handle.read().strip() or "?"
         handle.close()
@@ -1256,6 +1256,9 @@ def _lock_workdir(workdir: pathlib.Path) -> Any:
             f"--workdir {workdir}: another bin/train (pid {holder}) is training in it; wait "
             "for it to stop, or give another folder"
         ) from None
+    except OSError as e:  # a file system without flock (some NFS mounts): train unguarded
+        log.warning("--workdir %s: cannot lock %s (%s); a second bin/train on this folder "
+                    "would not be refused", workdir, handle.name, e.strerror or e)  # fmt: skip
     handle.truncate(0)
     handle.write(f"{os.getpid()}\n")
     handle.flush()
