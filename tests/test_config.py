@@ -118,6 +118,9 @@ def test_wrong_type_names_key_and_type():
         # float32, the step's precision: inf after the compile, or 0 and a run that never moves
         ("optimizer.lr=1e39", r"config.optimizer.lr=1e\+39: must be a learning rate float32 "),
         ("optimizer.lr=1e-50", r"config.optimizer.lr=1e-50: must be a learning rate float32 "),
+        # the backbone's rate too (lr * mult): 1e-3 * 1e-30 is 0 in float32, a backbone that
+        # never moves though the multiplier is not the 0 that freezes it
+        ("optimizer.backbone_lr_mult=1e-30", r"backbone_lr_mult=1e-30: times config.optimizer"),
         ("optimizer.clip_norm=-1", r"config.optimizer.clip_norm=-1.0: must be a gradient norm"),
         ("optimizer.ema_decay=1", r"config.optimizer.ema_decay=1.0: must be a decay in \[0, 1\)"),
         ("train.eval_batches=0", r"config.train.eval_batches=0: must be an int ≥ 1"),

@@ -529,6 +529,12 @@ def check_values(config: ml_collections.ConfigDict) -> None:
         if not ok(value):
             shown = value.to_dict() if isinstance(value, ml_collections.ConfigDict) else value
             raise ConfigError(f"config.{key}={shown!r}: must be {what}")
+    lr, mult = config.optimizer.lr, config.optimizer.backbone_lr_mult
+    if mult and not 1e-30 <= lr * mult <= 3e38:  # the backbone's rate, in float32 as lr is
+        raise ConfigError(
+            f"config.optimizer.backbone_lr_mult={mult!r}: times config.optimizer.lr={lr!r} it is "
+            f"{lr * mult:g}, outside the 1e-30 to 3e38 float32 holds (0 freezes the backbones)"
+        )
     _check_detector_losses(config)
     _check_data_sizes(config)
     if config.data.batch_size % config.train.accumulate:
