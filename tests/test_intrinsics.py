@@ -36,10 +36,24 @@ def test_load_intrinsics_ros_yaml_and_bop_entry(tmp_path):
     scene.write_text(json.dumps({"0": {"cam_K": [1, 0, 0, 0, 1, 0, 0, 0, 1]},
                                  "3": {"cam_K": K.reshape(-1).tolist()}}))  # fmt: skip
     np.testing.assert_allclose(intrinsics.load_intrinsics(scene, 3), K, rtol=1e-6)
-    with pytest.raises(intrinsics.IntrinsicsError, match="2 entries"):
-        intrinsics.load_intrinsics(scene)
+    with pytest.raises(intrinsics.IntrinsicsError, match="2 entries whose cameras differ"):
+        intrinsics.load_intrinsics(scene)  # an image with no BOP id, a video's frames
     with pytest.raises(intrinsics.IntrinsicsError, match="no entry for image id 5"):
         intrinsics.load_intrinsics(scene, 5)
+
+
+def test_a_scene_camera_of_one_fixed_camera_serves_images_without_an_id(tmp_path):
+    """A BOP scene recorded with one camera repeats its cam_K in every entry: a video or a
+    photo.png takes that camera, where it used to be told to name itself by a BOP id. Entries
+    that differ in their declared size are not one camera."""
+    scene = tmp_path / "scene_camera.json"
+    entry = {"cam_K": K.reshape(-1).tolist(), "depth_scale": 0.1}
+    scene.write_text(json.dumps({"0": entry, "1": {**entry, "depth_scale": 1.0}, "7": entry}))
+    np.testing.assert_allclose(intrinsics.load_intrinsics(scene), K, rtol=1e-6)
+    np.testing.assert_allclose(intrinsics.load_intrinsics(scene, image_hw=(48, 64)), K, rtol=1e-6)
+    scene.write_text(json.dumps({"0": entry, "1": {**entry, "width": 320, "height": 240}}))
+    with pytest.raises(intrinsics.IntrinsicsError, match="2 entries whose cameras differ"):
+        intrinsics.load_intrinsics(scene)
 
 
 @pytest.mark.parametrize(

@@ -251,6 +251,26 @@ def _kitti_matrix(text: str, path: pathlib.Path) -> np.ndarray | None:
     return None
 
 
+def _only_camera(entries: Mapping[int, Any], path: pathlib.Path) -> int:
+    """The entry of a ``scene_camera.json`` to use for an image without a BOP id (a video
+    frame, ``photo.png``): the first, where every entry holds the same camera (one fixed camera,
+    as BOP scenes are recorded), otherwise none can be chosen."""
+    first = next(iter(entries))
+    if len(entries) > 1:
+        fields = ("cam_K", *(f for pair in SIZE_FIELDS for f in pair))
+        cameras = {
+            repr([v.get(f) for f in fields]) if isinstance(v, Mapping) else repr(v)
+            for v in entries.values()
+        }
+        if len(cameras) > 1:
+            raise IntrinsicsError(
+                f"{path}: a scene_camera.json of {len(entries)} entries whose cameras differ; "
+                "name each image by its BOP id (file stem such as 000042.png) so that its entry "
+                "is chosen, or give a file of the one camera matrix"
+            )
+    return first
+
+
 def load_intrinsics(
     path: str | pathlib.Path, image_id: int | None = None, image_hw: tuple[int, int] | None = None
 ) -> np.ndarray:
@@ -309,16 +329,11 @@ def load_intrinsics(
                 "BOP scene_camera.json or camera.json, a ROS camera_info YAML, or a JSON with K, "
                 "camera_matrix or fx/fy/cx/cy)"
             )
-        if image_id is None and len(data) > 1:
-            raise IntrinsicsError(
-                f"{path}: a scene_camera.json with {len(data)} entries; name the image by its "
-                "BOP id (file stem such as 000042.png) so that its entry can be chosen"
-            )
         try:  # JSON keys are strings ("42"), YAML's integers (a SIXD info.yml's 42:)
             entries = io.int_keys(data, file=path, what="image id")
         except DatasetError as e:
             raise IntrinsicsError(str(e)) from None
-        key = int(image_id) if image_id is not None else next(iter(entries))
+        key = int(image_id) if image_id is not None else _only_camera(entries, path)
         if key not in entries:
             raise IntrinsicsError(f"{path}: no entry for image id {key}")
         K = _from_mapping(entries[key], path, f"{key}.")
