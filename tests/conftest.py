@@ -57,3 +57,29 @@ def shared_data() -> pathlib.Path:
             pytest.fail(f"CI=true: {message}")
         pytest.skip(message)
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def exif_jpeg():
+    """``write(path, bgr, orientation, order="II")``: a JPEG of ``bgr`` with an APP1 Exif
+    segment whose IFD0 holds an unrelated entry, then the Orientation one, in little- ("II") or
+    big-endian ("MM") TIFF order."""
+    import cv2
+
+    def write(path, bgr, orientation, order="II"):
+        endian = {"II": "little", "MM": "big"}[order]
+
+        def u(value, n):
+            return value.to_bytes(n, endian)
+
+        header = order.encode() + u(42, 2) + u(8, 4)  # the IFD follows the 8-byte header
+        entries = [(0x010F, 2, 1, u(0, 4)), (0x0112, 3, 1, u(orientation, 2) + bytes(2))]
+        ifd = u(len(entries), 2) + b"".join(
+            u(tag, 2) + u(kind, 2) + u(count, 4) + value for tag, kind, count, value in entries
+        )
+        body = b"Exif\0\0" + header + ifd + u(0, 4)
+        jpeg = cv2.imencode(".jpg", bgr)[1].tobytes()
+        app1 = b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body
+        path.write_bytes(jpeg[:2] + app1 + jpeg[2:])
+
+    return write

@@ -667,3 +667,28 @@ def test_read_rgb_returns_rgb_order(tmp_path):
     np.testing.assert_array_equal(rgb[0, 0], [0, 0, 255])
     cv2.imwrite(str(tmp_path / "red.jpg"), bgr[..., :1].repeat(3, -1))  # grey stays grey
     assert read_rgb(tmp_path / "red.jpg").shape == (2, 3, 3)
+
+
+def test_exif_orientation_is_read_and_not_applied(tmp_path, exif_jpeg):
+    """A phone's portrait JPEG is stored turned, with EXIF orientation 6; the readers hand the
+    stored pixels on (what the camera's intrinsics describe) and io.exif_orientation names the
+    turn, where cv2.IMREAD_COLOR would have applied it."""
+    from transpose_jax.data.io import exif_orientation
+
+    bgr = np.zeros((16, 24, 3), np.uint8)
+    bgr[:8] = 255  # a white top half, to tell the stored orientation from a turned one
+    for order, turn in (("II", 6), ("MM", 8), ("MM", 3)):
+        path = tmp_path / f"{order}{turn}.jpg"
+        exif_jpeg(path, bgr, turn, order)
+        assert exif_orientation(path) == turn
+        assert cv2.imread(str(path), cv2.IMREAD_COLOR).shape[:2] == (
+            (24, 16) if turn != 3 else (16, 24)
+        )
+        rgb = read_rgb(path)
+        assert rgb.shape == (16, 24, 3) and rgb[:4].mean() > 200 and rgb[-4:].mean() < 50
+    cv2.imwrite(str(tmp_path / "plain.jpg"), bgr)
+    cv2.imwrite(str(tmp_path / "plain.png"), bgr)
+    exif_jpeg(tmp_path / "odd.jpg", bgr, 9)  # not an orientation
+    (tmp_path / "cut.jpg").write_bytes(b"\xff\xd8\xff\xe1\x00\x40Exif\0\0MM")  # cut short
+    for name in ("plain.jpg", "plain.png", "odd.jpg", "cut.jpg"):
+        assert exif_orientation(tmp_path / name) == 1, name

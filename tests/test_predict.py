@@ -624,3 +624,23 @@ def test_an_unreadable_image_of_a_folder_is_named_and_the_others_predicted(
     assert "a.png: cannot decode the image" in err and "; skipped" in err, err
     assert "1 of 2 images could not be read and have no outputs: a.png" in err
     assert (out / "b.json").is_file() and not (out / "a.json").exists()
+
+
+def test_a_photo_stored_turned_is_predicted_as_stored_with_a_warning(
+    tmp_path, monkeypatch, capsys, exif_jpeg
+):
+    """A phone's portrait JPEG (EXIF orientation 6) was predicted in its stored orientation
+    without a word, the overlay turned from what the user sees."""
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    (tmp_path / "in").mkdir()
+    exif_jpeg(tmp_path / "in" / "portrait.jpg", np.full((48, 64, 3), 90, np.uint8), 6)
+    images = {"b.png": np.full((48, 64, 3), 90, np.uint8)}
+    code, out = _cli(tmp_path, monkeypatch, images, tmp_path / "cam.json", "out")
+    assert code == 0 and (out / "portrait.json").is_file() and (out / "b.json").is_file()
+    warned = [line.split(" W transpose_jax.predict: ")[-1]
+              for line in capsys.readouterr().err.splitlines() if "EXIF" in line]  # fmt: skip
+    assert warned == [
+        "portrait.jpg: EXIF orientation 6 (a viewer shows it turned 90° clockwise); predicted as "
+        "stored, unturned, so --intrinsics must be the camera's for the stored pixels and the "
+        "outputs show them unturned"
+    ]

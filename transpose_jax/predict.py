@@ -611,7 +611,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     or 2 with a one-line error naming the flag or file)."""
     from transpose_jax import config as config_lib
     from transpose_jax import logs
-    from transpose_jax.data.io import DatasetError, read_rgb
+    from transpose_jax.data.io import EXIF_ORIENTATIONS, DatasetError, exif_orientation, read_rgb
     from transpose_jax.evaluate import NonFinitePredictionError
 
     parser = build_parser()
@@ -653,6 +653,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                     log.error("%s; skipped", e)
                     unreadable.append(path.name)
                     continue
+                turn = exif_orientation(path)
+                if turn != 1:  # a phone's portrait photo: its K is the sensor's, as stored
+                    log.warning(
+                        "%s: EXIF orientation %d (a viewer shows it %s); predicted as stored, "
+                        "unturned, so --intrinsics must be the camera's for the stored pixels "
+                        "and the outputs show them unturned",
+                        path.name, turn, EXIF_ORIENTATIONS[turn],
+                    )  # fmt: skip
                 camera = cameras[path]
                 first, hw = sizes.setdefault(camera, (path, image.shape[:2]))
                 if hw != image.shape[:2] and camera.name != "scene_camera.json":

@@ -44,12 +44,65 @@ def read_rgb(path: PathLike) -> np.ndarray:
     """Decode a colour image (PNG/JPEG) as ``uint8 [H, W, 3]`` RGB.
 
     Grey images are repeated over the three channels and an alpha channel is dropped; a 16-bit
-    colour image is rejected.
+    colour image is rejected. The pixels are those stored: a JPEG's EXIF orientation is not
+    applied (:func:`exif_orientation` reads it).
     """
     image = _decode(path, cv2.IMREAD_UNCHANGED, "image")
     if image.ndim == 3 and image.shape[2] in (3, 4):  # cv2's BGR(A)
         image = image[..., [2, 1, 0, 3][: image.shape[2]]]
     return as_rgb(image, what=str(path))
+
+
+#: EXIF orientation values (TIFF tag 274) but 1: how a viewer turns the stored pixels to show them.
+EXIF_ORIENTATIONS = {
+    2: "mirrored left-right",
+    3: "turned 180°",
+    4: "mirrored top-bottom",
+    5: "mirrored about the main diagonal",
+    6: "turned 90° clockwise",
+    7: "mirrored about the other diagonal",
+    8: "turned 90° counter-clockwise",
+}
+
+
+def exif_orientation(path: PathLike) -> int:
+    """The EXIF orientation tag (1-8; 1, the stored pixels upright) of a JPEG, read from its
+    APP1 ``Exif`` segment's first IFD; 1 for other files and where the tag is absent or the
+    segment malformed.
+
+    :func:`read_rgb` returns the stored pixels, unturned, which are what a camera's intrinsics
+    (calibrated on the sensor) describe; a phone's portrait photo is stored turned, and a viewer
+    shows it upright by this tag.
+    """
+    with open(path, "rb") as f:
+        data = f.read(1 << 16)  # APP1 comes first, and is at most 64 KiB long
+    if data[:2] != b"\xff\xd8":
+        return 1
+    pos = 2
+    while pos + 4 <= len(data) and data[pos] == 0xFF:
+        marker, length = data[pos + 1], int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if marker == 0xDA or length < 2:  # start of scan: no more metadata
+            return 1
+        body = data[pos + 4 : pos + 2 + length]
+        if marker == 0xE1 and body[:6] == b"Exif\x00\x00":
+            return _tiff_orientation(body[6:])
+        pos += 2 + length
+    return 1
+
+
+def _tiff_orientation(tiff: bytes) -> int:
+    order = {b"II": "little", b"MM": "big"}.get(tiff[:2])
+    if order is None or len(tiff) < 8:
+        return 1
+    ifd = int.from_bytes(tiff[4:8], order)
+    if ifd + 2 > len(tiff):
+        return 1
+    for i in range(int.from_bytes(tiff[ifd : ifd + 2], order)):
+        entry = tiff[ifd + 2 + 12 * i : ifd + 14 + 12 * i]
+        if len(entry) == 12 and int.from_bytes(entry[:2], order) == 0x0112:
+            value = int.from_bytes(entry[8:10], order)  # a SHORT, left-justified in its field
+            return value if value in EXIF_ORIENTATIONS else 1
+    return 1
 
 
 def as_rgb(image: Any, *, what: str) -> np.ndarray:
