@@ -19,7 +19,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from transpose_jax.data import bop, synthetic
-from transpose_jax.data.bop import BOPDataset, _ball_extent, read_targets
+from transpose_jax.data.bop import BOPDataset, _check_amodal_box, _projected_extent, read_targets
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.models import diameter, load_mesh, sample_surface
 
@@ -218,10 +218,15 @@ def _pose(r: dict, k: int, c: int):
     "options,count",
     [({}, 4), ({"min_visib_fract": 0.95}, 3), ({"obj_ids": [2]}, 2), ({"min_visib_fract": 1.1}, 0)],
 )
-def test_target_count_is_the_records_object_count(bop_root, options, count):
-    """The count the training refuses an empty split by, read from the scene JSON alone."""
+def test_target_counts_are_the_records_objects_per_class(bop_root, options, count):
+    """The counts the training refuses an empty split by and names a class without a target
+    by, read from the scene JSON alone."""
     ds = BOPDataset(bop_root, "test", masks=False, **options)
-    assert ds.target_count() == sum(len(ds[i]["labels"]) for i in range(len(ds))) == count
+    labels = np.concatenate([ds[i]["labels"] for i in range(len(ds))])
+    np.testing.assert_array_equal(
+        ds.target_counts(), np.bincount(labels, minlength=len(ds.obj_ids))
+    )
+    assert ds.target_counts().sum() == count
 
 
 def test_selection_options(bop_root, tmp_path):
@@ -647,13 +652,15 @@ def test_targets_file_selects_its_objects(broken, tmp_path):
     ]:
         ds = BOPDataset(broken, "test", image_ids=_write_targets(tmp_path / "t.json", entries))
         r = ds[0]
-        assert ds.image_ids == [(1, 0)] and ds.target_count() == len(labels)
+        assert ds.image_ids == [(1, 0)] and ds.target_counts().sum() == len(labels)
         np.testing.assert_array_equal(r["labels"], labels)
         np.testing.assert_allclose(r["visib_fract"], fracs, atol=0.01)
     # A visibility threshold on top of the targets file shrank the scored set silently; one
     # that keeps every listed object passes.
     every = _write_targets(tmp_path / "t.json", [(1, 0, 2, 2), (1, 0, 1, 1)])
-    assert BOPDataset(broken, "test", image_ids=every, min_visib_fract=0.4).target_count() == 3
+    assert (
+        BOPDataset(broken, "test", image_ids=every, min_visib_fract=0.4).target_counts().sum() == 3
+    )
     left_out = r"t\.json: min_visib_fract=0\.52 \(config\.eval\.min_visib_fract when evaluating\)"
     with pytest.raises(DatasetError, match=left_out + " leaves out 1 of the 3 objects"):
         BOPDataset(broken, "test", image_ids=every, min_visib_fract=0.52)
@@ -778,7 +785,7 @@ def test_inconsistent_annotations_are_refused(broken):
         match=r"scene_gt_info\.json: image 0, gt 0 field 'visib_fract' is 53\.1, expected a "
         r"fraction in \[0, 1\]",
     ):
-        BOPDataset(broken, "test", masks=False).target_count()
+        BOPDataset(broken, "test", masks=False).target_counts().sum()
 
     def xyxy(field: str):
         x, y, w, h = info["0"][0][field]  # the can: [50, 44, 19, 40] visible, [50, 44, 35, 41]
@@ -792,15 +799,18 @@ def test_inconsistent_annotations_are_refused(broken):
         r"50\.\.119, y 44\.\.128, outside the 160x120 \(WxH\) image",
     ):
         BOPDataset(broken, "test", masks=False)[0]
-    # bbox_obj may pass the image's border (a truncated object), not the object's reach.
+    # bbox_obj is the model's image at its pose; checked where given, whichever box is read
     _edit(_scene(broken, "gt_info"), xyxy("bbox_obj"))
-    with pytest.raises(
-        DatasetError,
-        match=r"image 0, gt 0 field 'bbox_obj' = \[50\.0, 44\.0, 85\.0, 85\.0\] spans x 50\.\.135, "
-        r"y 44\.\.129, beyond where the object can appear",
-    ):
-        BOPDataset(broken, "test", box="full")[0]
-    assert len(BOPDataset(broken, "test")[0]["labels"]) == 2  # box="visible" reads no bbox_obj
+    for box in ("full", "visible"):
+        with pytest.raises(
+            DatasetError,
+            match=r"image 0, gt 0 field 'bbox_obj' = \[50\.0, 44\.0, 85\.0, 85\.0\] spans x "
+            r"50\.\.135, y 44\.\.129, but the model's image at its pose spans x 49\.5\.\.85\.3, "
+            r"y 43\.6\.\.85\.1 \(0\.488 times as large.* or the box is \[x1, y1, x2, y2\]",
+        ):
+            BOPDataset(broken, "test", box=box)[0]
+    _edit(_scene(broken, "gt_info"), lambda d: [e.pop("bbox_obj") for e in d["0"]])
+    assert len(BOPDataset(broken, "test")[0]["labels"]) == 2  # bbox_visib needs no other
     mask = broken / "test" / "000001" / "mask_visib" / "000002_000000.png"
     cv2.imwrite(str(mask), np.zeros((H, W), np.uint8))
     with pytest.raises(
@@ -834,22 +844,75 @@ def test_a_box_that_is_not_its_masks_extent_is_refused(broken):
     assert len(BOPDataset(broken, "test", masks=False)[0]["labels"]) == 2
 
 
-def test_ball_extent_bounds_the_projected_ball():
-    """The box check's bound is the projection of the ball itself: sampled on its surface,
-    off-axis, the ball's image reaches each bound and never passes it (with skew, the bound
-    still holds, a little wider)."""
+def test_the_projected_extent_of_the_hull_is_the_models_image():
+    """The box checks' bound is the image of the model itself: the convex hull's vertices
+    project to the same extent as a dense sample of the solid (to 0.5 px here), and a model
+    reaching the camera's plane has no bounded image."""
+    from transpose_jax.data.models import hull_points
+
     rng = np.random.default_rng(0)
-    normal = rng.normal(size=(100000, 3))
-    sphere = normal / np.linalg.norm(normal, axis=1, keepdims=True)
-    skewed = K + np.array([[0, 3.0, 0], [0, 0, 0], [0, 0, 0]])
-    for camera, centre in [(K, [0, 0, 1.0]), (K, [0.5, -0.3, 0.9]), (skewed, [-0.8, 0.6, 1.5])]:
-        uvw = (centre + 0.2 * sphere) @ camera.T
-        uv = uvw[:, :2] / uvw[:, 2:]
-        bound = _ball_extent(camera, np.asarray(centre), 0.2)
-        assert np.all(uv.min(0) >= bound[:2] - 1e-9) and np.all(uv.max(0) <= bound[2:] + 1e-9)
-        if camera is K:
-            np.testing.assert_allclose(np.r_[uv.min(0), uv.max(0)], bound, rtol=0, atol=0.2)
-    assert _ball_extent(K, np.array([0.0, 0.0, 0.1]), 0.2) is None  # the camera inside
+    solid = rng.uniform(-1, 1, (200000, 3)) * [40.0, 25.0, 60.0] + [80.0, 0.0, 0.0]  # off-centre
+    R = Rotation.from_rotvec([0.4, -0.3, 1.1]).as_matrix()
+    for t in ([0.0, 0.0, 600.0], [-150.0, 90.0, 400.0]):
+        extent = _projected_extent(hull_points(solid), R, np.asarray(t), K)
+        uv = (solid @ R.T + t) @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        np.testing.assert_allclose(extent, np.r_[uv.min(0), uv.max(0)], atol=0.5)
+    assert _projected_extent(hull_points(solid), R, np.zeros(3), K) is None
+
+
+def test_an_amodal_box_must_be_the_models_image():
+    """bbox_obj within slack of the model's image passes, also where it stops at the image's
+    border (writers that clip it); one off by more (a translation in cm: the image 10 times as
+    large) is refused."""
+    extent = np.array([-20.0, 10.0, 50.0, 60.0])  # the object runs past the left border
+    hw = (80, 100)
+    _check_amodal_box(np.array([-20.0, 10.0, 70.0, 50.0]), extent, hw, file="f", where="w")
+    _check_amodal_box(np.array([0.0, 10.0, 50.0, 50.0]), extent, hw, file="f", where="w")
+    with pytest.raises(DatasetError, match=r"'bbox_obj' = \[5\.0, 10\.0, 45\.0, 50\.0\] "):
+        _check_amodal_box(np.array([5.0, 10.0, 45.0, 50.0]), extent, hw, file="f", where="w")
+    with pytest.raises(DatasetError, match=r"x 10\.\.15, y 30\.\.35, .* \(14 times as large"):
+        _check_amodal_box(np.array([10.0, 30.0, 5.0, 5.0]), extent, hw, file="f", where="w")
+
+
+def test_a_translation_in_centimetres_is_refused_by_the_amodal_box(broken):
+    """cam_t_m2c in cm puts each object 10 times too near: farther than a quarter of its
+    diameter, its depth band wide enough for the true depth, so it read without a word."""
+    _edit(_scene(broken, "gt"), lambda d: [
+        e.update(cam_t_m2c=[v / 10 for v in e["cam_t_m2c"]]) for e in d["0"]
+    ])  # fmt: skip
+    with pytest.raises(DatasetError, match=r"image 0, gt 0 field 'bbox_obj' = .* times as large"
+                       r".*one in centimetres puts the object 10 times too near"):  # fmt: skip
+        BOPDataset(broken, "test", masks=False)[0]
+
+
+def test_a_model_off_its_origin_reads(broken, ds):
+    """A CAD export whose origin is a corner of the model, not its centre: the box check
+    assumed every point within a diameter of the origin and refused the true boxes."""
+    from transpose_jax.data.models import load_mesh
+
+    ply = broken / "models" / "obj_000002.ply"
+    vertices, faces = load_mesh(ply)  # mm
+    shift = -vertices.min(0)  # the origin at the bounding box's corner
+    ply.unlink()  # a link to the shared model
+    header = (f"ply\nformat ascii 1.0\nelement vertex {len(vertices)}\nproperty float x\n"
+              "property float y\nproperty float z\nelement face "
+              f"{len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")  # fmt: skip
+    ply.write_text(header + "".join(f"{x} {y} {z}\n" for x, y, z in vertices + shift)
+                   + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces))  # fmt: skip
+
+    def move(d):  # the same placement: t' = t - R shift
+        for entries in d.values():
+            for e in entries:
+                if e["obj_id"] == 2:
+                    R = np.reshape(e["cam_R_m2c"], (3, 3))
+                    e["cam_t_m2c"] = (np.asarray(e["cam_t_m2c"]) - R @ shift).tolist()
+
+    _edit(_scene(broken, "gt"), move)
+    moved, full = BOPDataset(broken, "test"), BOPDataset(broken, "test", box="full")
+    for i in (0, 2):  # the images that show obj 2
+        np.testing.assert_array_equal(moved[i]["boxes"], ds[i]["boxes"])
+        assert len(full[i]["boxes"]) == len(ds[i]["boxes"])
 
 
 def _write_minimal_bop(root: pathlib.Path, **scene: object) -> pathlib.Path:
@@ -879,7 +942,7 @@ def test_scene_entry_that_is_not_a_list_is_refused(tmp_path, name, entry, found)
     ds = BOPDataset(root, "test")
     match = rf"000001/scene_{name}\.json: image 0 is {found}, expected a list of objects"
     with pytest.raises(DatasetError, match=match):
-        ds.target_count()
+        ds.target_counts().sum()
     with pytest.raises(DatasetError, match=match):
         ds[0]
 
@@ -970,7 +1033,7 @@ def test_listed_targets_outside_the_classes_read_are_warned_about(broken, tmp_pa
         ds = BOPDataset(broken, "test", masks=False, image_ids=targets, obj_ids=[2])
     assert "2 of its entries list obj_ids [1], outside the classes read" in caplog.text
     assert "config.data.obj_ids=[2]" in caplog.text
-    assert ds.target_count() == 1
+    assert ds.target_counts().sum() == 1
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="transpose_jax.data.bop"):
         BOPDataset(broken, "test", masks=False, image_ids=targets)
@@ -1009,3 +1072,69 @@ def test_diameter_is_the_largest_pairwise_distance():
         points = rng.normal(size=(40, 3)) * [0.05, 0.02, 0.01]
         brute = np.linalg.norm(points[:, None] - points[None], axis=-1).max()
         assert diameter(points) == pytest.approx(brute, rel=1e-12)
+
+
+def test_visib_fract_and_bbox_visib_must_agree(broken):
+    """visib_fract 0 beside a real box (a fraction rounded to 0), or a fraction beside BOP's
+    [-1, -1, -1, -1], made a visible object a hidden one without a word."""
+    info = json.loads(_scene(broken, "gt_info").read_text())
+    for change, shown in (
+        ({"visib_fract": 0.0}, r"= 0 and 'bbox_visib' = \[50\.0, 44\.0, "),
+        ({"bbox_visib": [-1] * 4}, r"= 0\.\d+ and 'bbox_visib' = \[-1\.0, "),
+    ):
+        _edit(_scene(broken, "gt_info"), lambda d, c=change: d["0"][0].update(c))
+        with pytest.raises(DatasetError, match=rf"image 0, gt 0 fields 'visib_fract' {shown}"):
+            BOPDataset(broken, "test").target_counts()
+        _scene(broken, "gt_info").write_text(json.dumps(info))
+    _edit(_scene(broken, "gt_info"), lambda d: d["0"][0].update(visib_fract=0, bbox_visib=[-1] * 4))
+    assert BOPDataset(broken, "test")[0]["hidden"]["labels"].tolist() == [0]  # a hidden one
+
+
+def test_a_hidden_objects_translation_is_checked(broken):
+    """Hidden objects are scored (the YCB-Video protocol), so their cam_t_m2c in metres is
+    refused as a target's is; it was read as a pose 1 mm from the camera."""
+    _edit(_scene(broken, "gt_info"), lambda d: d["0"][0].update(visib_fract=0, bbox_visib=[-1] * 4))
+    _edit(_scene(broken, "gt"), lambda d: d["0"][0].update(
+        cam_t_m2c=[v / 1000 for v in d["0"][0]["cam_t_m2c"]]))  # fmt: skip
+    with pytest.raises(DatasetError, match=r"image 0, gt 0 field 'cam_t_m2c' = .* less than a "):
+        BOPDataset(broken, "test")[0]
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("symmetries_discrete", "none", r"field 'symmetries_discrete' is 'none', expected a list"),
+        ("symmetries_discrete", [[1, 0, 0]], r"'symmetries_discrete\[0\]' has shape \(3,\)"),
+        ("symmetries_discrete", [list(np.diag([2, 1, 1, 1.0]).ravel())],
+         r"'symmetries_discrete\[0\]' is not a rotation matrix"),
+        ("symmetries_continuous", [{"axis": [0, 0, 1]}], r"continuous\[0\] missing field 'offset'"),
+        ("symmetries_continuous", [{"axis": [0, 0, 0], "offset": [0, 0, 0]}], r"a zero vector"),
+    ],
+)  # fmt: skip
+def test_malformed_symmetries_are_refused(broken, field, value, message):
+    """A string or a malformed transform counted as a symmetry: the object trained and scored
+    by ADD-S."""
+    _edit(broken / "models" / "models_info.json", lambda d: d["2"].update({field: value}))
+    with pytest.raises(DatasetError, match=rf"models_info\.json: obj_id 2 .*{message}"):
+        assert BOPDataset(broken, "test").models is None  # raises first
+    flip = list(np.diag([-1, -1, 1, 1.0]).ravel())  # a half turn about z: BOP's form
+    _edit(broken / "models" / "models_info.json", lambda d: d["2"].update(
+        symmetries_discrete=[flip], symmetries_continuous=[]))  # fmt: skip
+    assert BOPDataset(broken, "test").models["symmetric"].tolist() == [True, True]
+
+
+def test_repeated_json_keys_and_unlisted_images_are_named(broken, caplog):
+    """An image id written twice in scene_gt.json kept only the second's objects; images in
+    rgb/ that scene_camera.json does not list were left out silently."""
+    text = _scene(broken, "gt").read_text()
+    _scene(broken, "gt").write_text(text[:-1] + ', "0": []}')
+    with pytest.raises(DatasetError, match=r"scene_gt\.json: key '0' appears twice in one object"):
+        BOPDataset(broken, "test")
+    _scene(broken, "gt").write_text(text)
+    rgb = broken / "test" / "000001" / "rgb"
+    shutil.copy(rgb / "000000.png", rgb / "000007.png")
+    (rgb / "notes.txt").write_text("not an image")
+    with caplog.at_level("WARNING", logger="transpose_jax.data.bop"):
+        assert len(BOPDataset(broken, "test")) == 4
+    assert "1 image files have no entry in their scene's scene_camera.json and are not read " \
+        f"(first {rgb / '000007.png'})" in caplog.text  # fmt: skip

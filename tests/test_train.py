@@ -688,8 +688,8 @@ def test_a_split_without_a_target_object_is_refused(tiny, tmp_path, split):
     config, task = tiny
 
     class NoTargets(BoxesDataset):
-        def target_count(self) -> int:  # as BOPDataset counts them from its annotations
-            return 0
+        def target_counts(self) -> np.ndarray:  # as BOPDataset counts them from its annotations
+            return np.zeros(self.num_classes, np.int64)
 
     index = ["train", "val"].index(split)
     message = (
@@ -700,6 +700,24 @@ def test_a_split_without_a_target_object_is_refused(tiny, tmp_path, split):
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
         train_lib.train(config, tmp_path / "run", task=task, datasets=datasets)
     assert not (tmp_path / "run").exists()
+
+
+def test_a_class_without_a_target_is_named(caplog):
+    """A class of config.data.obj_ids that no image of the training split shows trained as
+    never seen, only the evaluation afterwards saying so."""
+
+    class TwoAbsent(BoxesDataset):
+        def target_counts(self) -> np.ndarray:
+            return np.array([3, 0, 5, 0, 1])
+
+    data_cfg = {"splits": ("train", "val"), "dataset": "bop"}
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
+        train_lib._check_targets(TwoAbsent(), "train", data_cfg)
+        train_lib._check_targets(BoxesDataset(), "val", data_cfg)  # no target_counts: not read
+    assert [r.getMessage() for r in caplog.records] == [
+        "train split (config.data.splits[0]='train'): no target object of 2 of its 5 classes: "
+        "class1, class3 (the detector never learns them)"
+    ]
 
 
 def test_a_depth_network_without_depth_is_refused(tmp_path):

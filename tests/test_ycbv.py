@@ -228,13 +228,16 @@ def test_min_visib_fract_leaves_out_the_occluded(paths, records):
     strict = YCBVideo(paths["root"], classes=paths["classes"], min_visib_fract=threshold)
     kept = [strict[i] for i in range(len(strict))]
     assert sum(len(r["labels"]) for r in kept) == int((fracs >= threshold).sum()) < len(fracs)
-    assert strict.target_count() == sum(len(r["labels"]) for r in kept)
+    assert strict.target_counts().sum() == sum(len(r["labels"]) for r in kept)
     for r, full in zip(kept, records, strict=True):
         np.testing.assert_array_equal(r["labels"], full["labels"][full["visib_fract"] >= threshold])
 
 
-def test_target_count_matches_the_records(ds, records):
-    assert ds.target_count() == sum(len(r["labels"]) for r in records) == 66
+def test_target_counts_match_the_records(ds, records):
+    labels = np.concatenate([r["labels"] for r in records])
+    counts = ds.target_counts()
+    np.testing.assert_array_equal(counts, np.bincount(labels, minlength=len(ds.class_names)))
+    assert counts.sum() == 66 and (counts == 0).any()  # the sample shows some of the 21 classes
 
 
 def test_keyframe_list(paths):
@@ -378,23 +381,25 @@ def test_target_count_reads_labels_and_cls_indexes_only(broken, caplog):
     frame = broken / "data" / "0049"
     (frame / "000001-color.png").unlink()  # not needed to count
     (frame / "000001-depth.png").unlink()
-    assert YCBVideo(broken).target_count() == 4
+    assert YCBVideo(broken).target_counts().sum() == 4
     # An annotated object without a visible pixel is no target.
     label = cv2.imread(str(frame / "000001-label.png"), cv2.IMREAD_UNCHANGED)
     cls = scipy.io.loadmat(_meta(broken))["cls_indexes"].reshape(-1)
     label[label == cls[0]] = 0
     cv2.imwrite(str(frame / "000001-label.png"), label)
     with caplog.at_level("WARNING", logger="transpose_jax.data.ycbv"):
-        assert YCBVideo(broken).target_count() == 3
+        assert YCBVideo(broken).target_counts().sum() == 3
     assert "1 objects that -meta.mat lists (cls_indexes) have no pixel" in caplog.text
-    assert YCBVideo(broken, min_visib_fract=0.5).target_count() == 2  # 024_bowl is 0.44 visible
+    assert (
+        YCBVideo(broken, min_visib_fract=0.5).target_counts().sum() == 2
+    )  # 024_bowl is 0.44 visible
     cv2.imwrite(str(frame / "000001-label.png"), np.zeros_like(label))
-    assert YCBVideo(broken).target_count() == 0
+    assert YCBVideo(broken).target_counts().sum() == 0
     meta = scipy.io.loadmat(_meta(broken))
     good = {k: v for k, v in meta.items() if not k.startswith("__")}
     scipy.io.savemat(_meta(broken), {**good, "cls_indexes": np.array([[3], [6], [9], [40]])})
     with pytest.raises(DatasetError, match=r"000001-meta\.mat: field 'cls_indexes' entry 3 is 40"):
-        YCBVideo(broken).target_count()
+        YCBVideo(broken).target_counts().sum()
 
 
 def _write_meta(path: pathlib.Path, **fields) -> pathlib.Path:

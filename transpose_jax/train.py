@@ -686,15 +686,18 @@ class _Pending:
 
 
 def _check_targets(ds: Any, name: str, data_cfg: Mapping[str, Any]) -> None:
-    """Refuse a split the detector would learn (or be scored) on without one target object.
+    """Refuse a split the detector would learn (or be scored) on without one target object, and
+    name the classes it has no target of (a class the training split lacks is never learnt: its
+    scores, in the validation split, are those of a class never seen).
 
-    Datasets that can count their targets from their annotation files alone (``target_count``:
+    Datasets that can count their targets from their annotation files alone (``target_counts``:
     the BOP layout, which the synthetic fruit use, and YCB-Video's) are checked; the others are
     read as they are.
     """
-    if not hasattr(ds, "target_count"):
+    if not hasattr(ds, "target_counts"):
         return
-    count = int(ds.target_count())
+    counts = np.asarray(ds.target_counts())
+    count = int(counts.sum())
     index = 0 if name == "train" else 1
     where = f"config.data.splits[{index}]={data_cfg['splits'][index]!r}"
     if count == 0:
@@ -709,6 +712,12 @@ def _check_targets(ds: Any, name: str, data_cfg: Mapping[str, Any]) -> None:
             "visible; the detector would learn to find nothing"
         )
     log.info("%s split: %d images, %d target objects", name, len(ds), count)
+    absent = [str(n) for n, k in zip(ds.class_names, counts, strict=True) if k == 0]
+    if absent:
+        log.warning("%s split (%s): no target object of %d of its %d classes: %s%s", name, where,
+                    len(absent), len(counts), ", ".join(absent[:10]),
+                    " (the detector never learns them)" if name == "train" else
+                    " (the validation's class means leave them out)")  # fmt: skip
 
 
 def _intervals(config: ml_collections.ConfigDict) -> dict[str, int]:

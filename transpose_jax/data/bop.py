@@ -31,7 +31,7 @@ import numpy as np
 
 from transpose_jax.data import io
 from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
-from transpose_jax.data.models import load_mesh, make_models
+from transpose_jax.data.models import hull_points, load_mesh, make_models
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +45,9 @@ VISIB_FRACT_MAX = 1.01
 #: Pixels a box may overhang the image or the object's possible extent: boxes spanning pixel
 #: indices (x + w ≤ W − 1 in the BOP toolkit) or exclusive ends (x + w ≤ W), and rounding.
 BOX_MARGIN = 2.0
+#: Fraction of the model's projected size a box may pass its projection by, beyond BOX_MARGIN:
+#: real annotations' poses are fitted (YCB-Video's to a few mm) and masks drawn.
+BOX_SLACK = 0.1
 #: Factor by which the depth inside an object's visible region may miss the object's depth range
 #: ``[t_z − diameter, t_z + diameter]`` before it counts as disagreeing (a wrong ``depth_scale``
 #: is off by a power of ten: 10 or 1000).
@@ -369,53 +372,81 @@ def _check_box_on_mask(
         )
 
 
-def _ball_extent(K: np.ndarray, t: np.ndarray, radius: float) -> np.ndarray | None:
-    """Pixel bounds ``[u_min, v_min, u_max, v_max]`` of the image of the ball of ``radius``
-    around ``t`` (camera frame), or None where the ball reaches the camera's plane (unbounded).
+def _projected_extent(
+    points_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray
+) -> np.ndarray | None:
+    """Pixel bounds ``[u_min, v_min, u_max, v_max]`` of ``points_mm [N, 3]`` (model frame, mm:
+    the convex hull's vertices bound the whole model's image) posed by ``x = R p + t`` and
+    projected through ``K``; None where a point lies less than 1 mm in front of the camera's
+    plane (the image is unbounded)."""
+    cam = points_mm @ R.T + t_mm
+    if cam[:, 2].min() < 1.0:
+        return None
+    uv = cam @ np.asarray(K, float).T
+    uv = uv[:, :2] / uv[:, 2:]
+    return np.r_[uv.min(0), uv.max(0)]
 
-    The extreme ``x / z`` over the ball are those of its section through the y axis, a disc
-    seen at angle ``φ = atan2(x, z)`` and half-width ``α = asin(radius / |(x, z)|)``, so
-    ``x / z ∈ [tan(φ − α), tan(φ + α)]``; likewise ``y / z``, then through ``K`` (skew too)."""
-    ranges = []
-    for c in (0, 1):
-        distance = float(np.hypot(t[c], t[2]))
-        if distance <= radius:
-            return None
-        phi, alpha = float(np.arctan2(t[c], t[2])), float(np.arcsin(radius / distance))
-        if abs(phi) + alpha >= 0.5 * np.pi - 1e-6:
-            return None
-        ranges.append((np.tan(phi - alpha), np.tan(phi + alpha)))
-    (a0, a1), (b0, b1) = ranges
-    (fx, skew, cx), (_, fy, cy) = K[0], K[1]
-    return np.array([
-        fx * a0 + min(skew * b0, skew * b1) + cx, fy * b0 + cy,
-        fx * a1 + max(skew * b0, skew * b1) + cx, fy * b1 + cy,
-    ])  # fmt: skip
+
+def _slack(extent: np.ndarray) -> float:
+    """Pixels a box may pass the model's projected ``extent`` by: :data:`BOX_MARGIN` and
+    :data:`BOX_SLACK` of the extent's larger side (a hand-fitted pose, a mask drawn by hand)."""
+    return BOX_MARGIN + BOX_SLACK * float(max(extent[2] - extent[0], extent[3] - extent[1]))
 
 
 def _check_box_reach(
-    bbox: np.ndarray, field: str, K: np.ndarray, t_mm: np.ndarray, diameter_mm: float, *,
-    file: PathLike, where: str,
-) -> None:  # fmt: skip
-    """The object's box (``bbox_visib`` or the amodal ``bbox_obj``) lies inside the image of
-    the ball of its diameter around ``cam_t_m2c``: every surface point is within a diameter of
-    the model's origin where that lies inside the object (BOP models are centred on their
-    bounding box). A box written as ``[x1, y1, x2, y2]`` reads ``x1 + x2`` as its right edge
-    (``y1 + y2`` its bottom), which passes that bound unless the object is near the image's
-    left (top) edge; the amodal ``bbox_obj`` may pass the image's border, not this bound."""
-    reach = _ball_extent(K, t_mm, diameter_mm)
-    if reach is None:
+    bbox: np.ndarray, extent: np.ndarray | None, *, file: PathLike, where: str
+) -> None:
+    """``bbox_visib`` spans visible pixels of the object, so it lies inside the model's image at
+    its pose (``extent``, :func:`_projected_extent`; None: not checked), to :func:`_slack`. A box
+    written as ``[x1, y1, x2, y2]`` reads ``x1 + x2`` as its right edge (``y1 + y2`` its
+    bottom), which passes the model's image unless the object is near the image's left (top)
+    edge."""
+    if extent is None:
         return
     x, y, w, h = bbox
-    m = BOX_MARGIN
-    if x < reach[0] - m or y < reach[1] - m or x + w > reach[2] + m or y + h > reach[3] + m:
-        u0, v0, u1, v1 = np.round(reach, 1).tolist()
+    m = _slack(extent)
+    if x < extent[0] - m or y < extent[1] - m or x + w > extent[2] + m or y + h > extent[3] + m:
+        u0, v0, u1, v1 = np.round(extent, 1).tolist()
         raise DatasetError(
-            f"{file}: {where} field {field!r} = {np.round(bbox, 3).tolist()} spans x "
-            f"{x:g}..{x + w:g}, y {y:g}..{y + h:g}, beyond where the object can appear (x "
-            f"{u0:g}..{u1:g}, y {v0:g}..{v1:g}: the image of a ball of its diameter, "
-            f"{diameter_mm:.4g} mm, around cam_t_m2c): {field} is [x, y, w, h] in BOP (a box "
-            "written as [x1, y1, x2, y2] reads too large)"
+            f"{file}: {where} field 'bbox_visib' = {np.round(bbox, 3).tolist()} spans x "
+            f"{x:g}..{x + w:g}, y {y:g}..{y + h:g}, beyond the model's image at its pose (x "
+            f"{u0:g}..{u1:g}, y {v0:g}..{v1:g}, cam_R_m2c and cam_t_m2c through cam_K): "
+            "bbox_visib is [x, y, w, h] in BOP (a box written as [x1, y1, x2, y2] reads too "
+            "large), or the pose or cam_K is another object's or image's"
+        )
+
+
+def _check_amodal_box(
+    bbox: np.ndarray, extent: np.ndarray | None, hw: tuple[int, int], *, file: PathLike,
+    where: str,
+) -> None:  # fmt: skip
+    """``bbox_obj`` is the model's image at its pose (bop_toolkit's ``calc_gt_info``: the
+    extent of the projected model points, unclipped), so each of its edges lies within
+    :func:`_slack` of ``extent``'s (an edge at the image's border may stop there, as writers
+    that clip the box do). It catches what depth and distance cannot: ``cam_t_m2c`` in
+    centimetres (the object read 10 times too near, its image 10 times too large), a ``cam_K``
+    of another resolution or with cx and cy swapped. None: not checked."""
+    if extent is None:
+        return
+    x, y, w, h = bbox
+    box = np.array([x, y, x + w, y + h], float)
+    m = _slack(extent)
+    height, width = hw
+    clipped = np.array([x <= BOX_MARGIN, y <= BOX_MARGIN, x + w >= width - 1 - BOX_MARGIN,
+                        y + h >= height - 1 - BOX_MARGIN])  # fmt: skip
+    # a clipped edge may lie inside the extent, where the object runs past the border
+    inside = np.where([True, True, False, False], box >= extent - m, box <= extent + m)
+    off = (np.abs(box - extent) > m) & ~(clipped & inside)
+    if off.any():
+        u0, v0, u1, v1 = np.round(extent, 1).tolist()
+        ratio = max(u1 - u0, v1 - v0) / max(w, h, 1e-9)
+        raise DatasetError(
+            f"{file}: {where} field 'bbox_obj' = {np.round(bbox, 3).tolist()} spans x "
+            f"{x:g}..{x + w:g}, y {y:g}..{y + h:g}, but the model's image at its pose spans x "
+            f"{u0:g}..{u1:g}, y {v0:g}..{v1:g} ({ratio:.3g} times as large; cam_R_m2c and "
+            "cam_t_m2c through cam_K): cam_t_m2c is in mm in BOP (one in centimetres puts the "
+            "object 10 times too near, its image 10 times too large), or cam_K is of another "
+            "image size, or the box is [x1, y1, x2, y2] instead of [x, y, w, h]"
         )
 
 
@@ -476,6 +507,41 @@ def _units_hint(ratio: float) -> str:
     return ""
 
 
+def _symmetries(entry: Mapping[str, Any], *, file: PathLike, where: str) -> bool:
+    """Whether a models_info.json entry lists symmetries, its fields checked: BOP's
+    ``symmetries_discrete`` is a list of 4x4 transforms (16 numbers each, row-major, mm),
+    ``symmetries_continuous`` a list of ``{"axis": [3], "offset": [3]}``; a string or a
+    malformed transform would otherwise count as a symmetry and score the object by ADD-S.
+
+    Raises:
+      DatasetError: naming ``file``, the entry and the field.
+    """
+    shapes = {"symmetries_discrete": None, "symmetries_continuous": ("axis", "offset")}
+    found = False
+    for field, keys in shapes.items():
+        value = entry.get(field)
+        if value is None:
+            continue
+        what = ("a list of 4x4 transforms (16 numbers each, row-major)" if keys is None
+                else 'a list of {"axis": [x, y, z], "offset": [x, y, z]}')  # fmt: skip
+        if not isinstance(value, list):
+            raise DatasetError(f"{file}: {where} field {field!r} is {value!r}, expected {what}")
+        for n, item in enumerate(value):
+            at = f"{where} {field}[{n}]"
+            if keys is None:
+                T = io.as_array(item, (4, 4), file=file, field=f"{field}[{n}]", where=where)
+                layout = "the upper-left 3x3 of a 4x4 transform, row-major"
+                check_rotation(T[:3, :3], file=file, where=where, field=f"{field}[{n}]",
+                               layout=layout)  # fmt: skip
+                continue
+            for key in keys:
+                io.require_array(item, key, (3,), file=file, where=at)
+            if not np.linalg.norm(np.asarray(item["axis"], float)) > 0:
+                raise DatasetError(f"{file}: {at} field 'axis' is {item['axis']}, a zero vector")
+        found = found or bool(value)
+    return found
+
+
 class BOPDataset:
     """A BOP split as a sequence of records.
 
@@ -497,12 +563,14 @@ class BOPDataset:
     record.
 
     Reading a record checks its annotations against each other, cheaply: ``visib_fract`` is a
-    fraction; ``bbox_visib`` lies inside the image, and the record's box (``bbox_visib`` or
-    ``bbox_obj``) inside the image of the ball of the object's diameter around ``cam_t_m2c``
-    (both catch boxes written as ``[x1, y1, x2, y2]``); a target's mask_visib PNG is not blank,
-    and ``bbox_visib`` is its extent; and the depth PNG times ``depth_scale`` agrees with the
-    poses for at least one object (:func:`_check_depth_scale`: a ``depth_scale`` of 1 for 0.1
-    puts every object 10 times off).
+    fraction, 0 exactly where ``bbox_visib`` is ``-1``; ``bbox_visib`` lies inside the image
+    and inside the model's image at its pose (``cam_R_m2c``, ``cam_t_m2c`` through ``cam_K``,
+    to :data:`BOX_SLACK`), and ``bbox_obj`` (where given) is that image (both catch boxes
+    written as ``[x1, y1, x2, y2]``; the second a ``cam_t_m2c`` in centimetres or a ``cam_K``
+    of another image); a target's mask_visib PNG is not blank, and ``bbox_visib`` is its
+    extent; and the depth PNG times ``depth_scale`` agrees with the poses for at least one
+    object (:func:`_check_depth_scale`: a ``depth_scale`` of 1 for 0.1 puts every object 10
+    times off). A model need not be centred on its origin.
 
     Args:
       root: the dataset folder (holding ``models/`` and the split folders).
@@ -539,10 +607,11 @@ class BOPDataset:
         visib_fract, depth_scale, diameter), ``cam_K`` not a camera matrix
         (:func:`io.check_camera_matrix`), ``cam_R_m2c`` not a rotation, ``cam_t_m2c`` nearer
         than a quarter of the object's diameter (metres, not mm), an obj_id absent from
-        models_info.json, ``visib_fract`` outside [0, 1], a box outside the image or the
-        object's reach, a blank mask_visib PNG of a target or a ``bbox_visib`` that is not its
-        extent, a ``depth_scale`` that puts every object's depth a factor of 3 or more off its
-        pose.
+        models_info.json, ``visib_fract`` outside [0, 1] or disagreeing with ``bbox_visib``,
+        malformed ``symmetries_*`` (when :attr:`models` loads), a box outside the image or the
+        model's image at its pose, a ``bbox_obj`` that is not that image, a blank mask_visib
+        PNG of a target or a ``bbox_visib`` that is not its extent, a ``depth_scale`` that puts
+        every object's depth a factor of 3 or more off its pose.
     """
 
     def __init__(
@@ -600,6 +669,7 @@ class BOPDataset:
         self._num_model_points = int(num_model_points)
         self._model_seed = int(model_seed)
         self._models: dict | None = None
+        self._hulls: dict[int, np.ndarray] = {}
 
         split_dir = self.root / split
         if not split_dir.is_dir():
@@ -659,6 +729,12 @@ class BOPDataset:
                         else ""
                     )
                 )
+        unlisted = [p for sc in self._scenes.values() for p in sc["unlisted"]]
+        if unlisted:
+            log.warning("%s: %d image files have no entry in their scene's scene_camera.json "
+                        "and are not read (first %s): BOP lists each image in scene_camera.json, "
+                        "scene_gt.json and scene_gt_info.json", split_dir, len(unlisted),
+                        unlisted[0])  # fmt: skip
         #: scene ids without a depth/ folder: their records carry no depth (0 = invalid)
         self.scenes_without_depth = sorted(
             s for s, sc in self._scenes.items() if not sc["has_depth"]
@@ -764,6 +840,12 @@ class BOPDataset:
         scene["files"] = files
         scene["dir"] = scene_dir
         scene["has_depth"] = (scene_dir / "depth").is_dir()
+        folder = next((scene_dir / f for f in IMAGE_FOLDERS if (scene_dir / f).is_dir()), None)
+        scene["unlisted"] = sorted(
+            p for p in (folder.iterdir() if folder is not None else ())
+            if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem.isdigit()
+            and int(p.stem) not in scene["camera"]
+        )  # fmt: skip
         return scene
 
     def __len__(self) -> int:
@@ -786,11 +868,9 @@ class BOPDataset:
             for o in self.obj_ids:
                 entry = self._info[o]
                 diameters.append(self._diameter_mm(o) / 1000.0)
+                listed = _symmetries(entry, file=self._info_path, where=f"obj_id {o}")
                 symmetric.append(
-                    o in self._symmetric_ids
-                    if self._symmetric_ids is not None
-                    else bool(entry.get("symmetries_discrete"))
-                    or bool(entry.get("symmetries_continuous"))
+                    o in self._symmetric_ids if self._symmetric_ids is not None else listed
                 )
                 path = self._models_dir / f"obj_{o:06d}.ply"
                 meshes.append(load_mesh(path, scale=1e-3))
@@ -805,6 +885,15 @@ class BOPDataset:
                 seed=self._model_seed,
             )
         return self._models
+
+    def _hull_mm(self, obj_id: int) -> np.ndarray:
+        """The convex hull's vertices of ``obj_id``'s model (``float64 [V, 3]``, mm), whose
+        projection bounds the model's image (:func:`_projected_extent`); loaded with
+        :attr:`models`, once."""
+        if obj_id not in self._hulls:
+            vertices = self.models["meshes"][self._class_of[obj_id]][0]
+            self._hulls[obj_id] = hull_points(vertices) * 1000.0
+        return self._hulls[obj_id]
 
     def _diameter_mm(self, obj_id: int) -> float:
         """models_info.json's ``diameter`` of ``obj_id``, mm (finite, > 0)."""
@@ -880,18 +969,32 @@ class BOPDataset:
                 "large)"
             )
         bbox = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=where)
-        if frac < self.min_visib_fract or frac <= 0 or bbox[2] < 0 or bbox[3] < 0:
+        unseen = bbox[2] < 0 or bbox[3] < 0
+        if unseen != (frac <= 0):  # either would make a visible object a hidden one
+            raise DatasetError(
+                f"{files['gt_info']}: {where} fields 'visib_fract' = {frac:g} and 'bbox_visib' = "
+                f"{np.round(bbox, 3).tolist()} disagree: BOP writes visib_fract 0 with bbox_visib "
+                "[-1, -1, -1, -1] for an object without a visible pixel, and visib_fract > 0 with "
+                "the box of its visible pixels otherwise (a fraction rounded to 0 for a sliver "
+                "of an object: write it unrounded)"
+            )
+        if frac < self.min_visib_fract or unseen:
             return None
         return obj_id, frac
 
-    def target_count(self) -> int:
-        """Target objects over every record, from the scene JSON files alone (no image read).
+    def target_counts(self) -> np.ndarray:
+        """Target objects per class over every record (``int64 [C]``, class ``c``'s count of
+        ``ds[i]["labels"] == c``), from the scene JSON files alone (no image read).
 
         Raises:
           DatasetError: as reading the records would, for a malformed obj_id, visib_fract or
             bbox_visib.
         """
-        return sum(len(self._selected(s, im)) for s, im in self._index)
+        counts = np.zeros(len(self.obj_ids), np.int64)
+        for s, im in self._index:
+            for _, obj_id, _ in self._selected(s, im):
+                counts[self._class_of[obj_id]] += 1
+        return counts
 
     def _selected(self, s: int, im: int) -> list[tuple[int, int, float]]:
         """``(gt index, obj_id, visib_fract)`` of the targets of image ``im`` of scene ``s``:
@@ -973,11 +1076,13 @@ class BOPDataset:
             _check_translation(t, diameter_mm, file=files["gt"], where=w)
             visib = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=w)
             _check_in_image(visib, hw, file=files["gt_info"], where=w)
-            field = "bbox_visib" if self.box == "visible" else "bbox_obj"
-            box = visib if field == "bbox_visib" else io.require_array(
-                info, field, (4,), file=files["gt_info"], where=w
-            )  # fmt: skip
-            _check_box_reach(box, field, K, t, diameter_mm, file=files["gt_info"], where=w)
+            extent = _projected_extent(self._hull_mm(obj_id), R, t, K)
+            _check_box_reach(visib, extent, file=files["gt_info"], where=w)
+            amodal = None  # BOP writes bbox_obj always; the visible box needs no other
+            if self.box == "full" or "bbox_obj" in info:
+                amodal = io.require_array(info, "bbox_obj", (4,), file=files["gt_info"], where=w)
+                _check_amodal_box(amodal, extent, hw, file=files["gt_info"], where=w)
+            box = visib if self.box == "visible" else amodal
             if self.read_masks:
                 mask_path = scene["dir"] / "mask_visib" / f"{im:06d}_{k:06d}.png"
                 mask = io.read_label_png(mask_path, shape=hw, what="mask_visib") > 0
@@ -1042,8 +1147,9 @@ class BOPDataset:
                     continue
                 R = io.require_array(gt, "cam_R_m2c", (3, 3), file=files["gt"], where=w)
                 check_rotation(R, file=files["gt"], where=w)
-                t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w) / 1000.0
-                found.append((self._class_of[obj_id], R, t))
+                t = io.require_array(gt, "cam_t_m2c", (3,), file=files["gt"], where=w)
+                _check_translation(t, self._diameter_mm(obj_id), file=files["gt"], where=w)
+                found.append((self._class_of[obj_id], R, t / 1000.0))
         return dict(
             labels=np.asarray([c for c, _, _ in found], np.int64),
             R=np.asarray([R for _, R, _ in found], np.float64).reshape(-1, 3, 3),

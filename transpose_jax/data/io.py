@@ -193,16 +193,37 @@ def check_shape(
         )
 
 
+class _RepeatedKey(ValueError):
+    pass
+
+
+def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object, refusing a key written twice (``json``'s own keeps the last silently)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _RepeatedKey(key)
+        out[key] = value
+    return out
+
+
 def read_json(path: PathLike) -> Any:
-    """Parse a JSON file; a missing or malformed file raises :class:`DatasetError`."""
+    """Parse a JSON file; a missing or malformed file, or an object that repeats a key (an
+    image id written twice in a scene_gt.json, whose first entry would vanish), raises
+    :class:`DatasetError`."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
     try:
         with open(path) as f:
-            return json.load(f)
+            return json.load(f, object_pairs_hook=_object)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: malformed JSON ({e})") from None
+    except _RepeatedKey as e:
+        raise DatasetError(
+            f"{path}: key {str(e)!r} appears twice in one object; JSON keeps only the last, so "
+            "the first's entries would be lost: merge them into one"
+        ) from None
 
 
 def require(mapping: Any, key: str, *, file: PathLike, where: str = "") -> Any:

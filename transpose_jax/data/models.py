@@ -120,13 +120,19 @@ def subsample_points(points: np.ndarray, num_points: int, seed: int | Sequence[i
     return np.asarray(points, dtype=np.float32)[order[:num_points]]
 
 
-def diameter(points: np.ndarray) -> float:
-    """Largest distance between two of ``points [N, 3]`` (exact, over the convex hull vertices)."""
+def hull_points(points: np.ndarray) -> np.ndarray:
+    """The vertices of the convex hull of ``points [N, 3]`` (float64), which bound every extreme
+    of the set (its diameter, its projected extent); all of ``points`` for a flat or tiny set."""
     points = np.asarray(points, dtype=np.float64)
     try:
-        points = points[ConvexHull(points).vertices]
+        return points[ConvexHull(points).vertices]
     except (QhullError, ValueError):
-        pass  # flat or tiny sets: brute force over all points
+        return points
+
+
+def diameter(points: np.ndarray) -> float:
+    """Largest distance between two of ``points [N, 3]`` (exact, over the convex hull vertices)."""
+    points = hull_points(points)
     d = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
     return float(d.max()) if d.size else 0.0
 

@@ -385,9 +385,9 @@ class YCBVideo:
             targets.append((j, mask, cam, frac))
         return targets
 
-    def target_count(self) -> int:
-        """Target objects over every record (``sum(len(ds[i]["labels"]))``), without decoding
-        the colour or depth images.
+    def target_counts(self) -> np.ndarray:
+        """Target objects per class over every record (``int64 [C]``, class ``c``'s count of
+        ``ds[i]["labels"] == c``), without decoding the colour or depth images.
 
         YCB-Video stores no per-object visibility, so this reads every frame's ``-label.png``
         (whether an object has a visible pixel) and the ``cls_indexes`` of its ``-meta.mat``
@@ -401,7 +401,7 @@ class YCBVideo:
             -label.png, or a ``cls_indexes`` entry outside classes.txt (with
             ``min_visib_fract > 0`` also for the other meta fields and the model points).
         """
-        count = hidden = 0
+        counts, hidden = np.zeros(len(self.class_names), np.int64), 0
         for frame in self._frames:
             base = self._data / frame
             meta_path = pathlib.Path(f"{base}-meta.mat")
@@ -410,17 +410,18 @@ class YCBVideo:
             shown = [bool((label == cls).any()) for cls in cls_indexes]
             hidden += shown.count(False)
             if self.min_visib_fract > 0:
-                count += len(self._targets(read_meta(meta_path), label, meta_path))
+                for j, *_ in self._targets(read_meta(meta_path), label, meta_path):
+                    counts[self._class_index(cls_indexes[j], j, meta_path)] += 1
                 continue
             # Every visible object is a target: its visib_fract is > 0.
             for j, cls in enumerate(cls_indexes):
-                self._class_index(cls, j, meta_path)
-            count += sum(shown)
+                c = self._class_index(cls, j, meta_path)
+                counts[c] += shown[j]
         if hidden:
             log.warning("%s: %d objects that -meta.mat lists (cls_indexes) have no pixel in their "
                         "frame's -label.png: no box, so not training targets (bin/evaluate scores "
                         "them as the YCB-Video toolbox does)", self._data, hidden)  # fmt: skip
-        return count
+        return counts
 
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
