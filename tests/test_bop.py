@@ -18,8 +18,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from transpose_jax.data import bop, synthetic
-from transpose_jax.data.bop import BOPDataset, _check_amodal_box, _projected_extent, read_targets
+from transpose_jax.data import consistency, synthetic
+from transpose_jax.data.bop import BOPDataset, _check_amodal_box, read_targets
+from transpose_jax.data.consistency import projected_extent
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.models import diameter, load_mesh, sample_surface
 
@@ -752,9 +753,9 @@ def test_wrong_depth_scale_is_refused(broken, masks):
 def test_a_depth_ratio_of_a_unit_names_the_poses_units():
     """Depth 1000 (or 10) times the poses' distance is what poses and models in metres (or cm)
     give with a right depth_scale: the error says so before it suggests another depth_scale."""
-    assert "written in metres instead of millimetres" in bop._units_hint(1020.0)
-    assert "written in centimetres instead of millimetres" in bop._units_hint(9.6)
-    assert bop._units_hint(3.0) == "" and bop._units_hint(1.0) == ""
+    assert "written in metres instead of millimetres" in consistency.units_hint(1020.0)
+    assert "written in centimetres instead of millimetres" in consistency.units_hint(9.6)
+    assert consistency.units_hint(3.0) == "" and consistency.units_hint(1.0) == ""
 
 
 def test_depth_check_needs_every_object_to_disagree(broken, ds):
@@ -854,11 +855,11 @@ def test_the_projected_extent_of_the_hull_is_the_models_image():
     solid = rng.uniform(-1, 1, (200000, 3)) * [40.0, 25.0, 60.0] + [80.0, 0.0, 0.0]  # off-centre
     R = Rotation.from_rotvec([0.4, -0.3, 1.1]).as_matrix()
     for t in ([0.0, 0.0, 600.0], [-150.0, 90.0, 400.0]):
-        extent = _projected_extent(hull_points(solid), R, np.asarray(t), K)
+        extent = projected_extent(hull_points(solid), R, np.asarray(t), K, near=1.0)
         uv = (solid @ R.T + t) @ K.T
         uv = uv[:, :2] / uv[:, 2:]
         np.testing.assert_allclose(extent, np.r_[uv.min(0), uv.max(0)], atol=0.5)
-    assert _projected_extent(hull_points(solid), R, np.zeros(3), K) is None
+    assert projected_extent(hull_points(solid), R, np.zeros(3), K, near=1.0) is None
 
 
 def test_an_amodal_box_must_be_the_models_image():
@@ -1138,3 +1139,13 @@ def test_repeated_json_keys_and_unlisted_images_are_named(broken, caplog):
         assert len(BOPDataset(broken, "test")) == 4
     assert "1 image files have no entry in their scene's scene_camera.json and are not read " \
         f"(first {rgb / '000007.png'})" in caplog.text  # fmt: skip
+
+
+def test_a_principal_point_outside_the_image_is_refused(broken):
+    """cam_K of another resolution read silently for images whose objects did not reach past
+    the model's image; an image without objects too."""
+    _edit(_scene(broken, "camera"), lambda d: d["1"].update(
+        cam_K=(np.asarray(d["1"]["cam_K"]) * [1, 1, 10, 1, 1, 1, 1, 1, 1]).tolist()))  # fmt: skip
+    match = r"scene_camera\.json: image 1 field 'cam_K' puts the principal point at \(cx, cy\) "
+    with pytest.raises(DatasetError, match=match + r"= \(782, 60\.3\), outside the 160x120"):
+        BOPDataset(broken, "test")[1]

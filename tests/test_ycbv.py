@@ -516,3 +516,99 @@ def test_depth_is_divided_by_the_frames_own_factor_depth(broken):
     mat = {k: v for k, v in scipy.io.loadmat(_meta(broken)).items() if k[:2] != "__"}
     scipy.io.savemat(_meta(broken), {**mat, "factor_depth": np.array([[5000.0]])})
     np.testing.assert_allclose(YCBVideo(broken)[0]["depth"], raw / 5000.0, rtol=1e-6)
+
+
+def _save_meta(root: pathlib.Path, **changes) -> None:
+    mat = {k: v for k, v in scipy.io.loadmat(_meta(root)).items() if k[:2] != "__"}
+    scipy.io.savemat(_meta(root), {**mat, **changes})
+
+
+@pytest.mark.parametrize(
+    "scale, shown",
+    [(1000.0, r"the model spans x 3\d\d\.\d\.\.3\d\d\.\d"), (-1.0, "the model reaches behind")],
+)
+def test_a_pose_whose_model_misses_its_label_pixels_is_refused(broken, scale, shown):
+    """Translations in millimetres (the object read 1000 times too far, 3 px wide) or of the
+    wrong sign were read as poses; every visib_fract then came out 1.0."""
+    poses = scipy.io.loadmat(_meta(broken))["poses"].copy()
+    poses[:, 3, :] *= scale
+    _save_meta(broken, poses=poses)
+    match = r"000001-label\.png: the pixels of class 3 \(004_sugar_box\) span .*'poses' entry 0"
+    with pytest.raises(DatasetError, match=rf"{match}.*{shown}.*poses are in metres"):
+        YCBVideo(broken)[0]
+
+
+def test_a_classes_txt_in_another_order_is_refused(broken):
+    """Two lines of classes.txt swapped posed the mug's model on the sugar box's pixels."""
+    names = read_frame_list_classes(broken / "classes.txt")
+    names[2], names[5] = names[5], names[2]
+    (broken / "classes.txt").write_text("\n".join(names) + "\n")
+    with pytest.raises(DatasetError, match=r"the pixels of class 3 \(007_tuna_fish_can\) .*"
+                       r"classes\.txt is not in the dataset's order"):  # fmt: skip
+        YCBVideo(broken)[0]
+    (broken / "classes.txt").write_text("\n".join([*names[:3], "", *names[3:]]) + "\n\n")
+    with pytest.raises(DatasetError, match=r"classes\.txt: line 4 is blank: line i names class"):
+        YCBVideo(broken)
+    (broken / "classes.txt").write_text("\n".join(names[:3] + names[2:]) + "\n")
+    with pytest.raises(DatasetError, match=r"class name 007_tuna_fish_can is listed twice"):
+        YCBVideo(broken)
+
+
+def test_a_wrong_factor_depth_is_refused(broken):
+    """factor_depth 1000 for 10000 read every depth 10 times too far, silently."""
+    _save_meta(broken, factor_depth=np.array([[1000.0]]))
+    match = r"000001-meta\.mat: field 'factor_depth' = 1000 disagrees with the poses: .* 9\.\d+, "
+    with pytest.raises(DatasetError, match=match + r".*about [19]\.?\d*e\+0[34] would agree"):
+        YCBVideo(broken)[0]
+
+
+def test_label_objects_without_a_pose_and_repeated_classes_are_refused(broken):
+    """Label pixels of a class cls_indexes does not list were dropped without a word (every
+    object of a 0-based list among them); a class listed twice became two targets of one mask."""
+    label_path = broken / "data" / "0049" / "000001-label.png"
+    label = cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED)
+    painted = label.copy()
+    painted[:20, :20] = 5  # 005_tomato_soup_can, not in this frame's cls_indexes [3, 6, 9, 13]
+    cv2.imwrite(str(label_path), painted)
+    match = r"000001-label\.png: shows class values \[5\], which .* \[3, 6, 9, 13\] does not list"
+    for read in (lambda ds: ds[0], lambda ds: ds.target_counts()):
+        with pytest.raises(DatasetError, match=match):
+            read(YCBVideo(broken))
+    cv2.imwrite(str(label_path), label)
+    _save_meta(broken, cls_indexes=np.array([[3], [6], [6], [13]]))
+    with pytest.raises(DatasetError, match=r"'cls_indexes' lists class 6 twice \(entries 1 and 2"):
+        YCBVideo(broken).target_counts()
+    _save_meta(broken, cls_indexes=np.array([[3], [6], [9], [13]]))
+    label_path.write_bytes(cv2.imencode(".jpg", label)[1].tobytes())
+    with pytest.raises(DatasetError, match=r"000001-label\.png: the label is a JPEG"):
+        YCBVideo(broken)[0]
+
+
+def test_a_camera_matrix_of_another_resolution_is_refused(broken):
+    K = scipy.io.loadmat(_meta(broken))["intrinsic_matrix"].copy()
+    K[0, 2] *= 10
+    _save_meta(broken, intrinsic_matrix=K)
+    with pytest.raises(DatasetError, match=r"'intrinsic_matrix' puts the principal point at "
+                       r"\(cx, cy\) = \(3129\.87, 241\.311\), outside the 640x480"):  # fmt: skip
+        YCBVideo(broken)[0]
+
+
+def test_too_few_model_points_are_refused(broken, paths):
+    """A 10-point points.xyz shrank every class to 10 points and its diameter by a quarter; a
+    1-point one crashed in an OverflowError naming no file."""
+    path = broken / "models" / "009_gelatin_box" / "points.xyz"
+    points = read_points(path)
+    path.unlink()
+    np.savetxt(path, points[:10])
+    with pytest.raises(DatasetError, match=r"009_gelatin_box/points\.xyz: 10 model points, fewer "):
+        assert YCBVideo(broken).models is None  # raises first
+
+
+def test_default_frames_leave_out_odd_names(broken, caplog):
+    """A copied video folder ('0049 copy', as in the sample's source) and macOS ._ files were
+    read as frames: the video trained twice, and ._0000 failed on files that never existed."""
+    shutil.copytree(broken / "data" / "0049", broken / "data" / "0049 copy")
+    (broken / "data" / "0049" / "._000001-meta.mat").write_bytes(b"\0")
+    with caplog.at_level("WARNING", logger="transpose_jax.data.ycbv"):
+        assert YCBVideo(broken).frames == ["0049/000001"]
+    assert "2 -meta.mat files are not named VVVV/FFFFFF-meta.mat and are left out" in caplog.text

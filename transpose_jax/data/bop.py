@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from transpose_jax.data import io
+from transpose_jax.data import consistency, io
+from transpose_jax.data.consistency import BOX_MARGIN
 from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
 from transpose_jax.data.models import hull_points, load_mesh, make_models
 
@@ -42,18 +43,6 @@ SCENE_FILES = ("camera", "gt", "gt_info")
 #: Largest ``visib_fract`` accepted: a fraction, with 1 % of slack for writers that estimate the
 #: full silhouette's area (BOP's own is ``px_count_visib / px_count_all`` ≤ 1).
 VISIB_FRACT_MAX = 1.01
-#: Pixels a box may overhang the image or the object's possible extent: boxes spanning pixel
-#: indices (x + w ≤ W − 1 in the BOP toolkit) or exclusive ends (x + w ≤ W), and rounding.
-BOX_MARGIN = 2.0
-#: Fraction of the model's projected size a box may pass its projection by, beyond BOX_MARGIN:
-#: real annotations' poses are fitted (YCB-Video's to a few mm) and masks drawn.
-BOX_SLACK = 0.1
-#: Factor by which the depth inside an object's visible region may miss the object's depth range
-#: ``[t_z − diameter, t_z + diameter]`` before it counts as disagreeing (a wrong ``depth_scale``
-#: is off by a power of ten: 10 or 1000).
-DEPTH_TOLERANCE = 3.0
-#: Fewest valid depth pixels inside an object's visible region for it to take part in the check.
-MIN_DEPTH_PIXELS = 20
 #: Where a scene's images are, first found first: colour, then grey-scale (ITODD).
 IMAGE_FOLDERS = ("rgb", "gray")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif")
@@ -372,40 +361,19 @@ def _check_box_on_mask(
         )
 
 
-def _projected_extent(
-    points_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray
-) -> np.ndarray | None:
-    """Pixel bounds ``[u_min, v_min, u_max, v_max]`` of ``points_mm [N, 3]`` (model frame, mm:
-    the convex hull's vertices bound the whole model's image) posed by ``x = R p + t`` and
-    projected through ``K``; None where a point lies less than 1 mm in front of the camera's
-    plane (the image is unbounded)."""
-    cam = points_mm @ R.T + t_mm
-    if cam[:, 2].min() < 1.0:
-        return None
-    uv = cam @ np.asarray(K, float).T
-    uv = uv[:, :2] / uv[:, 2:]
-    return np.r_[uv.min(0), uv.max(0)]
-
-
-def _slack(extent: np.ndarray) -> float:
-    """Pixels a box may pass the model's projected ``extent`` by: :data:`BOX_MARGIN` and
-    :data:`BOX_SLACK` of the extent's larger side (a hand-fitted pose, a mask drawn by hand)."""
-    return BOX_MARGIN + BOX_SLACK * float(max(extent[2] - extent[0], extent[3] - extent[1]))
-
-
 def _check_box_reach(
     bbox: np.ndarray, extent: np.ndarray | None, *, file: PathLike, where: str
 ) -> None:
     """``bbox_visib`` spans visible pixels of the object, so it lies inside the model's image at
-    its pose (``extent``, :func:`_projected_extent`; None: not checked), to :func:`_slack`. A box
+    its pose (``extent``, :func:`consistency.projected_extent`; None: not checked), to
+    :func:`consistency.box_slack`. A box
     written as ``[x1, y1, x2, y2]`` reads ``x1 + x2`` as its right edge (``y1 + y2`` its
     bottom), which passes the model's image unless the object is near the image's left (top)
     edge."""
     if extent is None:
         return
     x, y, w, h = bbox
-    m = _slack(extent)
-    if x < extent[0] - m or y < extent[1] - m or x + w > extent[2] + m or y + h > extent[3] + m:
+    if consistency.beyond(np.array([x, y, x + w, y + h], float), extent):
         u0, v0, u1, v1 = np.round(extent, 1).tolist()
         raise DatasetError(
             f"{file}: {where} field 'bbox_visib' = {np.round(bbox, 3).tolist()} spans x "
@@ -422,15 +390,15 @@ def _check_amodal_box(
 ) -> None:  # fmt: skip
     """``bbox_obj`` is the model's image at its pose (bop_toolkit's ``calc_gt_info``: the
     extent of the projected model points, unclipped), so each of its edges lies within
-    :func:`_slack` of ``extent``'s (an edge at the image's border may stop there, as writers
-    that clip the box do). It catches what depth and distance cannot: ``cam_t_m2c`` in
-    centimetres (the object read 10 times too near, its image 10 times too large), a ``cam_K``
-    of another resolution or with cx and cy swapped. None: not checked."""
+    :func:`consistency.box_slack` of ``extent``'s (an edge at the image's border may stop
+    there, as writers that clip the box do). It catches what depth and distance cannot:
+    ``cam_t_m2c`` in centimetres (the object read 10 times too near, its image 10 times too
+    large), a ``cam_K`` of another resolution or with cx and cy swapped. None: not checked."""
     if extent is None:
         return
     x, y, w, h = bbox
     box = np.array([x, y, x + w, y + h], float)
-    m = _slack(extent)
+    m = consistency.box_slack(extent)
     height, width = hw
     clipped = np.array([x <= BOX_MARGIN, y <= BOX_MARGIN, x + w >= width - 1 - BOX_MARGIN,
                         y + h >= height - 1 - BOX_MARGIN])  # fmt: skip
@@ -450,18 +418,6 @@ def _check_amodal_box(
         )
 
 
-def _depth_agrees(z: np.ndarray, t_z: float, diameter: float, min_fraction: float) -> bool | None:
-    """Whether at least ``min_fraction`` of the valid depths ``z`` (m) of an object's visible
-    region lie in its depth range ``[t_z − d, t_z + d]`` widened by :data:`DEPTH_TOLERANCE`;
-    None (no evidence) for fewer than :data:`MIN_DEPTH_PIXELS` valid depths."""
-    z = z[z > 0]
-    if z.size < MIN_DEPTH_PIXELS or t_z <= 0:
-        return None
-    low = max(t_z - diameter, 0.0) / DEPTH_TOLERANCE
-    high = (t_z + diameter) * DEPTH_TOLERANCE
-    return np.count_nonzero((z >= low) & (z <= high)) >= min_fraction * z.size
-
-
 def _check_depth_scale(
     samples: Sequence[tuple[np.ndarray, float, float]], depth_scale: float, in_masks: bool, *,
     file: PathLike, where: str,
@@ -469,19 +425,12 @@ def _check_depth_scale(
     """The depth PNG, times ``depth_scale``, must put the image's objects about where their
     poses do. ``samples``: per target, its depths inside its visible region (m; 0 = invalid,
     left out), its ``t_z`` and its diameter (m). Refused when every object with enough valid
-    depth disagrees (:func:`_depth_agrees`): fewer than half of the depths inside its visible
-    mask (``in_masks``), or fewer than 10 % of those inside its ``bbox_visib`` (masks unread:
-    background and occluders may fill most of the box), lie in its depth range widened by
-    :data:`DEPTH_TOLERANCE`. One object that agrees passes the image, so occlusions, holes in
-    the depth and hidden objects do not false-alarm; a wrong ``depth_scale`` (1 for 0.1)
-    moves every object's depth alike. The error gives each object's median depth / t_z."""
-    ratios = []
-    for z, t_z, diameter in samples:
-        agrees = _depth_agrees(z, t_z, diameter, 0.5 if in_masks else 0.1)
-        if agrees:
-            return
-        if agrees is not None:
-            ratios.append(float(np.median(z[z > 0])) / t_z)
+    depth disagrees (:func:`consistency.depth_ratios`): fewer than half of the depths inside its
+    visible mask (``in_masks``), or fewer than 10 % of those inside its ``bbox_visib`` (masks
+    unread: background and occluders may fill most of the box), lie in its depth range widened
+    by :data:`consistency.DEPTH_TOLERANCE` (a ``depth_scale`` of 1 for 0.1 moves every object's
+    depth alike). The error gives each object's median depth / t_z."""
+    ratios = consistency.depth_ratios(samples, 0.5 if in_masks else 0.1)
     if ratios:
         region = "visible masks" if in_masks else "visible boxes (bbox_visib)"
         raise DatasetError(
@@ -491,20 +440,8 @@ def _check_depth_scale(
             f"expected about 1 for at least one of the {len(ratios)} objects with valid depth): "
             "depth_scale is mm per depth PNG unit (0.1 in BOP's YCB-V, 1 in LM); about "
             f"{depth_scale / float(np.median(ratios)):.3g} would agree (or the depth PNG is not "
-            f"this image's){_units_hint(float(np.median(ratios)))}"
+            f"this image's){consistency.units_hint(float(np.median(ratios)))}"
         )
-
-
-def _units_hint(ratio: float) -> str:
-    """For a depth / ``t_z`` ratio near 1000 or 10: the poses may be in metres or centimetres
-    rather than the depth scale wrong (a new depth_scale would then hide the error)."""
-    for factor, unit in ((1000.0, "metres"), (10.0, "centimetres")):
-        if abs(np.log(ratio / factor)) < np.log(1.25):
-            return (
-                f"; a ratio of {factor:g} is also what cam_t_m2c and the models written in {unit} "
-                "instead of millimetres give: check those first, a new depth_scale would hide it"
-            )
-    return ""
 
 
 def _symmetries(entry: Mapping[str, Any], *, file: PathLike, where: str) -> bool:
@@ -565,12 +502,13 @@ class BOPDataset:
     Reading a record checks its annotations against each other, cheaply: ``visib_fract`` is a
     fraction, 0 exactly where ``bbox_visib`` is ``-1``; ``bbox_visib`` lies inside the image
     and inside the model's image at its pose (``cam_R_m2c``, ``cam_t_m2c`` through ``cam_K``,
-    to :data:`BOX_SLACK`), and ``bbox_obj`` (where given) is that image (both catch boxes
-    written as ``[x1, y1, x2, y2]``; the second a ``cam_t_m2c`` in centimetres or a ``cam_K``
-    of another image); a target's mask_visib PNG is not blank, and ``bbox_visib`` is its
-    extent; and the depth PNG times ``depth_scale`` agrees with the poses for at least one
-    object (:func:`_check_depth_scale`: a ``depth_scale`` of 1 for 0.1 puts every object 10
-    times off). A model need not be centred on its origin.
+    to :data:`consistency.BOX_SLACK`), and ``bbox_obj`` (where given) is that image (both
+    catch boxes written as ``[x1, y1, x2, y2]``; the second a ``cam_t_m2c`` in centimetres or
+    a ``cam_K`` of another image); the principal point lies inside the image; a target's
+    mask_visib PNG is not blank, and ``bbox_visib`` is its extent; and the depth PNG times
+    ``depth_scale`` agrees with the poses for at least one object (:func:`_check_depth_scale`:
+    a ``depth_scale`` of 1 for 0.1 puts every object 10 times off). A model need not be
+    centred on its origin.
 
     Args:
       root: the dataset folder (holding ``models/`` and the split folders).
@@ -888,7 +826,7 @@ class BOPDataset:
 
     def _hull_mm(self, obj_id: int) -> np.ndarray:
         """The convex hull's vertices of ``obj_id``'s model (``float64 [V, 3]``, mm), whose
-        projection bounds the model's image (:func:`_projected_extent`); loaded with
+        projection bounds the model's image (:func:`consistency.projected_extent`); loaded with
         :attr:`models`, once."""
         if obj_id not in self._hulls:
             vertices = self.models["meshes"][self._class_of[obj_id]][0]
@@ -1058,6 +996,7 @@ class BOPDataset:
 
         image = io.read_rgb(self._image_path(scene, im))
         hw = image.shape[:2]
+        consistency.check_principal_point(K, hw, file=files["camera"], field="cam_K", where=where)
         if scene["has_depth"]:
             depth = io.read_uint16_png(
                 self._depth_path(scene, im), scale=depth_scale / 1000.0, shape=hw
@@ -1076,7 +1015,7 @@ class BOPDataset:
             _check_translation(t, diameter_mm, file=files["gt"], where=w)
             visib = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=w)
             _check_in_image(visib, hw, file=files["gt_info"], where=w)
-            extent = _projected_extent(self._hull_mm(obj_id), R, t, K)
+            extent = consistency.projected_extent(self._hull_mm(obj_id), R, t, K, near=1.0)
             _check_box_reach(visib, extent, file=files["gt_info"], where=w)
             amodal = None  # BOP writes bbox_obj always; the visible box needs no other
             if self.box == "full" or "bbox_obj" in info:

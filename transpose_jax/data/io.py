@@ -29,11 +29,18 @@ class DatasetError(ValueError):
     """A dataset file or field that cannot be used; the message names the file and the field."""
 
 
-def _decode(path: PathLike, flags: int, what: str) -> np.ndarray:
+def _decode(path: PathLike, flags: int, what: str, *, lossless: bool = False) -> np.ndarray:
+    """Decode an image file; ``lossless``: refuse a JPEG (whatever its name), whose compression
+    moves a label's or mask's values at every edge."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: {what} file not found")
     data = np.fromfile(path, dtype=np.uint8)
+    if lossless and data[:3].tobytes() == b"\xff\xd8\xff":
+        raise DatasetError(
+            f"{path}: the {what} is a JPEG: its lossy compression changes the values at every "
+            "edge; store labels and masks as PNG"
+        )
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None:
         raise DatasetError(f"{path}: cannot decode the {what} (corrupt or not an image)")
@@ -162,10 +169,10 @@ def read_label_png(path: PathLike, *, shape: tuple[int, int] | None, what: str) 
     An RGB(A) PNG is accepted when its three colour channels are equal (grey stored as colour).
 
     Raises:
-      DatasetError: missing/corrupt file, dtype other than uint8/uint16, colour channels that
-        differ (a colour-coded mask would read as one channel of it), wrong size.
+      DatasetError: missing/corrupt file, a JPEG, dtype other than uint8/uint16, colour
+        channels that differ (a colour-coded mask would read as one channel of it), wrong size.
     """
-    image = _decode(path, cv2.IMREAD_UNCHANGED, what)
+    image = _decode(path, cv2.IMREAD_UNCHANGED, what, lossless=True)
     if image.dtype not in (np.uint8, np.uint16):
         raise DatasetError(f"{path}: {what} PNG dtype is {image.dtype}, expected uint8 or uint16")
     if image.ndim == 3:

@@ -28,10 +28,10 @@ import cv2
 import numpy as np
 import scipy.io
 
-from transpose_jax.data import io
+from transpose_jax.data import consistency, io
 from transpose_jax.data.bop import check_rotation
 from transpose_jax.data.io import BOX_SOURCES, DatasetError, PathLike
-from transpose_jax.data.models import diameter, make_models, read_points
+from transpose_jax.data.models import diameter, hull_points, make_models, read_points
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +46,8 @@ _FRAME = re.compile(r"^\d{4}/\d{6}$")
 _META_FIELDS = ("poses", "cls_indexes", "intrinsic_matrix", "factor_depth")
 # The YCB objects span 0.09-0.27 m (points.xyz diameters); over 2 m the points are not metres.
 MAX_DIAMETER_M = 2.0
+#: Fewest points a points.xyz may hold (YCB-Video's hold 2,620 or 2,621).
+MIN_MODEL_POINTS = 100
 
 
 def read_frame_list(path: PathLike) -> list[str]:
@@ -65,14 +67,28 @@ def read_frame_list(path: PathLike) -> list[str]:
 
 
 def read_classes(path: PathLike) -> list[str]:
-    """Class names from ``classes.txt`` (line i = YCB-Video class index i, 1-based)."""
+    """Class names from ``classes.txt`` (line i = YCB-Video class index i, 1-based; blank lines
+    may only end the file).
+
+    Raises:
+      DatasetError: a missing or empty file, a blank line before a name (every later class
+        would shift by one), a name on two lines; naming the file and the lines.
+    """
     path = pathlib.Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: classes file not found")
-    names = [line.strip() for line in path.read_text().splitlines() if line.strip()]
-    if not names:
+    lines = [line.strip() for line in path.read_text().splitlines()]
+    while lines and not lines[-1]:
+        lines.pop()
+    if not lines:
         raise DatasetError(f"{path}: classes file is empty")
-    return names
+    if "" in lines:
+        raise DatasetError(
+            f"{path}: line {lines.index('') + 1} is blank: line i names class index i, so a blank "
+            "line shifts every class after it; remove it"
+        )
+    io.refuse_repeats(lines, source=path, what="class name")
+    return lines
 
 
 def read_meta(path: PathLike) -> dict[str, np.ndarray]:
@@ -124,7 +140,11 @@ def _load_mat(path: pathlib.Path, fields: Sequence[str]) -> dict:
         raise DatasetError(f"{path}: malformed .mat file ({type(e).__name__}: {e})") from None
     for field in fields:
         if field not in mat:
-            raise DatasetError(f"{path}: missing field {field!r}")
+            found = sorted(k for k in mat if not k.startswith("__"))
+            raise DatasetError(
+                f"{path}: missing field {field!r} (of the fields read, it holds {found}; a copy "
+                "cut short loses its last fields)"
+            )
     return mat
 
 
@@ -133,7 +153,38 @@ def _cls_indexes(mat: dict, path: pathlib.Path) -> np.ndarray:
     values = np.asarray(mat["cls_indexes"]).reshape(-1).tolist()
     ints = [io.as_int(v, file=path, field="cls_indexes", where=f"entry {j}")
             for j, v in enumerate(values)]  # fmt: skip
+    for j, v in enumerate(ints):
+        if v in ints[:j]:  # -label.png cannot tell two instances of one class apart
+            raise DatasetError(
+                f"{path}: field 'cls_indexes' lists class {v} twice (entries {ints.index(v)} and "
+                f"{j}): -label.png gives each class one mask, so YCB-Video frames hold one "
+                "instance of each"
+            )
     return np.array(ints, dtype=np.int64).reshape(len(ints))
+
+
+def _label_path(meta_path: pathlib.Path) -> str:
+    """The ``-label.png`` beside a frame's ``-meta.mat``."""
+    return f"{str(meta_path)[: -len('-meta.mat')]}-label.png"
+
+
+def _label_classes(label: np.ndarray, cls_indexes: np.ndarray, meta_path: pathlib.Path) -> set[int]:
+    """The class values ``-label.png`` shows (0, the background, aside), each of which
+    ``cls_indexes`` must list: an object without a pose there would leave the targets unseen.
+
+    Raises:
+      DatasetError: naming the label file, the values it shows unlisted and the meta file's
+        ``cls_indexes`` (a 0-based list reads every object as another class).
+    """
+    present = set(np.flatnonzero(np.bincount(label.ravel())).tolist()) - {0}
+    unlisted = sorted(present - set(cls_indexes.tolist()))
+    if unlisted:
+        raise DatasetError(
+            f"{_label_path(meta_path)}: shows class values {unlisted}, which {meta_path} field "
+            f"'cls_indexes' {cls_indexes.tolist()} does not list: those objects have no pose "
+            "(cls_indexes are 1-based, the label's own values)"
+        )
+    return present
 
 
 def _full_area(points_cam: np.ndarray, K: np.ndarray, mask: np.ndarray, spacing: float) -> int:
@@ -242,9 +293,15 @@ class YCBVideo:
     Raises:
       DatasetError: ``symmetric``, ``box`` or ``min_visib_fract`` (not a finite number) of
         another value, naming its ``config.data`` key; a missing data folder, classes file or
-        listed frame; per record, the files' and fields' errors of :func:`read_meta` and
-        :mod:`transpose_jax.data.io`, a ``cls_indexes`` entry outside classes.txt, a pose
-        nearer than a quarter of the object's diameter, points.xyz not in metres.
+        listed frame, a classes.txt with a blank line before a name or a name twice; per
+        record, the files' and fields' errors of :func:`read_meta` and
+        :mod:`transpose_jax.data.io` (a label that is a JPEG), a ``cls_indexes`` entry outside
+        classes.txt or listed twice, label pixels of a class ``cls_indexes`` does not list, a
+        pose nearer than a quarter of the object's diameter or whose model's image does not
+        hold its label pixels (poses in mm, classes.txt in another order), a principal point
+        outside the image, a ``factor_depth`` that puts every object's depth a factor of 3 or
+        more off its pose, points.xyz not in metres or of fewer than
+        :data:`MIN_MODEL_POINTS` points.
     """
 
     #: Poses here are in the models' own frame (points.xyz), not BOP ycbv's, whose models are
@@ -291,9 +348,18 @@ class YCBVideo:
         self.class_names = list(classes)
 
         if frames is None:
+            found = [p for p in self._data.glob("*/*-meta.mat")]
             self._frames = sorted(
-                f"{p.parent.name}/{p.name[:6]}" for p in self._data.glob("*/*-meta.mat")
+                f
+                for f in (f"{p.parent.name}/{p.name[: -len('-meta.mat')]}" for p in found)
+                if _FRAME.match(f)
             )
+            if len(self._frames) < len(found):
+                odd = sorted(str(p.relative_to(self._data)) for p in found
+                             if not _FRAME.match(f"{p.parent.name}/{p.name[:-9]}"))  # fmt: skip
+                log.warning("%s: %d -meta.mat files are not named VVVV/FFFFFF-meta.mat and are "
+                            "left out (first %s: a copied folder, a macOS ._ file?)", self._data,
+                            len(odd), odd[0])  # fmt: skip
         else:
             source = frames if isinstance(frames, str | pathlib.Path) else "frames"
             if isinstance(frames, str | pathlib.Path):
@@ -310,6 +376,7 @@ class YCBVideo:
         self._num_model_points = num_model_points
         self._points: list[np.ndarray] | None = None
         self._spacing: list[float] | None = None
+        self._hulls: list[np.ndarray] = []
         self._diameters: list[float] | None = None
         self._models: dict | None = None
 
@@ -330,9 +397,17 @@ class YCBVideo:
             pts, diameters = [], []
             for c in range(len(self.class_names)):
                 pts.append(read_points(self._points_path(c)))
+                if len(pts[-1]) < MIN_MODEL_POINTS:
+                    raise DatasetError(
+                        f"{self._points_path(c)}: {len(pts[-1])} model points, fewer than "
+                        f"{MIN_MODEL_POINTS}: every class keeps as many as the smallest file "
+                        "holds (ADD, ADD-S and the losses average over them), and its diameter "
+                        "(the 0.1·d threshold) is measured on them"
+                    )
                 diameters.append(diameter(pts[-1]))
                 _check_units(self._points_path(c), diameters[-1])
             self._spacing = [_point_spacing(p) for p in pts]
+            self._hulls = [hull_points(p) for p in pts]
             self._diameters = diameters
             self._points = pts
         return self._points
@@ -378,12 +453,45 @@ class YCBVideo:
             visible = np.count_nonzero(mask)
             if visible == 0:
                 continue
+            self._check_mask_in_model(mask, c, j, R, t, meta, meta_path)
             cam = points[c] @ R.T + t
             frac = visible / _full_area(cam, meta["K"], mask, self._spacing[c])
             if frac < self.min_visib_fract:
                 continue
             targets.append((j, mask, cam, frac))
         return targets
+
+    def _check_mask_in_model(
+        self, mask: np.ndarray, c: int, j: int, R: np.ndarray, t: np.ndarray, meta: dict,
+        meta_path: pathlib.Path,
+    ) -> None:  # fmt: skip
+        """A class's pixels in ``-label.png`` lie inside its model's image at its pose (the
+        posed points.xyz hull through ``intrinsic_matrix``, to
+        :func:`consistency.box_slack`): a pose in millimetres reads the object 1000 times too
+        far (its image a dot), a ``classes.txt`` in another order poses another model there.
+
+        Raises:
+          DatasetError: naming the label and meta files, the class and the ``poses`` entry.
+        """
+        extent = consistency.projected_extent(self._hulls[c], R, t, meta["K"], near=1e-3)
+        cols, rows = np.flatnonzero(mask.any(0)), np.flatnonzero(mask.any(1))
+        box = np.array([cols[0], rows[0], cols[-1], rows[-1]], float)
+        if extent is None or consistency.beyond(box, extent):
+            spans = "spans x {:.1f}..{:.1f}, y {:.1f}..{:.1f}"
+            where = (
+                "reaches behind the camera"
+                if extent is None
+                else spans.format(*extent[[0, 2, 1, 3]])
+            )
+            raise DatasetError(
+                f"{_label_path(meta_path)}: the pixels of class {meta['cls_indexes'][j]} "
+                f"({self.class_names[c]}) span x {box[0]:g}..{box[2]:g}, y {box[1]:g}..{box[3]:g}, "
+                f"outside its model's image at its pose ({meta_path} field 'poses' entry {j}, "
+                f"t = {np.round(t, 4).tolist()} m, through intrinsic_matrix: the model {where}): "
+                "poses are in metres in YCB-Video (millimetres read 1000 times too far), or "
+                "classes.txt is not in the dataset's order (line i = class index i), or the "
+                "intrinsic_matrix is of another image size"
+            )
 
     def target_counts(self) -> np.ndarray:
         """Target objects per class over every record (``int64 [C]``, class ``c``'s count of
@@ -398,7 +506,8 @@ class YCBVideo:
 
         Raises:
           DatasetError: as reading the records would, for a missing or malformed -meta.mat or
-            -label.png, or a ``cls_indexes`` entry outside classes.txt (with
+            -label.png, a ``cls_indexes`` entry outside classes.txt or a label class that
+            ``cls_indexes`` does not list (with
             ``min_visib_fract > 0`` also for the other meta fields and the model points).
         """
         counts, hidden = np.zeros(len(self.class_names), np.int64), 0
@@ -407,16 +516,17 @@ class YCBVideo:
             meta_path = pathlib.Path(f"{base}-meta.mat")
             label = io.read_label_png(f"{base}-label.png", shape=None, what="label")
             cls_indexes = _cls_indexes(_load_mat(meta_path, ("cls_indexes",)), meta_path)
-            shown = [bool((label == cls).any()) for cls in cls_indexes]
+            classes = [self._class_index(cls, j, meta_path) for j, cls in enumerate(cls_indexes)]
+            present = _label_classes(label, cls_indexes, meta_path)
+            shown = [int(cls) in present for cls in cls_indexes]
             hidden += shown.count(False)
             if self.min_visib_fract > 0:
                 for j, *_ in self._targets(read_meta(meta_path), label, meta_path):
-                    counts[self._class_index(cls_indexes[j], j, meta_path)] += 1
+                    counts[classes[j]] += 1
                 continue
             # Every visible object is a target: its visib_fract is > 0.
-            for j, cls in enumerate(cls_indexes):
-                c = self._class_index(cls, j, meta_path)
-                counts[c] += shown[j]
+            for c, seen in zip(classes, shown, strict=True):
+                counts[c] += seen
         if hidden:
             log.warning("%s: %d objects that -meta.mat lists (cls_indexes) have no pixel in their "
                         "frame's -label.png: no box, so not training targets (bin/evaluate scores "
@@ -435,9 +545,12 @@ class YCBVideo:
         depth = io.read_uint16_png(f"{base}-depth.png", scale=1.0 / meta["factor_depth"], shape=hw)
         label = io.read_label_png(f"{base}-label.png", shape=hw, what="label")
         K = meta["K"]
+        consistency.check_principal_point(K, hw, file=meta_path, field="intrinsic_matrix")
 
         labels, Rs, ts, boxes, masks, fracs = [], [], [], [], [], []
-        targets = self._targets(meta, label, meta_path)
+        targets = self._targets(meta, label, meta_path)  # checks cls_indexes against classes.txt
+        _label_classes(label, meta["cls_indexes"], meta_path)
+        self._check_depth(depth, targets, meta, meta_path)
         for j, mask, cam, frac in targets:
             if self.box == "visible":
                 cols, rows = np.flatnonzero(mask.any(0)), np.flatnonzero(mask.any(1))
@@ -466,6 +579,36 @@ class YCBVideo:
             hidden=self._hidden(meta, label, meta_path, {j for j, *_ in targets}),
         )
 
+    def _check_depth(
+        self, depth: np.ndarray, targets: list, meta: dict, meta_path: pathlib.Path
+    ) -> None:
+        """The depth PNG divided by ``factor_depth`` puts the frame's objects about where their
+        poses do (:func:`consistency.depth_ratios` over their masks): a ``factor_depth`` of 1000
+        for 10000 reads every depth 10 times too far.
+
+        Raises:
+          DatasetError: naming the meta file's ``factor_depth``, each object's median depth /
+            t_z and the factor that would agree.
+        """
+        assert self._diameters is not None
+        samples = [
+            (depth[mask], float(meta["poses"][j][2, 3]),
+             self._diameters[self._class_index(meta["cls_indexes"][j], j, meta_path)])
+            for j, mask, _, _ in targets
+        ]  # fmt: skip
+        ratios = consistency.depth_ratios(samples, 0.5)
+        if ratios:
+            ratio = float(np.median(ratios))
+            raise DatasetError(
+                f"{meta_path}: field 'factor_depth' = {meta['factor_depth']:g} disagrees with the "
+                "poses: the median depth inside the objects' label masks is "
+                f"{', '.join(f'{r:.3g}' for r in ratios)} times their distance (poses' t_z; "
+                f"expected about 1 for at least one of the {len(ratios)} objects with valid "
+                f"depth): factor_depth is depth PNG units per metre (10000 in YCB-Video); about "
+                f"{meta['factor_depth'] * ratio:.3g} would agree (or the depth PNG is not this "
+                f"frame's){consistency.units_hint(ratio, unit='metres', poses='poses')}"
+            )
+
     def _hidden(
         self, meta: dict, label: np.ndarray, meta_path: pathlib.Path, targets: set[int]
     ) -> dict[str, np.ndarray]:
@@ -477,6 +620,13 @@ class YCBVideo:
             if j not in targets and self.min_visib_fract <= 0 and not (label == cls).any()
         ]  # fmt: skip
         poses = [meta["poses"][j] for j in hidden]
+        if hidden:  # scored, so checked as the targets' are
+            self._load_points()
+            assert self._diameters is not None
+            for j in hidden:
+                c = self._class_index(meta["cls_indexes"][j], j, meta_path)
+                _check_distance(meta_path, j, meta["poses"][j][:, 3], self._diameters[c],
+                                self._points_path(c))  # fmt: skip
         return dict(
             labels=np.asarray(
                 [self._class_index(meta["cls_indexes"][j], j, meta_path) for j in hidden], np.int64
