@@ -335,3 +335,39 @@ def test_cli_refuses_bad_detr_flags_in_one_line(tmp_path, capsys, torch_detr):
     assert not out.exists()
     with pytest.raises(convert.ConversionError, match=r"--num-queries 0: must be >= 1"):
         convert.convert_detr(detr_state(torch_detr), num_queries=0)
+
+
+def test_a_head_present_in_part_is_refused_not_reinitialised(torch_detr):
+    """A DETR box head with one tensor deleted (or mis-shaped) converted with exit 0: that
+    tensor re-initialised beside the checkpoint's others, the log naming the head as fresh."""
+    state = detr_state(torch_detr)
+    for change in ({"bbox_embed.layers.2.weight": None},
+                   {"bbox_embed.layers.0.weight": np.zeros((16, 32), np.float32)}):  # fmt: skip
+        damaged = {k: v for k, v in {**state, **change}.items() if v is not None}
+        with pytest.raises(convert.ConversionError, match=r"holds bbox_embed only in part: "
+                           rf"'{next(iter(change))}' missing or mis-shaped"):  # fmt: skip
+            _convert(damaged)
+    whole = {k: v for k, v in state.items() if not k.startswith("class_embed.")}
+    _, reinit = _convert(whole)  # a head missing whole is re-initialised, as before
+    assert {n.split("/")[1] for n in reinit} >= {"class_embed"}
+
+
+def test_damaged_or_misdirected_inputs_are_named(tmp_path, capsys):
+    """A negative running variance (NaN features at every forward pass), a file that is not a
+    checkpoint (told to re-save a DETR's 'model' entry), a folder ('not found') and DETR flags
+    given for a ResNet (ignored) all converted or failed misleadingly."""
+    out = tmp_path / "out"
+    state = make_torch_resnet(18, 8, seed=1).state_dict()
+    negative = {**state, "layer2.0.bn1.running_var": state["layer2.0.bn1.running_var"].clone()}
+    negative["layer2.0.bn1.running_var"][0] = -1.0
+    torch.save(negative, tmp_path / "neg.pth")
+    line = _cli_error(capsys, tmp_path / "neg.pth", out)
+    assert "'layer2.0.bn1.running_var': 1 negative batch-norm running variances" in line
+    (tmp_path / "notes.txt").write_text("not a checkpoint\n")
+    line = _cli_error(capsys, tmp_path / "notes.txt", out)
+    assert "Not a torch checkpoint, or one cut short or damaged" in line and "DETR" not in line
+    assert f"{tmp_path}: a folder; give the checkpoint file" in _cli_error(capsys, tmp_path, out)
+    torch.save(state, tmp_path / "r18.pth")
+    line = _cli_error(capsys, tmp_path / "r18.pth", out, "--num-classes", "7", "--seed", "3")
+    assert "--num-classes, --seed: options of a DETR conversion; this is a torchvision" in line
+    assert not out.exists()

@@ -336,3 +336,36 @@ def test_a_run_that_kept_an_average_is_scored_and_continued_from_it(tmp_path, ca
     loaded = jax.device_get(load_pretrained(fresh, {"detector": str(run)}, task, mesh))
     assert same(loaded.params, average)
     assert same(optim.inference_params(loaded.opt_state, None), average)
+
+
+def test_converted_folders_that_would_load_wrong_are_refused(tiny, tmp_path):
+    """NaN in a converted file, a folder of no tensor (the network left random, an INFO line
+    saying so), the .pth or the msgpack named instead of the folder ('no such folder'), and a
+    converted DETR named for the depth network were loaded or refused misleadingly."""
+    from flax import serialization
+
+    from transpose_jax import convert
+
+    _, task = tiny
+    mesh = train_lib.make_mesh()
+    state = train_lib.init_state(task, mesh)
+    params = jax.device_get(state.params)["detector"]
+    good = {"params": {"transformer": jax.tree.map(np.asarray, params["transformer"])}}
+    convert.save_variables(tmp_path / "detr", good, {"model": "TransPose", "kwargs": {}})
+    damaged = jax.tree.map(np.copy, good)
+    next(iter(jax.tree.leaves(damaged)))[...] = np.nan
+    convert.save_variables(tmp_path / "nan", damaged, {"model": "TransPose", "kwargs": {}})
+    convert.save_variables(tmp_path / "empty", {"params": {}}, {"model": "TransPose", "kwargs": {}})
+    (tmp_path / "detr.pth").write_bytes(serialization.msgpack_serialize({}))
+    for paths, message in [
+        ({"detector": tmp_path / "nan"}, r"NaN or inf in 1 converted tensor\(s\), first params/"),
+        ({"detector": tmp_path / "empty"}, r"the converted weights hold no tensor"),
+        ({"detector": tmp_path / "detr.pth"}, r"a file; .*convert it first: bin/convert-weights"),
+        ({"detector": tmp_path / "detr" / convert.VARIABLES_FILE},
+         rf"a file; .*give its folder, {tmp_path / 'detr'}"),
+        ({"depth": tmp_path / "detr"}, r"a converted DETR \(TransPose\) fits the detector only"),
+    ]:  # fmt: skip
+        name = next(iter(paths))
+        with pytest.raises(ValueError, match=rf"config\.train\.init_{name}=.*{message}"):
+            load_pretrained(state, {k: str(v) for k, v in paths.items()}, task, mesh)
+    load_pretrained(state, {"detector": str(tmp_path / "detr")}, task, mesh)  # the good one

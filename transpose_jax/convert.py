@@ -59,6 +59,9 @@ TRANSPOSE_HEADS = (
     "translation_embed",
 )
 TORCHVISION_IGNORED = (r"^fc\.", r"num_batches_tracked$")
+#: bin/convert-weights' flags that only a DETR checkpoint takes.
+DETR_FLAGS = ("num_classes", "num_queries", "num_heads", "dropout", "rotation", "translation",
+              "seed")  # fmt: skip
 _BN_LEAVES = {"mean": "running_mean", "var": "running_var", "scale": "weight", "bias": "bias"}
 _PARAM_LEAVES = {"kernel": "weight", "bias": "bias", "scale": "weight", "embedding": "weight"}
 _QKV = ("q_proj", "k_proj", "v_proj")
@@ -79,6 +82,8 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
       ConversionError: missing file, a pickle that is not plain tensors, or no state dict inside.
     """
     path = pathlib.Path(path)
+    if path.is_dir():
+        raise ConversionError(f"{path}: a folder; give the checkpoint file (.pth) itself")
     if not path.is_file():
         raise ConversionError(f"checkpoint not found: {path}")
     try:
@@ -92,10 +97,14 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
         cause = re.search(r"WeightsUnpickler error:\s*(.+?)\s*(?:\n\s*\n|$)", str(e), re.S)
         first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")
         first = f"WeightsUnpickler error: {cause.group(1)}" if cause else first
+        hint = (
+            "A DETR training checkpoint also pickles 'args' and optimiser state: re-save only "
+            "its 'model' entry, torch.save({'model': ckpt['model']}, path)"
+            if "Unsupported global" in str(e)
+            else "Not a torch checkpoint, or one cut short or damaged: download it again"
+        )
         raise ConversionError(
-            f"{path}: torch.load(weights_only=True) failed ({type(e).__name__}: {first}). A DETR "
-            "training checkpoint also pickles 'args' and optimiser state: re-save only its "
-            "'model' entry, torch.save({'model': ckpt['model']}, path)"
+            f"{path}: torch.load(weights_only=True) failed ({type(e).__name__}: {first}). {hint}"
         ) from e
     if isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping):
         obj = obj["model"]
@@ -239,6 +248,11 @@ def convert_state_dict(
             value = _to_flax(state_dict[key], path[-1], len(ref.shape), chunk)
         if value is not None and value.shape == tuple(ref.shape):
             out[path] = value
+            if path[-1] == "var" and (value < 0).any():  # rsqrt(var + eps): NaN features
+                raise ConversionError(
+                    f"key {key!r}: {int((value < 0).sum())} negative batch-norm running "
+                    "variances: the file is damaged; convert a good copy"
+                )
             if key not in nonfinite and not np.isfinite(value).all():
                 raw = np.asarray(state_dict[key])
                 bad = raw.size - np.count_nonzero(np.isfinite(raw))
@@ -253,6 +267,15 @@ def convert_state_dict(
                 f"key {key!r}: shape {state_dict[key].shape} gives {value.shape} for {name}, "
                 f"which needs {tuple(ref.shape)}"
             )
+    fresh = set(reinitialised)
+    loaded_heads = {path[1] for path in out if "/".join(path) not in fresh}
+    for head in sorted({name.split("/")[1] for name in reinitialised} & loaded_heads):
+        keys = [repr(torch_key(tuple(n.split("/")), prefixes)[0]) for n in reinitialised
+                if n.split("/")[1] == head]  # fmt: skip
+        raise ConversionError(  # a head of other sizes is re-initialised whole, never in part
+            f"checkpoint holds {head} only in part: {', '.join(keys[:5])} missing or mis-shaped "
+            "while the rest of it is there: a damaged or edited file; convert a complete one"
+        )
     if missing:
         raise ConversionError(
             f"checkpoint is missing {len(missing)} key(s): {', '.join(missing[:8])}"
@@ -500,8 +523,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     setup_logging(args.verbosity)
     if not args.overwrite and (args.output / VARIABLES_FILE).exists():
         parser.error(f"{args.output / VARIABLES_FILE} exists; pass --overwrite to replace it")
+    detr_only = [f"--{k.replace('_', '-')}" for k in DETR_FLAGS
+                 if getattr(args, k) != parser.get_default(k)]  # fmt: skip
     try:
-        return _convert(args)
+        return _convert(args, detr_only)
     except (ConversionError, OSError) as e:
         message = " ".join(line.strip() for line in str(e).splitlines() if line.strip())
         if str(args.input) not in message and str(args.output) not in message:
@@ -509,10 +534,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(message)
 
 
-def _convert(args: argparse.Namespace) -> int:
-    """:func:`main` once the flags are parsed."""
+def _convert(args: argparse.Namespace, detr_only: Sequence[str] = ()) -> int:
+    """:func:`main` once the flags are parsed; ``detr_only``: the :data:`DETR_FLAGS` given other
+    than their defaults, refused for a torchvision ResNet, which takes none of them."""
     state_dict = load_torch_state_dict(args.input)
     layout = detect_layout(state_dict) if args.layout == "auto" else args.layout
+    if layout == "torchvision" and detr_only:
+        raise ConversionError(
+            f"{', '.join(detr_only)}: options of a DETR conversion; this is a torchvision ResNet "
+            "checkpoint, converted as a backbone alone (the heads and their sizes come from the "
+            "config that loads it)"
+        )
     if layout == "torchvision":
         variables, kwargs = convert_torchvision_resnet(state_dict, dilation=args.dilation)
         model, reinitialised = "ResNet", []

@@ -214,6 +214,33 @@ def _pretrained_hint(
     return f"convert them with the sizes of config.{section}.*"
 
 
+def _check_converted_values(variables: Mapping[str, Any], where: str) -> None:
+    """A converted folder fills something and holds finite values: bin/convert-weights refuses
+    NaN, so a NaN here is a file damaged or edited since (it would reach every prediction).
+
+    Raises:
+      ConfigError: naming ``where`` and the first tensors at fault.
+    """
+    from flax import traverse_util
+
+    flat = {
+        "/".join((collection, *key)): value
+        for collection in ("params", "batch_stats")
+        for key, value in traverse_util.flatten_dict(variables.get(collection) or {}).items()
+    }
+    if not flat:
+        raise config_lib.ConfigError(
+            f"{where}: the converted weights hold no tensor; convert them again "
+            "(bin/convert-weights)"
+        )
+    bad = [k for k, v in flat.items() if not np.isfinite(np.asarray(v, np.float64)).all()]
+    if bad:
+        raise config_lib.ConfigError(
+            f"{where}: NaN or inf in {len(bad)} converted tensor(s), first {', '.join(bad[:3])}: "
+            "the file is damaged; convert the weights again (bin/convert-weights)"
+        )
+
+
 def load_pretrained(
     state: TrainState,
     paths: Mapping[str, str],
@@ -269,6 +296,15 @@ def load_pretrained(
         where = f"config.train.init_{name}={path!r}"
         if name not in params:
             raise config_lib.ConfigError(f"{where}: the stage trains no {name} network")
+        if pathlib.Path(path).is_file():
+            given = pathlib.Path(path)
+            hint = (f"give its folder, {given.parent}" if given.name in (convert.VARIABLES_FILE,
+                    convert.META_FILE) else "convert it first: bin/convert-weights FILE FOLDER, "
+                    "then name FOLDER")  # fmt: skip
+            raise config_lib.ConfigError(
+                f"{where}: a file; this takes a folder (a training run's --workdir, or the output "
+                f"folder of bin/convert-weights): {hint}"
+            )
         if not pathlib.Path(path).is_dir():
             raise FileNotFoundError(
                 f"{where}: no such folder (a training run's --workdir, or the output folder of "
@@ -284,6 +320,19 @@ def load_pretrained(
             except convert.ConversionError as e:
                 raise config_lib.ConfigError(f"{where}: {e}") from None
             _check_conversion_settings(path, meta, task.modules[name], name)
+            _check_converted_values(variables, where)
+            if meta.get("model") == "TransPose" and name != "detector":
+                raise config_lib.ConfigError(
+                    f"{where}: a converted DETR (TransPose) fits the detector only "
+                    "(config.train.init_detector); the depth network takes a converted ResNet"
+                )
+            selection = getattr(task.modules[name], "query_selection", "learned")
+            if meta.get("model") == "TransPose" and selection != "learned":
+                raise config_lib.ConfigError(
+                    f"{where}: DETR weights need --config.model.query_selection=learned: with "
+                    f"{selection!r} the queries come from the encoder, whose selection layers "
+                    "DETR does not have (they would stay random) and its query_embed unused"
+                )
         prefix = ("backbone",) if meta.get("model") == "ResNet" else ()
         fresh = set(meta.get("reinitialised") or ())  # "params/rotation_embed/...": not loaded
         module = task.modules[name]
