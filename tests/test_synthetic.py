@@ -566,7 +566,7 @@ def test_make_dataset_errors_name_the_flag(tmp_path):
     out = subprocess.run([*run, "--out", str(tmp_path / "a"), "--num-images", "3", "--objects",
                           "3", "1"], capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 2 and "Traceback" not in out.stderr
-    assert "--objects: need 0 ≤ min ≤ max, got (3, 1)" in out.stderr
+    assert "--objects: need 0 ≤ min ≤ max and max ≥ 1 (images of no object" in out.stderr
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "a.txt").write_text("mine")
     out = subprocess.run([*run, "--out", str(tmp_path / "notes"), "--num-images", "3"],
@@ -594,11 +594,18 @@ def test_make_dataset_flag_errors_in_process(tmp_path, capsys):
             "--out", out, "--preview", str(tmp_path / "p.png"), "--preview-count", count
         )
     assert not (tmp_path / "a").exists()
-    assert f"--preview-split: val of {out} holds no images" in error(
+    # checked before the rendering, not after it
+    assert "--preview-split val: --split-fractions gives it no image" in error(
         "--out", out, "--split-fractions", "1", "0", "0", "--preview", str(tmp_path / "p.png"),
         "--preview-split", "val",
     )  # fmt: skip
-    assert (tmp_path / "a" / synthetic.MANIFEST).is_file() and not (tmp_path / "p.png").exists()
+    assert "OpenCV writes no picture of suffix '.txt'" in error(
+        "--out", out, "--preview", str(tmp_path / "p.txt"))  # fmt: skip
+    (tmp_path / "f").write_text("a file")
+    assert f"{tmp_path / 'f'} is a file, so it cannot hold" in error(
+        "--out", out, "--preview", str(tmp_path / "f" / "p.png"))  # fmt: skip
+    assert "--objects: need 0 ≤ min ≤ max and max ≥ 1" in error("--out", out, "--objects", "0", "0")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "p.png").exists()
     mine = tmp_path / "image_size_runs"
     mine.mkdir()
     (mine / "notes.txt").write_text("mine")
@@ -671,7 +678,7 @@ def test_out_of_range_parameters_are_refused_before_rendering(tmp_path, bad, mat
     params = dict(num_images=3, image_size=(24, 32), objects_per_image=(1, 2), progress=False)
     with pytest.raises(ValueError, match=match):
         synthetic.generate(tmp_path / "a", **{**params, **bad})
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".a.lock"]  # no a/, no a.partial/
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no lock file, a/ nor a.partial/
 
 
 def test_a_foreign_synthetic_json_is_not_a_dataset_to_replace(tmp_path):
@@ -758,3 +765,30 @@ def test_camera_matrix_is_the_ycbv_camera_scaled_about_pixel_centres():
     )
     half = [[fx / 2, 0, (cx + 0.5) / 2 - 0.5], [0, fy / 2, (cy + 0.5) / 2 - 0.5], [0, 0, 1]]
     np.testing.assert_allclose(synthetic.camera_matrix((240, 320)), half, atol=1e-12)
+    # another aspect ratio keeps the pixels square (fx / fy as YCB-Video's), the field of view
+    # of the tighter side: 720x1280 scales the focal lengths by 1.5, not 2 and 1.5
+    K = synthetic.camera_matrix((720, 1280))
+    np.testing.assert_allclose(K[[0, 1], [0, 1]], [1.5 * fx, 1.5 * fy], atol=1e-9)
+    np.testing.assert_allclose(K[:2, 2], [(cx + 0.5) * 2 - 0.5, (cy + 0.5) * 1.5 - 0.5])
+
+
+def test_a_partial_folder_is_removed_only_when_this_generator_left_it(tmp_path, caplog):
+    """``<out>.partial`` was deleted whatever it held (a user's notes); a file there was a
+    NotADirectoryError traceback. An interrupted run's (its GENERATING mark) is removed, saying
+    so; a corrupt manifest says to delete the folder."""
+    params = dict(num_images=3, image_size=(24, 32), objects_per_image=(1, 1), progress=False)
+    mine = tmp_path / "ds.partial"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match=r"ds\.partial exists and is not an unfinished "):
+        synthetic.generate(tmp_path / "ds", **params)
+    assert (mine / "notes.txt").read_text() == "mine"
+    (mine / "notes.txt").unlink()
+    (mine / synthetic._PARTIAL_MARK).write_text("")  # as an interrupted run leaves it
+    with caplog.at_level("WARNING", logger="transpose_jax.data.synthetic"):
+        root = synthetic.generate(tmp_path / "ds", **params)
+    assert "ds.partial, left unfinished by an interrupted run" in caplog.text
+    assert not mine.exists() and not (root / synthetic._PARTIAL_MARK).exists()
+    (root / synthetic.MANIFEST).write_text('{"generator": ')
+    with pytest.raises(ValueError, match=r"corrupt synthetic-dataset manifest .*Delete .*ds and"):
+        synthetic.ensure(root, **params)

@@ -66,6 +66,8 @@ log = logging.getLogger(__name__)
 FORMAT_VERSION = 2
 MANIFEST = "synthetic.json"
 _GENERATOR = "transpose_jax.data.synthetic"  # the manifest's "generator": marks our folders
+#: The file that marks ``<out>.partial`` as this generator's, being rendered (removed when done).
+_PARTIAL_MARK = "GENERATING"
 SPLITS = ("train", "val", "test")
 DEPTH_SCALE = 0.1  # depth PNG value × DEPTH_SCALE = mm
 # YCB-Video camera (fx, fy, cx, cy) at 640 × 480; other image sizes keep its field of view.
@@ -80,13 +82,16 @@ POSES = ("resting", "uniform")
 
 
 def camera_matrix(image_size: tuple[int, int]) -> np.ndarray:
-    """K [3, 3] for an image of (H, W): the YCB-Video camera scaled by W/640 and H/480 (principal
-    point scaled about the pixel-centre convention, c' = (c + ½)·s − ½)."""
+    """K [3, 3] for an image of (H, W): the YCB-Video camera's focal lengths scaled by
+    ``s = min(W/640, H/480)`` (its field of view fitting the image's tighter side; pixels stay
+    as square as YCB-Video's at any aspect ratio), its principal point by W/640 and H/480 about
+    the pixel-centre convention, c' = (c + ½)·s − ½ (4:3 images: YCB-Video's camera scaled)."""
     H, W = image_size
     fx, fy, cx, cy = YCBV_INTRINSICS
     sx, sy = W / 640.0, H / 480.0
+    s = min(sx, sy)
     return np.array(
-        [[fx * sx, 0.0, (cx + 0.5) * sx - 0.5], [0.0, fy * sy, (cy + 0.5) * sy - 0.5], [0, 0, 1.0]]
+        [[fx * s, 0.0, (cx + 0.5) * sx - 0.5], [0.0, fy * s, (cy + 0.5) * sy - 0.5], [0, 0, 1.0]]
     )
 
 
@@ -261,8 +266,11 @@ def _params(**params) -> dict:
     if len(counts) != 2:
         raise ValueError(f"objects_per_image: need (min, max), got {bound['objects_per_image']!r}")
     lo, hi = counts
-    if not 0 <= lo <= hi:
-        raise ValueError(f"objects_per_image: need 0 ≤ min ≤ max, got {(lo, hi)}")
+    if not 0 <= lo <= hi or hi < 1:
+        raise ValueError(
+            f"objects_per_image: need 0 ≤ min ≤ max and max ≥ 1 (images of no object teach "
+            f"the detector nothing), got {(lo, hi)}"
+        )
     for name in ("num_images", "seed", "images_per_scene"):
         bound[name] = _integer(name, bound[name])
     if bound["seed"] < 0:
@@ -307,6 +315,11 @@ def _integers(name: str, values: Any) -> tuple[int, ...]:
     return tuple(_integer(name, v) for v in values)
 
 
+def _partial(root: pathlib.Path) -> pathlib.Path:
+    """``<out>.partial``, where :func:`generate` renders before renaming it ``<out>``."""
+    return root.with_name(root.name + ".partial")
+
+
 def _read_manifest(root: pathlib.Path) -> dict | None:
     """The manifest of the synthetic dataset in ``root``; None when ``root`` holds none, or a
     ``synthetic.json`` that this generator did not write (another program's file: the folder is
@@ -317,7 +330,10 @@ def _read_manifest(root: pathlib.Path) -> dict | None:
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: corrupt synthetic-dataset manifest ({e})") from e
+        raise ValueError(
+            f"{path}: corrupt synthetic-dataset manifest ({e}); an incomplete copy? Delete "
+            f"{root} and generate it again"
+        ) from e
     if not isinstance(manifest, dict) or manifest.get("generator") != _GENERATOR:
         return None
     return manifest
@@ -360,6 +376,9 @@ def _locked(fn: Any) -> Any:
 
     @functools.wraps(fn)
     def wrapper(out_dir: str | pathlib.Path, *args: Any, **kwargs: Any) -> Any:
+        _params(**{k: v for k, v in kwargs.items() if k != "replace"})  # before the lock file
+        if _integer("workers", kwargs.get("workers", 1)) < 1:
+            raise ValueError(f"workers: must be ≥ 1, got {kwargs['workers']}")
         with _exclusive(pathlib.Path(out_dir)):
             return fn(out_dir, *args, **kwargs)
 
@@ -427,8 +446,6 @@ def generate(
         cues=cues,
     )
     images_per_scene = params["images_per_scene"]
-    if _integer("workers", workers) < 1:
-        raise ValueError(f"workers: must be ≥ 1, got {workers}")
     models, _ = _preset_state(preset, params["cues"])
     if params["objects_per_image"][1] > len(models):
         raise ValueError(
@@ -442,10 +459,17 @@ def generate(
                 f"{root} exists and is not a synthetic dataset (no {MANIFEST} written by "
                 f"{_GENERATOR}); not replacing it"
             )
-    tmp = root.with_name(root.name + ".partial")
+    tmp = _partial(root)
     if tmp.exists():
+        if not tmp.is_dir() or not (tmp / _PARTIAL_MARK).is_file():
+            raise FileExistsError(
+                f"{tmp} exists and is not an unfinished dataset of {_GENERATOR} (no "
+                f"{_PARTIAL_MARK} in it); the generator renders there: move it away"
+            )
+        log.warning("removing %s, left unfinished by an interrupted run", tmp)
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
+    (tmp / _PARTIAL_MARK).write_text(f"{root} being rendered by {_GENERATOR}\n")
     sizes = split_sizes(params["num_images"], params["split_fractions"])
     jobs = []
     for split_index, split in enumerate(SPLITS):
@@ -526,6 +550,7 @@ def generate(
         "depth_scale": DEPTH_SCALE,
     }
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    (tmp / _PARTIAL_MARK).unlink()
     if root.exists():
         shutil.rmtree(root)
     tmp.rename(root)
@@ -597,6 +622,9 @@ def ensure(out_dir: str | pathlib.Path, *, replace: bool = False, **params) -> p
     if differences:
         raise DatasetMismatch(root, differences)
     log.info("reusing synthetic dataset %s", root)
+    if (_partial(root) / _PARTIAL_MARK).is_file():
+        log.warning("%s is left unfinished by an interrupted run beside the dataset; remove it",
+                    _partial(root))  # fmt: skip
     return root
 
 
@@ -652,6 +680,21 @@ def _preview_row(
             label = f"{classes[str(gt['obj_id'])]} {info['visib_fract']:.2f}"
             cv2.putText(overlay, label, (x, max(10, y - 3)), font, 0.4, white, 1)
     return np.concatenate([big(rgb), depth_vis, overlay], axis=1)
+
+
+def _check_preview(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``--preview`` names a picture OpenCV can write in a folder that can be made, and
+    ``--preview-split`` a split the ``--split-fractions`` give images to."""
+    path = pathlib.Path(args.preview)
+    if not cv2.haveImageWriter(str(path)):
+        parser.error(f"--preview {path}: OpenCV writes no picture of suffix {path.suffix!r}; "
+                     "name a .png or .jpg")  # fmt: skip
+    parent = next((p for p in path.parents if p.exists()), pathlib.Path("."))
+    if not parent.is_dir():
+        parser.error(f"--preview {path}: {parent} is a file, so it cannot hold the picture")
+    fraction = dict(zip(SPLITS, args.split_fractions, strict=False))  # train: the remainder
+    if args.preview_split != "train" and fraction.get(args.preview_split) == 0:
+        parser.error(f"--preview-split {args.preview_split}: --split-fractions gives it no image")
 
 
 def preview(
@@ -804,6 +847,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.preview_count < 1:
         parser.error(f"--preview-count: must be ≥ 1, got {args.preview_count}")
+    if args.preview:  # before the rendering, not after it
+        _check_preview(parser, args)
     from transpose_jax.logs import setup_logging  # imports jax: kept out of rendering workers
 
     setup_logging(args.verbosity)
