@@ -311,3 +311,39 @@ def test_calibration_leaves_out_samples_with_a_non_finite_t2():
     assert refine.calibrate_weights(t1, t2, gt) == pytest.approx(0.9, abs=1e-9)
     w = refine.calibrate_weights(t1, t2, gt, method="inverse_error")
     assert w == pytest.approx(0.75, abs=1e-9)
+
+
+def test_a_t1_behind_the_camera_or_nan_is_not_valid():
+    """A depth offset that put t_z1 behind the camera (or a NaN one) left t1 valid: the
+    translation fusion averaged a point behind the camera in, and predict's t1_valid said so;
+    a traced NaN w1 made t NaN; a non-finite image size read a meaningless depth cell."""
+    K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]], np.float32)
+    depth = np.full((12, 16), 1.3, np.float32)
+    box = np.array([[10.0, 8.0, 30.0, 20.0]], np.float32)
+    t2 = np.array([[0.1, -0.05, 1.5]], np.float32)
+    for offset in (-2.0, np.nan):
+        for fusion in refine.FUSIONS:
+            t, _, valid = refine.refine_translation(
+                box, depth, K, (48, 64), t2, 0.5, depth_offset=offset, fusion=fusion
+            )
+            assert not bool(valid[0]), (offset, fusion)
+            np.testing.assert_allclose(t, t2)
+    t = jax.jit(lambda w: refine.fuse_translation(t2 * 0.9, t2, w))(jnp.float32(np.nan))
+    np.testing.assert_allclose(t, t2)  # a traced NaN weight: t2 alone, not NaN
+    for hw in ((0, 64), (np.nan, 64)):
+        with pytest.raises(ValueError, match=r"image_hw must be two sizes > 0"):
+            refine.centre_depth(box, depth, hw)
+
+
+def test_calibration_drops_non_finite_ground_truth_and_refuses_foreign_labels():
+    rng = np.random.default_rng(0)
+    t_gt = rng.uniform(0.5, 1.5, (6, 3))
+    t1, t2 = t_gt + 0.01, t_gt + 0.03
+    t_gt[0] = np.nan
+    assert np.isfinite(refine.calibrate_weights(t1, t2, t_gt))
+    assert np.isfinite(refine.calibrate_depth_offset(t1[:, 2], t_gt))
+    labels = np.array([0, 1, 2, 3, 7, 0])
+    with pytest.raises(ValueError, match=r"labels must lie in \[0, 4\) \(num_classes\), got \[7\]"):
+        refine.calibrate_weights(t1, t2, t_gt, labels=labels, num_classes=4)
+    with pytest.raises(ValueError, match=r"labels must lie in \[0, 4\)"):
+        refine.calibrate_depth_offset(t1[:, 2], t_gt, labels=labels, num_classes=4)

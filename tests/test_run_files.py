@@ -140,3 +140,31 @@ def test_a_failed_rewrite_of_model_info_keeps_the_old_file(tmp_path, monkeypatch
     monkeypatch.undo()
     assert run_files.load_model_info(tmp_path, 2)["names"] == ["a", "b"]
     assert [p.name for p in tmp_path.iterdir()] == ["models.json"]  # no temporary file left
+
+
+def test_calibration_settings_that_the_config_changes_are_named(tmp_path, caplog):
+    """With a calibration.json present, refine.w1, refine.window and refine.per_class were
+    ignored without a word: offsets measured on a 5-pixel median served single pixels. A fixed
+    w1 now fuses (the file's offsets kept), another window is refused, another per_class warned
+    about; a fusion name that is none is named as such."""
+    config = default_config()
+    path = tmp_path / "calibration.json"
+    saved = {"fusion": "translation", "w1": [0.2, 0.4], "depth_offset": [0.01, 0.02],
+             "window": config.refine.window, "per_class": True}  # fmt: skip
+    path.write_text(json.dumps(saved))
+    config.refine.w1 = 0.3
+    w1, offset = run_files._calibration(config, tmp_path, 2, 4)
+    np.testing.assert_allclose(w1, [0.3, 0.3])
+    np.testing.assert_allclose(offset, [0.01, 0.02])
+    config.refine.w1 = -1.0
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.run_files"):
+        w1, _ = run_files._calibration(config, tmp_path, 2, 4)
+    np.testing.assert_allclose(w1, [0.2, 0.4])
+    assert "was fitted with refine.per_class=True, config.refine.per_class is False" in caplog.text
+    path.write_text(json.dumps({**saved, "window": 1}))
+    with pytest.raises(DatasetError, match=r"field 'window' is 1, but config\.refine\.window is "
+                       rf"{config.refine.window}.*--config\.refine\.window=1"):  # fmt: skip
+        run_files._calibration(config, tmp_path, 2, 4)
+    path.write_text(json.dumps({**saved, "fusion": "foo"}))
+    with pytest.raises(DatasetError, match=r"'fusion' is 'foo', not one of \('translation', "):
+        run_files._calibration(config, tmp_path, 2, 4)

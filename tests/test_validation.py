@@ -136,6 +136,25 @@ def test_a_calibration_without_a_detection_says_so(caplog):
     assert "fitted on 3 validation objects with a depth translation (fewer than 20)" in caplog.text
 
 
+def test_per_class_calibration_names_the_classes_of_few_objects(caplog):
+    """29 objects of class 0, one of class 1, none of class 2: class 1 was fitted on its one
+    object and class 2 took the pooled values, without a word."""
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(30, 3)) * 0.05 + [0.0, 0.0, 0.6]
+    labels = np.r_[np.zeros(29, np.int32), 1]
+    per_item = {"t1": (gt + 0.01)[None], "t1_valid": np.ones((1, 30), bool),
+                "t2": (gt + 0.02)[None], "t_gt": gt[None], "labels": labels[None],
+                "valid": np.ones((1, 30), bool), "hit": np.ones((1, 30), bool)}  # fmt: skip
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.validation"):
+        out = validation.calibrate_refinement(
+            lambda *_: ({}, per_item), None, iter([{}]), {}, train_lib.make_mesh(),
+            num_classes=3, per_class=True, w1=-1.0,
+        )  # fmt: skip
+    assert out["classes_with_few_objects"] == [1, 2] and out["per_class"] is True
+    assert "2 of 3 classes have fewer than 5 validation objects with a depth translation " \
+        "(class 1: 1, class 2: 0)" in caplog.text  # fmt: skip
+
+
 @pytest.mark.parametrize("process", [0, 1])
 def test_the_calibration_gives_every_process_the_same_number_of_batches(monkeypatch, process):
     """9 records over 2 processes of 2 images each: process 0's shard has 5 (3 batches), process

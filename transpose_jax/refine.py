@@ -50,6 +50,8 @@ def _hw(image_hw) -> tuple[jnp.ndarray, jnp.ndarray]:
     hw = jnp.asarray(image_hw, jnp.float32)
     if hw.shape != (2,):
         raise ValueError(f"refine: image_hw must be (H_o, W_o), got shape {hw.shape}")
+    if not isinstance(hw, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(hw) & (hw > 0))):
+        raise ValueError(f"refine: image_hw must be two sizes > 0 (H_o, W_o), got {image_hw}")
     return hw[0], hw[1]
 
 
@@ -173,6 +175,7 @@ def translation_from_depth(
     """
     z, valid = centre_depth(box_xyxy, depth, image_hw, window=window)
     z = z + jnp.asarray(depth_offset, jnp.float32)
+    valid = valid & jnp.isfinite(z) & (z > 0)  # an offset may not put t1 behind the camera
     K = jnp.asarray(K, jnp.float32)
     if K.shape != (3, 3):
         raise ValueError(f"refine: K must be [3, 3] (one image; vmap over images), got {K.shape}")
@@ -182,8 +185,8 @@ def translation_from_depth(
 
 
 def _check_weight(w1: jnp.ndarray) -> jnp.ndarray:
-    if isinstance(w1, jax.core.Tracer):
-        return jnp.clip(w1, 0.0, 1.0)  # traced: cannot raise, enforce w ∈ [0, 1]
+    if isinstance(w1, jax.core.Tracer):  # traced: cannot raise; w ∈ [0, 1], NaN: t2 alone
+        return jnp.where(jnp.isfinite(w1), jnp.clip(w1, 0.0, 1.0), 0.0)
     w = np.asarray(w1)
     if not np.all((w >= 0) & (w <= 1)):
         raise ValueError(f"refine.fuse_translation: w1 must lie in [0, 1] (eq. 14), got {w}")
@@ -216,7 +219,8 @@ def fuse_translation(
       t1: ``[..., 3]`` depth translation (NaN where it does not exist).
       t2: ``[..., 3]`` the detector's translation.
       w1: weight of t1 in [0, 1]: a scalar, or ``[...]`` (e.g. per-class weights gathered by
-        label). Concrete values outside [0, 1] raise; traced ones are clipped.
+        label). Concrete values outside [0, 1] raise; traced ones are clipped, and a traced
+        NaN is 0 (t2 alone).
       valid: optional bool ``[...]``; rows where it is False, or where t1 is not finite, are t2.
       fusion: one of :data:`FUSIONS`.
     Returns:
@@ -342,6 +346,7 @@ def calibrate_weights(
             f"{t2.shape}, {t_gt.shape}"
         )
     ok = np.all(np.isfinite(t1), axis=1) & np.all(np.isfinite(t2), axis=1)
+    ok &= np.all(np.isfinite(t_gt), axis=1)
     if valid is not None:
         ok &= np.asarray(valid, bool).reshape(-1)
     e1, e2 = t1 - t_gt, t2 - t_gt
@@ -358,6 +363,7 @@ def calibrate_weights(
         raise ValueError(
             f"refine.calibrate_weights: labels must be [{len(t1)}], got {labels.shape}"
         )
+    _check_labels(labels, num_classes, "calibrate_weights")
     out = np.full(num_classes, pooled, dtype=np.float32)
     for c in range(num_classes):
         sel = ok & (labels == c)
@@ -365,6 +371,16 @@ def calibrate_weights(
         if w is not None:
             out[c] = w
     return out
+
+
+def _check_labels(labels: np.ndarray, num_classes: int, name: str) -> None:
+    """Class labels in ``[0, num_classes)``: one outside would fall to the pooled value."""
+    outside = labels[(labels < 0) | (labels >= num_classes)]
+    if outside.size:
+        raise ValueError(
+            f"refine.{name}: labels must lie in [0, {num_classes}) (num_classes), got "
+            f"{sorted(set(outside.tolist()))[:5]}"
+        )
 
 
 def calibrate_depth_offset(
@@ -397,7 +413,7 @@ def calibrate_depth_offset(
         raise ValueError(
             f"refine.calibrate_depth_offset: t_gt must be [{len(z1)}, 3], got {t_gt.shape}"
         )
-    ok = np.isfinite(z1)
+    ok = np.isfinite(z1) & np.isfinite(t_gt[:, 2])
     if valid is not None:
         ok &= np.asarray(valid, bool).reshape(-1)
     gap = t_gt[:, 2] - z1
@@ -413,6 +429,7 @@ def calibrate_depth_offset(
         raise ValueError(
             f"refine.calibrate_depth_offset: labels must be [{len(z1)}], got {labels.shape}"
         )
+    _check_labels(labels, num_classes, "calibrate_depth_offset")
     out = np.full(num_classes, pooled, dtype=np.float32)
     for c in range(num_classes):
         sel = ok & (labels == c)

@@ -180,6 +180,13 @@ def _calibration(
         if not isinstance(saved, Mapping):
             raise DatasetError(f"{path}: expected an object with w1 and depth_offset; {hint}")
         fitted = saved.get("fusion", "translation")  # files before the option: eq. 14
+        from transpose_jax.refine import FUSIONS
+
+        if fitted not in FUSIONS:
+            raise DatasetError(
+                f"{path}: field 'fusion' is {fitted!r}, not one of {FUSIONS}: a file edited or "
+                f"damaged; {hint}"
+            )
         if fitted != config.refine.fusion:
             raise DatasetError(
                 f"{path}: field 'fusion' is {fitted!r}, but config.refine.fusion is "
@@ -188,6 +195,23 @@ def _calibration(
                 f"{config.refine.fusion!r}, {hint} (with --config.refine.fusion="
                 f"{config.refine.fusion})"
             )
+        window = saved.get("window")  # absent in files written before it was recorded
+        if window is not None and window != config.refine.window:
+            raise DatasetError(
+                f"{path}: field 'window' is {window!r}, but config.refine.window is "
+                f"{config.refine.window!r}: the depth offsets were measured on a {window}-pixel "
+                f"window. Use --config.refine.window={window}, or, to fit them for "
+                f"{config.refine.window}, {hint} (with --config.refine.window="
+                f"{config.refine.window})"
+            )
+        if saved.get("per_class") is not None and saved["per_class"] != config.refine.per_class:
+            log.warning(
+                "%s was fitted with refine.per_class=%s, config.refine.per_class is %s: using the "
+                "file's %s values; to calibrate the other way, %s (with "
+                "--config.refine.per_class=%s)", path, saved["per_class"],
+                config.refine.per_class, "per-class" if saved["per_class"] else "pooled", hint,
+                config.refine.per_class,
+            )  # fmt: skip
         values = []
         for key, what in (("w1", "fusion weights in [0, 1] (eq. 14)"),
                           ("depth_offset", "finite numbers (m)")):  # fmt: skip
@@ -210,6 +234,11 @@ def _calibration(
                 )
             values.append(v)
         w1, offset = values
+        if float(config.refine.w1) >= 0:  # a weight given: it, not the file's, fuses
+            fitted_w1 = np.round(w1.astype(np.float64), 3).tolist()
+            log.info("config.refine.w1=%s fixes the fusion weight (not %s's w1 %s)",
+                     config.refine.w1, path, fitted_w1)  # fmt: skip
+            w1 = np.full(num_classes, float(config.refine.w1), np.float32)
         fitted_at = saved.get("step")  # absent in files written before it was recorded
         if fitted_at is not None and fitted_at != step:
             # bin/train calibrates the newest checkpoint only

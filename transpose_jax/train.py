@@ -961,8 +961,10 @@ def _write_calibration(
         per_class=bool(config.refine.per_class), w1=float(config.refine.w1),
         fusion=str(config.refine.fusion),
     )  # fmt: skip
-    # the step it was fitted at: run_files warns when it serves the networks of another one
+    # the step it was fitted at: run_files warns when it serves the networks of another one;
+    # the window its offsets were measured with: run_files refuses another
     calibration["step"] = int(jax.device_get(state.step))
+    calibration["window"] = int(config.refine.window)
     if path is not None:
         # atomic: a kill mid-write leaves no truncated file that a rerun would take for a
         # finished calibration

@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 #: Below this many calibration objects with a depth translation the calibration warns.
 MIN_CALIBRATION_OBJECTS = 20
+#: With ``refine.per_class``, a class with fewer such objects is named (none: the pooled value).
+MIN_CLASS_OBJECTS = 5
 
 
 def _pick_queries(
@@ -285,6 +287,19 @@ def calibrate_refinement(
     off = np.asarray(offset)[labels] if per_class else float(offset)
     with np.errstate(invalid="ignore", divide="ignore"):
         t1 = t1 * ((t1[:, 2] + off) / t1[:, 2])[:, None]  # t1 is linear in its depth
+    ok = ok & np.isfinite(t1).all(axis=1) & (t1[:, 2] > 0)  # as refine drops a t1 behind
+    few = []
+    if per_class and ok.any():  # classes fitted on few objects, or on none: the pooled value
+        counts = np.bincount(labels[ok], minlength=num_classes)
+        few = [c for c in range(num_classes) if counts[c] < MIN_CLASS_OBJECTS]
+        if few:
+            log.warning(
+                "refinement calibration: %d of %d classes have fewer than %d validation objects "
+                "with a depth translation (%s): those with none take the pooled w1 and offset, "
+                "the others are fitted on those few. Give the validation split more objects of "
+                "them (data.splits[1])", len(few), num_classes, MIN_CLASS_OBJECTS,
+                ", ".join(f"class {c}: {counts[c]}" for c in few[:10]),
+            )  # fmt: skip
     weight = (
         refine.calibrate_weights(t1, t2, t_gt, valid=ok, fusion=fusion, **by_class)
         if w1 < 0
@@ -297,6 +312,8 @@ def calibrate_refinement(
         "objects": int(sel.sum()),
         "objects_with_depth": int(ok.sum()),
         "calibrated_w1": w1 < 0,
+        "per_class": bool(per_class),
+        "classes_with_few_objects": few,
     }
 
 
