@@ -579,7 +579,8 @@ def test_networks_of_two_runs_assemble_into_one_calibrated_run(tiny, tmp_path):
 def test_the_calibration_file_records_the_step_it_was_fitted_at(tmp_path, monkeypatch):
     """calibration.json holds the step of the networks it was fitted on, which
     ``run_files.load_run`` compares with the step it restores (a run trained on past its
-    calibration and stopped keeps the older file)."""
+    calibration and stopped keeps the older file), and the window its depth offsets were
+    measured with, which it must match."""
     from transpose_jax import validation
 
     fitted = {"fusion": "translation", "w1": 0.4, "depth_offset": 0.01, "objects": 3}
@@ -590,7 +591,7 @@ def test_the_calibration_file_records_the_step_it_was_fitted_at(tmp_path, monkey
     config = load_config(REPO / "configs" / "tiny.py", OVERRIDES)
     path = tmp_path / "calibration.json"
     train_lib._write_calibration(config, None, state, None, {}, None, path)
-    assert json.loads(path.read_text()) == {**fitted, "step": 30}
+    assert json.loads(path.read_text()) == {**fitted, "step": 30, "window": config.refine.window}
 
 
 def test_frozen_parameters_of_a_network_from_scratch_are_named(tiny, tmp_path, caplog):
