@@ -355,7 +355,8 @@ def test_help_documents_every_flag(capsys, monkeypatch):
     flags = ["--out", "--preset", "--num-images", "--seed", "--image-size", "--objects",
              "--split-fractions", "--images-per-scene", "--rgb-noise", "--depth-noise", "--workers",
              "--textures", "--poses", "--cues", "--force", "--preview", "--preview-split",
-             "--preview-count", "--no-progress", "--verbosity"]  # fmt: skip
+             "--preview-count", "--no-progress", "--verbosity", "--models",
+             "--distance"]  # fmt: skip
     (parser,) = parsers
     assert set(flags) <= {flag for action in parser._actions for flag in action.option_strings}
     for action in parser._actions:

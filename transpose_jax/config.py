@@ -91,6 +91,7 @@ def default_config() -> ml_collections.ConfigDict:
         dataset="synthetic",  # synthetic | bop | ycbv | kitti
         root="data/fruit_synthetic",  # dataset folder (synthetic: generated here when missing)
         preset="fruit",  # synthetic preset: fruit | ycbv
+        models=None,  # synthetic: a BOP models folder of your own objects, instead of the preset
         num_images=(600, 60, 120),  # synthetic: images in train / val / test
         render_size=(120, 160),  # synthetic: rendered (H, W)
         textures="model",  # synthetic: model (the PLY's texture) | instance (a look per object)
@@ -103,6 +104,7 @@ def default_config() -> ml_collections.ConfigDict:
         rgb_noise=None,  # std of Gaussian RGB noise, 8-bit levels
         depth_noise=None,  # depth noise std at 1 m (m), growing with z²
         intrinsics=None,  # the camera: (fx, fy, cx, cy) px at render_size, or a camera file
+        distance=None,  # (min, max) m from the camera to the table (None: by preset / models)
         seed=0,  # synthetic scenes and pipeline order (an int ≥ 0)
         splits=("train", "val", "test"),  # split names for train / validation / test
         image_size=(120, 160),  # network input (H, W); images are resized and K updated
@@ -653,7 +655,7 @@ def _check_data_sizes(config: ml_collections.ConfigDict) -> None:
 
         classes = {"fruit": meshes.FRUIT_CLASSES, "ycbv": meshes.YCBV_CLASSES}
         preset = config.data.preset
-        if preset in classes and counts[1] > len(classes[preset]):
+        if config.data.models is None and preset in classes and counts[1] > len(classes[preset]):
             raise ConfigError(
                 f"config.data.objects_per_image={tuple(counts)!r}: at most {len(classes[preset])} "
                 f"objects per image, the classes of config.data.preset={preset!r} (each object "

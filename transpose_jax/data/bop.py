@@ -230,7 +230,7 @@ def _check_translation(t_mm: np.ndarray, diameter_mm: float, *, file: PathLike, 
         )
 
 
-def _check_units(
+def check_units(
     path: pathlib.Path, vertices: np.ndarray, diameter_m: float, info_path: pathlib.Path
 ) -> None:
     """A model's bounding-box diagonal lies between its diameter and √3 times it; far outside
@@ -250,6 +250,50 @@ MIN_DIAMETER_MM = 1.0
 #: Under this (mm) a diameter is warned about: centimetres read as millimetres, or a real
 #: object smaller than a fingertip.
 SMALL_DIAMETER_MM = 10.0
+
+
+def model_diameter_mm(info: Mapping[int, Any], obj_id: int, info_path: PathLike) -> float:
+    """The ``diameter`` of ``obj_id`` in a models_info.json read as ``info`` (mm, finite, > 0).
+
+    Raises:
+      DatasetError: naming ``info_path`` and the obj_id: no diameter, a non-number, one ≤ 0 or
+        under MIN_DIAMETER_MM (a dataset written in metres); under SMALL_DIAMETER_MM it warns.
+    """
+    where = f"obj_id {obj_id}"
+    value = io.require(info[obj_id], "diameter", file=info_path, where=where)
+    d = io.as_float(value, file=info_path, field="diameter", where=where)
+    if d <= 0:
+        raise DatasetError(f"{info_path}: {where} field 'diameter' is {d:g}, expected > 0 (mm)")
+    if d < MIN_DIAMETER_MM:
+        raise DatasetError(
+            f"{info_path}: {where} field 'diameter' is {d:.4g} mm, an object under "
+            f"{MIN_DIAMETER_MM:g} mm across: BOP's models_info.json, models and "
+            "cam_t_m2c are in millimetres (a dataset written in metres reads 1000 times "
+            "too small: multiply all three by 1000)"
+        )
+    if d < SMALL_DIAMETER_MM:
+        log.warning(
+            "%s: %s field 'diameter' is %.4g mm, an object under %g mm across: if the "
+            "dataset is written in centimetres, BOP's millimetres are 10 times that "
+            "(models_info.json, models and cam_t_m2c alike; ADD's 10 cm bound would "
+            "score it 10 times too leniently)",
+            info_path, where, d, SMALL_DIAMETER_MM,
+        )  # fmt: skip
+    return d
+
+
+def read_models_info(models_dir: PathLike) -> tuple[pathlib.Path, dict[int, Any]]:
+    """``models_dir/models_info.json`` as ``(its path, {obj_id: entry})``.
+
+    Raises:
+      DatasetError: the file is missing or unreadable, not an object, or has keys that are not
+        decimal obj ids.
+    """
+    path = pathlib.Path(models_dir) / "models_info.json"
+    info = io.read_json(path)
+    if not isinstance(info, dict):
+        raise DatasetError(f"{path}: expected an object keyed by obj_id")
+    return path, io.int_keys(info, file=path, what="obj_id")
 
 
 #: How the ``class_names`` argument is named in errors (its config key).
@@ -273,7 +317,7 @@ def _read_class_names(path: pathlib.Path, obj_ids: Sequence[int]) -> list[str]:
     return [names.get(o, f"obj_{o:06d}") for o in obj_ids]
 
 
-def _class_names(
+def resolve_class_names(
     class_names: Sequence[str] | PathLike | None, obj_ids: Sequence[int], root: pathlib.Path
 ) -> list[str]:
     """The ``class_names`` argument as one name per obj_id: a list as given, the path of a
@@ -444,7 +488,7 @@ def _check_depth_scale(
         )
 
 
-def _symmetries(entry: Mapping[str, Any], *, file: PathLike, where: str) -> bool:
+def listed_symmetries(entry: Mapping[str, Any], *, file: PathLike, where: str) -> bool:
     """Whether a models_info.json entry lists symmetries, its fields checked: BOP's
     ``symmetries_discrete`` is a list of 4x4 transforms (16 numbers each, row-major, mm),
     ``symmetries_continuous`` a list of ``{"axis": [3], "offset": [3]}``; a string or a
@@ -579,11 +623,7 @@ class BOPDataset:
             min_visib_fract, file="config.data.min_visib_fract", field="min_visib_fract"
         )
         self._models_dir = self.root / models_dir
-        self._info_path = self._models_dir / "models_info.json"
-        info = io.read_json(self._info_path)
-        if not isinstance(info, dict):
-            raise DatasetError(f"{self._info_path}: expected an object keyed by obj_id")
-        self._info = io.int_keys(info, file=self._info_path, what="obj_id")
+        self._info_path, self._info = read_models_info(self._models_dir)
         self._diameters_mm: dict[int, float] = {}
         self.obj_ids = sorted(self._info) if obj_ids is None else _ids(obj_ids, "obj_ids")
         if len(set(self.obj_ids)) != len(self.obj_ids):
@@ -602,7 +642,7 @@ class BOPDataset:
             raise DatasetError(
                 f"{self._info_path}: symmetric obj_ids {absent} requested but absent"
             )
-        self.class_names = _class_names(class_names, self.obj_ids, self.root)
+        self.class_names = resolve_class_names(class_names, self.obj_ids, self.root)
         self._class_of = {o: c for c, o in enumerate(self.obj_ids)}
         self._num_model_points = int(num_model_points)
         self._model_seed = int(model_seed)
@@ -806,13 +846,13 @@ class BOPDataset:
             for o in self.obj_ids:
                 entry = self._info[o]
                 diameters.append(self._diameter_mm(o) / 1000.0)
-                listed = _symmetries(entry, file=self._info_path, where=f"obj_id {o}")
+                listed = listed_symmetries(entry, file=self._info_path, where=f"obj_id {o}")
                 symmetric.append(
                     o in self._symmetric_ids if self._symmetric_ids is not None else listed
                 )
                 path = self._models_dir / f"obj_{o:06d}.ply"
                 meshes.append(load_mesh(path, scale=1e-3))
-                _check_units(path, meshes[-1][0], diameters[-1], self._info_path)
+                check_units(path, meshes[-1][0], diameters[-1], self._info_path)
             self._models = make_models(
                 self.class_names,
                 point_sets=[None] * len(meshes),
@@ -834,31 +874,9 @@ class BOPDataset:
         return self._hulls[obj_id]
 
     def _diameter_mm(self, obj_id: int) -> float:
-        """models_info.json's ``diameter`` of ``obj_id``, mm (finite, > 0)."""
+        """models_info.json's ``diameter`` of ``obj_id``, mm (finite, > 0; read once)."""
         if obj_id not in self._diameters_mm:
-            where = f"obj_id {obj_id}"
-            value = io.require(self._info[obj_id], "diameter", file=self._info_path, where=where)
-            d = io.as_float(value, file=self._info_path, field="diameter", where=where)
-            if d <= 0:
-                raise DatasetError(
-                    f"{self._info_path}: {where} field 'diameter' is {d:g}, expected > 0 (mm)"
-                )
-            if d < MIN_DIAMETER_MM:
-                raise DatasetError(
-                    f"{self._info_path}: {where} field 'diameter' is {d:.4g} mm, an object under "
-                    f"{MIN_DIAMETER_MM:g} mm across: BOP's models_info.json, models and "
-                    "cam_t_m2c are in millimetres (a dataset written in metres reads 1000 times "
-                    "too small: multiply all three by 1000)"
-                )
-            if d < SMALL_DIAMETER_MM:
-                log.warning(
-                    "%s: %s field 'diameter' is %.4g mm, an object under %g mm across: if the "
-                    "dataset is written in centimetres, BOP's millimetres are 10 times that "
-                    "(models_info.json, models and cam_t_m2c alike; ADD's 10 cm bound would "
-                    "score it 10 times too leniently)",
-                    self._info_path, where, d, SMALL_DIAMETER_MM,
-                )  # fmt: skip
-            self._diameters_mm[obj_id] = d
+            self._diameters_mm[obj_id] = model_diameter_mm(self._info, obj_id, self._info_path)
         return self._diameters_mm[obj_id]
 
     def _image_path(self, scene: dict, im: int) -> pathlib.Path:

@@ -43,11 +43,15 @@ import importlib.resources
 import json
 import pathlib
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.distance import cdist
+
+if TYPE_CHECKING:
+    from transpose_jax.data.user_models import MeshTexture
 
 # A declared symmetry moves no vertex farther than this fraction of the diameter from the surface
 # (less than a third of the 0.1·d ADD(-S) threshold).
@@ -429,8 +433,10 @@ class ObjectModel:
       obj_id: BOP object id (1-based, class order of the preset).
       name: class name.
       source: where the mesh comes from (package path or "procedural").
-      mesh: trimesh.Trimesh in metres, centred on its bounding box.
-      appearance: the class's procedural texture.
+      mesh: trimesh.Trimesh in metres, centred on its bounding box (a preset's; a user's model
+        keeps its own frame).
+      appearance: the class's procedural texture (an :class:`Appearance`), or a user model's
+        own colours (a :class:`transpose_jax.data.user_models.MeshTexture`).
       continuous_axes: unit axes [k, 3] of continuous rotational symmetry (through the origin).
       discrete: rotations [k, 3, 3] of the discrete symmetry group, identity excluded.
     """
@@ -439,7 +445,7 @@ class ObjectModel:
     name: str
     source: str
     mesh: trimesh.Trimesh
-    appearance: Appearance
+    appearance: Appearance | MeshTexture
     continuous_axes: np.ndarray
     discrete: np.ndarray
 
@@ -448,9 +454,18 @@ class ObjectModel:
         """Whether the mesh declares any symmetry (continuous axes or discrete turns)."""
         return bool(len(self.continuous_axes) or len(self.discrete))
 
-    def albedo(self, points: np.ndarray, look: InstanceLook) -> np.ndarray:
-        """Albedo float32[N, 3] (linear RGB) at model points [N, 3] (m), averaged over the discrete
-        symmetry group so that it is exactly invariant under every declared rotation."""
+    def albedo(
+        self, points: np.ndarray, look: InstanceLook, tri: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Albedo float32[N, 3] (linear RGB) at model points [N, 3] (m) on the mesh's faces tri
+        [N]. A procedural appearance is averaged over the discrete symmetry group, so that it is
+        exactly invariant under every declared rotation; a model's own colours
+        (:class:`transpose_jax.data.user_models.MeshTexture`, which needs ``tri``) are as the
+        user made them."""
+        if not isinstance(self.appearance, Appearance):
+            if tri is None:
+                raise ValueError(f"{self.name}: the albedo of a mesh's own colours needs `tri`")
+            return self.appearance.albedo(points, look, tri)
         out = self.appearance.albedo(points, look)
         for R in self.discrete:
             out = out + self.appearance.albedo(np.einsum("nk,jk->nj", points, R), look)

@@ -76,6 +76,8 @@ READER_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
     "rgb_noise": (("synthetic",), ""),
     "depth_noise": (("synthetic",), ""),
     "intrinsics": (("synthetic",), ": the dataset's own files give its cameras"),
+    "models": (("synthetic",), ": a BOP dataset's models are its root/models folder"),
+    "distance": (("synthetic",), ""),
     "depth_root": (("kitti",), ""),
     "depth_source": (("kitti",), ""),
     "split_files": (
@@ -84,6 +86,12 @@ READER_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
         "with data.image_ids)",
     ),
 }
+#: The synthetic generator's parameters that are config keys of the same name (``data.<name>``):
+#: its errors about them are ConfigErrors naming the key.
+CONFIG_NAMED = (
+    "intrinsics", "models", "distance", "cues", "objects_per_image", "textures", "poses",
+    "preset", "rgb_noise", "depth_noise", "images_per_scene", "seed",
+)  # fmt: skip
 #: The values of :data:`READER_KEYS` that mean "not set" (besides None).
 DEFAULT_READER_KEYS = {key: None for key in READER_KEYS} | {"symmetric": "ycbv", "split_files": {}}
 
@@ -1092,15 +1100,24 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
                 "poses",
                 "cues",
                 "intrinsics",
+                "distance",
             )
             for key in keys:
                 if _cfg_get(data_cfg, key) is not None:
                     extra[key] = data_cfg[key]
+            preset = data_cfg["preset"]
+            if _cfg_get(data_cfg, "models") is not None:
+                if preset not in (None, "fruit"):
+                    raise ConfigError(
+                        f"config.data.models={data_cfg['models']!r} and config.data.preset="
+                        f"{preset!r}: the objects are a models folder's or a preset's; give one"
+                    )
+                preset, extra["models"] = None, data_cfg["models"]
             try:
                 synthetic.ensure(
                     root,
                     replace=bool(_cfg_get(data_cfg, "regenerate", False)),
-                    preset=data_cfg["preset"],
+                    preset=preset,
                     num_images=num_images,
                     seed=data_cfg["seed"],
                     image_size=tuple(data_cfg["render_size"]),
@@ -1113,7 +1130,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
                     "replace it (other runs reading it would see the new data)"
                 ) from e
             except ValueError as e:
-                if str(e).startswith("intrinsics:"):  # a camera file that does not read
+                if str(e).split(":")[0] in CONFIG_NAMED:  # parameters named as data.<name>
                     raise ConfigError(f"config.data.{e}") from None
                 raise
         folder, scenes = split_scenes(split)

@@ -262,7 +262,7 @@ def shade(
         if not len(pix):
             continue
         points = hits.points[visible]
-        albedo = models[obj.model].albedo(points, obj.look)
+        albedo = models[obj.model].albedo(points, obj.look, hits.tri[visible])
         normals = np.einsum(
             "nk,jk->nj", casters[obj.model].normals(hits.tri[visible], points), obj.R
         )

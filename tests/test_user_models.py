@@ -1,0 +1,274 @@
+"""The synthetic generator on a user's own BOP models folder (``models=``, ``--models``).
+
+Hand-made models in tmp_path: a box with per-vertex colours whose origin is off its centre (the
+frame must be kept), a can with face colours and a continuous symmetry, a textured quad-box; and
+the real BOP ycbv models of the happypose sample (their textures are not in the sample).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import pathlib
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from transpose_jax.data import bop, meshes, pipeline, synthetic, user_models
+from transpose_jax.data.io import DatasetError
+
+SMALL = dict(num_images=5, image_size=(48, 64), objects_per_image=(1, 2), progress=False)
+RED, BLUE, GREEN = (255, 0, 0, 255), (0, 0, 255, 255), (0, 200, 0, 255)
+
+
+def _write_models(folder: pathlib.Path) -> pathlib.Path:
+    folder.mkdir(parents=True)
+    box = trimesh.creation.box(extents=(60.0, 40.0, 30.0))  # mm
+    box.apply_translation((10.0, 0.0, 0.0))  # the model origin 10 mm off the box's centre
+    colours = np.where(box.vertices[:, :1] > 10.0, [RED], [BLUE]).astype(np.uint8)
+    box.visual.vertex_colors = colours
+    (folder / "obj_000003.ply").write_bytes(box.export(file_type="ply", encoding="ascii"))
+    can = trimesh.creation.cylinder(radius=25.0, height=70.0, sections=32)
+    can.visual.face_colors = np.tile(GREEN, (len(can.faces), 1)).astype(np.uint8)
+    (folder / "obj_000007.ply").write_bytes(can.export(file_type="ply", encoding="ascii"))
+    info = {
+        "3": {"diameter": float(np.linalg.norm([60.0, 40.0, 30.0]))},
+        "7": {
+            "diameter": float(np.hypot(50.0, 70.0)),
+            "symmetries_continuous": [{"axis": [0, 0, 2], "offset": [0, 0, 0]}],
+        },
+    }
+    (folder / "models_info.json").write_text(json.dumps(info))
+    (folder / "classes.json").write_text(json.dumps({"3": "box", "7": "can"}))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory) -> pathlib.Path:
+    return _write_models(tmp_path_factory.mktemp("user") / "models")
+
+
+@pytest.fixture(scope="module")
+def dataset(models_dir, tmp_path_factory) -> pathlib.Path:
+    return synthetic.generate(tmp_path_factory.mktemp("ds") / "ds", models=models_dir, **SMALL)
+
+
+def _textured_ply(folder: pathlib.Path, texture: str | None) -> pathlib.Path:
+    """A 40 mm cube whose texture is red for u < 0.5 and blue beyond, as an ASCII PLY with
+    per-vertex texture_u / texture_v naming ``texture``."""
+    cube = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
+    v, f = cube.vertices, cube.faces
+    u = (v[:, 0] > 0).astype(float) * 0.5 + 0.25  # x < 0: u = 0.25 (red); x > 0: 0.75 (blue)
+    header = ["ply", "format ascii 1.0"]
+    header += [f"comment TextureFile {texture}"] if texture else []
+    header += [f"element vertex {len(v)}"]
+    header += [f"property float {p}" for p in ("x", "y", "z", "texture_u", "texture_v")]
+    header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+    rows = [f"{a} {b} {c} {uu} 0.5" for (a, b, c), uu in zip(v, u, strict=True)]
+    rows += [f"3 {a} {b} {c}" for a, b, c in f]
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "obj_000001.ply"
+    path.write_text("\n".join(header + rows) + "\n")
+    (folder / "models_info.json").write_text(json.dumps({"1": {"diameter": 40.0 * 3**0.5}}))
+    if texture:
+        image = np.zeros((8, 8, 3), np.uint8)
+        image[:, :4] = (0, 0, 255)  # BGR red on the left half (u < 0.5)
+        image[:, 4:] = (255, 0, 0)  # blue on the right
+        cv2.imwrite(str(folder / texture), image)
+    return path
+
+
+def _albedo(model: meshes.ObjectModel, mask: np.ndarray, look: meshes.InstanceLook) -> np.ndarray:
+    """The model's albedo [n, 3] at the centroids of the faces ``mask`` selects."""
+    tri = np.flatnonzero(mask)
+    return model.albedo(model.mesh.triangles[tri].mean(axis=1), look, tri)
+
+
+def test_load_models_keeps_frames_names_symmetries_and_colours(models_dir):
+    box, can = user_models.load_models(models_dir)
+    assert (box.obj_id, box.name, can.obj_id, can.name) == (3, "box", 7, "can")
+    # metres, in the model's own frame: the box spans x in [-20, 40] mm, not centred on 0
+    np.testing.assert_allclose(box.mesh.bounds, [[-0.02, -0.02, -0.015], [0.04, 0.02, 0.015]])
+    assert not box.symmetric and can.symmetric
+    np.testing.assert_allclose(can.continuous_axes, [[0.0, 0.0, 1.0]])
+    look = meshes.InstanceLook()
+    centres = box.mesh.triangles.mean(axis=1)[:, 0]
+    red = _albedo(box, centres > 0.039, look)  # the red end's faces
+    blue = _albedo(box, centres < -0.019, look)  # the blue end's
+    np.testing.assert_allclose(red, np.tile([1.0, 0.0, 0.0], (len(red), 1)), atol=1e-6)
+    np.testing.assert_allclose(blue, np.tile([0.0, 0.0, 1.0], (len(blue), 1)), atol=1e-6)
+    green = _albedo(can, np.ones(len(can.mesh.faces), bool), look)
+    np.testing.assert_allclose(green, np.tile([0.0, (200 / 255) ** 2.2, 0.0], (len(green), 1)),
+                               atol=1e-5)  # fmt: skip
+    # an instance look changes the colours (textures="instance"), the default look does not
+    brighter = meshes.InstanceLook(value=0.5, hue_shift=1 / 3)
+    shifted = _albedo(box, centres > 0.039, brighter)
+    np.testing.assert_allclose(shifted[0], [0.0, 0.5**2.2, 0.0], atol=1e-3)
+    with pytest.raises(ValueError, match="needs `tri`"):
+        box.albedo(box.mesh.vertices, look)
+
+
+def test_texture_is_sampled_at_the_hit_and_a_missing_one_is_warned_about(tmp_path, caplog):
+    _textured_ply(tmp_path / "tex", "cube.png")
+    (cube,) = user_models.load_models(tmp_path / "tex")
+    x = cube.mesh.triangles.mean(axis=1)[:, 0]
+    look = meshes.InstanceLook()
+    left = _albedo(cube, np.isclose(x, -0.02), look)
+    right = _albedo(cube, np.isclose(x, 0.02), look)
+    np.testing.assert_allclose(left, np.tile([1.0, 0.0, 0.0], (len(left), 1)), atol=1e-6)
+    np.testing.assert_allclose(right, np.tile([0.0, 0.0, 1.0], (len(right), 1)), atol=1e-6)
+    assert [p.name for p in user_models.model_files(tmp_path / "tex")] == [
+        "models_info.json", "obj_000001.ply", "cube.png"
+    ]  # fmt: skip
+    _textured_ply(tmp_path / "lost", "gone.png")
+    (tmp_path / "lost" / "gone.png").unlink()
+    with caplog.at_level(logging.WARNING):
+        (grey,) = user_models.load_models(tmp_path / "lost")
+    assert "gone.png is missing or unreadable: the model renders in uniform grey" in caplog.text
+    albedo = _albedo(grey, np.ones(12, bool), look)
+    np.testing.assert_allclose(albedo, np.full((12, 3), 0.6**2.2), atol=1e-6)
+    caplog.clear()
+    _textured_ply(tmp_path / "plain", None)
+    with caplog.at_level(logging.WARNING):
+        user_models.load_models(tmp_path / "plain")
+    assert "has no vertex colours, face colours or texture" in caplog.text
+
+
+def test_generated_dataset_reads_back_with_the_users_models(dataset, models_dir):
+    manifest = json.loads((dataset / "synthetic.json").read_text())
+    assert manifest["params"]["preset"] is None
+    assert manifest["params"]["models"] == str(models_dir.absolute())
+    assert manifest["params"]["models_digest"] == user_models.digest(models_dir)
+    for name in ("models_info.json", "classes.json", "obj_000003.ply", "obj_000007.ply"):
+        assert (dataset / "models" / name).read_bytes() == (models_dir / name).read_bytes()
+    assert json.loads((dataset / "classes.json").read_text()) == {"3": "box", "7": "can"}
+    ds = bop.BOPDataset(dataset, "train")
+    assert ds.class_names == ["box", "can"]
+    assert ds.models["symmetric"].tolist() == [False, True]
+    seen = {0: [], 1: []}
+    for i in range(len(ds)):
+        record = ds[i]
+        for label, mask, R, t in zip(
+            record["labels"], record["masks"], record["R"], record["t"], strict=True
+        ):
+            seen[int(label)].append(record["image"][mask].astype(float).mean(axis=0))
+            # the model's origin (off the box's centre) projects where the pose puts it: the
+            # box's bounding-box centre at x = +10 mm lies inside its visible mask's box
+            centre = R @ np.array([0.01 if label == 0 else 0.0, 0.0, 0.0]) + t
+            u, v = (record["K"] @ centre)[:2] / centre[2]
+            ys, xs = np.nonzero(mask)
+            assert xs.min() - 2 <= u <= xs.max() + 2 and ys.min() - 2 <= v <= ys.max() + 2
+    assert seen[0] and seen[1]
+    can = np.mean(seen[1], axis=0)
+    assert can[1] > 2 * max(can[0], can[2])  # the can renders green
+    box = np.mean(seen[0], axis=0)
+    assert box[0] + box[2] > 3 * box[1]  # the box red and blue
+
+
+def test_reuse_moved_folder_and_changed_model(dataset, models_dir, tmp_path):
+    params = dict(SMALL, models=models_dir)
+    assert synthetic.ensure(dataset, **params) == dataset
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(models_dir, moved)
+    assert synthetic.ensure(dataset, **dict(SMALL, models=moved)) == dataset  # same digest
+    info = json.loads((moved / "models_info.json").read_text())
+    info["7"]["diameter"] += 1.0
+    (moved / "models_info.json").write_text(json.dumps(info))
+    with pytest.raises(synthetic.DatasetMismatch, match="models_digest"):
+        synthetic.ensure(dataset, **dict(SMALL, models=moved))
+
+
+def test_models_errors_name_the_file_or_parameter(models_dir, tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match="preset: 'ycbv' given with models="):
+        synthetic.generate(out, preset="ycbv", models=models_dir, **SMALL)
+    with pytest.raises(ValueError, match="cues: 'natural' adds the fruit preset's marks"):
+        synthetic.generate(out, models=models_dir, cues="natural", **SMALL)
+    with pytest.raises(ValueError, match=r"objects_per_image: max 3 > 2 classes of models "):
+        synthetic.generate(out, models=models_dir, **{**SMALL, "objects_per_image": (1, 3)})
+    with pytest.raises(ValueError, match=r"distance: need 0 < min ≤ max"):
+        synthetic.generate(out, models=models_dir, distance=(0.5, 0.2), **SMALL)
+    with pytest.raises(ValueError, match=r"models: .*nowhere.*models_info\.json: file not found"):
+        synthetic.generate(out, models=tmp_path / "nowhere", **SMALL)
+    metres = tmp_path / "metres"
+    shutil.copytree(models_dir, metres)
+    ply = metres / "obj_000003.ply"
+    box = trimesh.load(ply, process=False)
+    box.apply_scale(0.001)
+    ply.write_bytes(box.export(file_type="ply", encoding="ascii"))
+    with pytest.raises(ValueError, match=r"models: .*obj_000003\.ply: the model spans .* mm"):
+        synthetic.generate(out, models=metres, **SMALL)
+    (metres / "obj_000007.ply").unlink()
+    with pytest.raises(ValueError, match=r"obj_000007\.ply: model file not found \(obj_id 7"):
+        synthetic.generate(out, models=metres, **SMALL)
+    assert not out.exists()
+
+
+def test_make_dataset_models_flags(models_dir, tmp_path, capsys):
+    base = ["--no-progress", "--num-images", "3", "--image-size", "24", "32", "--objects", "1", "2"]
+    out = tmp_path / "cli"
+    with pytest.raises(SystemExit) as exit_info:
+        synthetic.main([*base, "--out", str(out), "--models", str(models_dir), "--preset", "fruit"])
+    assert exit_info.value.code == 2
+    assert "--preset: 'fruit' given with models=" in capsys.readouterr().err
+    args = [*base, "--out", str(out), "--models", str(models_dir), "--distance", "0.4", "0.6"]
+    assert synthetic.main(args) == 0
+    params = json.loads((out / "synthetic.json").read_text())["params"]
+    assert params["distance"] == [0.4, 0.6] and params["models"] == str(models_dir.absolute())
+    depth = cv2.imread(str(out / "train/000000/depth/000000.png"), cv2.IMREAD_UNCHANGED)
+    centre = depth[10:14, 14:18].astype(float) * synthetic.DEPTH_SCALE / 1000.0
+    assert 0.3 < centre.mean() < 0.7  # the table within the distance range (tilted ≤ 40°)
+
+
+def test_config_data_models(models_dir, tmp_path):
+    """data.models renders the folder's objects; objects_per_image defaults to at most its two
+    classes; the generator's errors name their config key; a BOP dataset refuses data.models."""
+    data = dict(dataset="synthetic", root=str(tmp_path / "cfg"), preset="ycbv",
+                models=str(models_dir), num_images=(3, 1, 1), render_size=(24, 32),
+                seed=0)  # fmt: skip
+    with pytest.raises(pipeline.ConfigError, match=r"data\.models=.* and config\.data\.preset"):
+        pipeline.build_dataset(data, "train")
+    data["preset"] = "fruit"  # the config default, which data.models replaces
+    ds = pipeline.build_dataset(data, "train")
+    assert len(ds) == 3 and ds.class_names == ["box", "can"]
+    manifest = json.loads((tmp_path / "cfg" / "synthetic.json").read_text())
+    assert manifest["params"]["objects_per_image"] == [1, 2]
+    other = {**data, "root": str(tmp_path / "other")}
+    with pytest.raises(pipeline.ConfigError, match=r"config\.data\.distance: need"):
+        pipeline.build_dataset({**other, "distance": (0, 1)}, "val")
+    with pytest.raises(pipeline.ConfigError, match=r"config\.data\.cues: 'natural' adds the fruit"):
+        pipeline.build_dataset({**other, "cues": "natural"}, "val")
+    with pytest.raises(pipeline.ConfigError, match=r"data\.models=.* is read for data\.dataset"):
+        pipeline.build_dataset({**data, "dataset": "bop"}, "val")
+
+
+def test_the_real_bop_ycbv_models_render(shared_data, tmp_path, caplog):
+    """The happypose sample's BOP ycbv models (mm, UV-mapped; their texture images are not in
+    the sample, so they render grey, warned about) make a dataset that reads back."""
+    src = shared_data / "ycbv_bop_models_happypose" / "models"
+    folder = tmp_path / "models"
+    folder.mkdir()
+    for name in ("obj_000001.ply", "obj_000002.ply"):
+        shutil.copy(src / name, folder)
+    info = json.loads((src / "models_info.json").read_text())
+    info["1"] = {"diameter": 172.063}  # BOP ycbv's master chef can (the sample lists obj 2 only)
+    (folder / "models_info.json").write_text(json.dumps(info))
+    with caplog.at_level(logging.WARNING):
+        root = synthetic.generate(tmp_path / "ds", models=folder, **SMALL)
+    assert "obj_000001.png is missing or unreadable" in caplog.text
+    ds = bop.BOPDataset(root, "train")
+    assert ds.class_names == ["obj_000001", "obj_000002"] and len(ds) == 3
+    record = ds[0]
+    assert len(record["labels"]) >= 1 and record["masks"].any(axis=(1, 2)).all()
+
+
+def test_models_folder_errors_are_dataset_errors(tmp_path):
+    with pytest.raises(DatasetError, match="not a folder"):
+        user_models.load_models(tmp_path / "absent")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "models_info.json").write_text("{}")
+    with pytest.raises(DatasetError, match="lists no object"):
+        user_models.load_models(tmp_path / "empty")

@@ -1,0 +1,222 @@
+"""A user's own object models for the synthetic generator: a BOP ``models/`` folder.
+
+The folder is what a BOP dataset ships (and what a user exports from CAD or a scanner)::
+
+    models/models_info.json        {"<obj_id>": {"diameter": mm, "symmetries_*": ...}}
+    models/obj_XXXXXX.ply          one mesh per obj_id, millimetres, in the object's own frame
+    models/classes.json            optional {"<obj_id>": name} (or beside models/; default
+                                   obj_XXXXXX)
+
+Each PLY is rendered with its own colours: per-vertex colours, per-face colours, or a texture
+image (``comment TextureFile NAME`` in the PLY header, NAME beside the PLY, with per-vertex
+``texture_u`` / ``texture_v``), interpolated at every ray hit from the hit triangle's barycentric
+coordinates. A PLY without colours, or whose texture file is missing, renders in a uniform grey
+(warned about: the rotation of such an object is visible in its shape and shading only).
+
+The models keep their frames: poses of the generated dataset are those of the user's models, as
+the trained network's will be. The generator copies the folder's files into the dataset's
+``models/`` unchanged, so its models_info.json (diameters, symmetries) is the user's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+import pathlib
+
+import cv2
+import numpy as np
+import trimesh
+
+from transpose_jax.data import bop, meshes
+from transpose_jax.data.io import DatasetError, PathLike
+from transpose_jax.data.models import load_mesh
+
+log = logging.getLogger(__name__)
+
+#: The albedo (sRGB in [0, 1]) of a model that has no colours of its own.
+GREY = (0.6, 0.6, 0.6)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MeshTexture:
+    """A mesh's own colours, looked up at ray hits by hit triangle and barycentric coordinates.
+
+    Attributes:
+      triangles: float64[F, 3, 3] the mesh's triangles (model frame, m).
+      corner_colours: float32[F, 3, 3] sRGB in [0, 1] at each triangle corner, or None.
+      corner_uv: float32[F, 3, 2] texture coordinates at each corner (OpenGL: v up), or None.
+      image: float32[h, w, 3] sRGB texture in [0, 1] (with ``corner_uv``), or None.
+    """
+
+    triangles: np.ndarray
+    corner_colours: np.ndarray | None = None
+    corner_uv: np.ndarray | None = None
+    image: np.ndarray | None = None
+
+    def albedo(self, points: np.ndarray, look: meshes.InstanceLook, tri: np.ndarray) -> np.ndarray:
+        """Linear-RGB albedo float32[N, 3] in [0, 1] at model points [N, 3] (m) on faces tri [N].
+
+        The instance look's hue, saturation and value changes apply (``textures="instance"``);
+        its pattern seed and amount have no pattern to act on.
+        """
+        tri = np.asarray(tri, np.int64)
+        bary = trimesh.triangles.points_to_barycentric(self.triangles[tri], points)
+        bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, 1.0)
+        bary /= bary.sum(axis=1, keepdims=True)
+        if self.corner_uv is not None and self.image is not None:
+            uv = np.einsum("nk,nkj->nj", bary, self.corner_uv[tri]) % 1.0  # repeat, as GL does
+            h, w = self.image.shape[:2]
+            x = (uv[:, 0] * w - 0.5).astype(np.float32).reshape(-1, 1)
+            y = ((1.0 - uv[:, 1]) * h - 0.5).astype(np.float32).reshape(-1, 1)
+            srgb = cv2.remap(self.image, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            srgb = srgb.reshape(-1, 3)
+        elif self.corner_colours is not None:
+            srgb = np.einsum("nk,nkj->nj", bary, self.corner_colours[tri])
+        else:
+            srgb = np.broadcast_to(np.asarray(GREY, np.float32), (len(tri), 3))
+        return _look(np.asarray(srgb, np.float32), look)
+
+
+def _look(srgb: np.ndarray, look: meshes.InstanceLook) -> np.ndarray:
+    """sRGB float32[N, 3] after the look's hue / saturation / value change, in linear RGB."""
+    if (look.hue_shift, look.saturation, look.value) != (0.0, 1.0, 1.0):
+        hsv = cv2.cvtColor(np.clip(srgb, 0.0, 1.0).reshape(-1, 1, 3), cv2.COLOR_RGB2HSV)
+        hsv = hsv.reshape(-1, 3)
+        hsv[:, 0] = (hsv[:, 0] + 360.0 * look.hue_shift) % 360.0
+        hsv[:, 1] = np.minimum(1.0, hsv[:, 1] * look.saturation)
+        hsv[:, 2] = np.minimum(1.0, hsv[:, 2] * look.value)
+        srgb = cv2.cvtColor(hsv.reshape(-1, 1, 3), cv2.COLOR_HSV2RGB).reshape(-1, 3)
+    return np.power(np.clip(srgb, 0.0, 1.0), 2.2).astype(np.float32)
+
+
+def texture_files(path: pathlib.Path) -> list[str]:
+    """The file names in a PLY header's ``comment TextureFile NAME`` lines (relative to it)."""
+    names = []
+    with open(path, "rb") as f:
+        for raw in f:
+            line = raw.decode("latin-1").strip()
+            if line == "end_header":
+                break
+            parts = line.split(None, 2)
+            if len(parts) == 3 and parts[0] == "comment" and parts[1].lower() == "texturefile":
+                names.append(parts[2].strip())
+    return names
+
+
+def _texture(path: pathlib.Path, mesh: trimesh.Trimesh, triangles: np.ndarray) -> MeshTexture:
+    """The colours of the PLY ``path`` loaded as ``mesh`` (see the module docstring)."""
+    visual = mesh.visual
+    uv = getattr(visual, "uv", None)
+    names = texture_files(path)
+    if names and uv is not None and len(uv) == len(mesh.vertices):
+        image_path = path.parent / names[0]
+        image = cv2.imread(str(image_path), cv2.IMREAD_COLOR) if image_path.is_file() else None
+        if image is not None:
+            srgb = np.ascontiguousarray(image[:, :, ::-1], np.float32) / 255.0
+            corner_uv = np.asarray(uv, np.float32)[mesh.faces]
+            return MeshTexture(triangles, corner_uv=corner_uv, image=srgb)
+        log.warning(
+            "%s: its texture %s is missing or unreadable: the model renders in uniform grey",
+            path, image_path,
+        )  # fmt: skip
+        return MeshTexture(triangles)
+    kind = getattr(visual, "kind", None)
+    if kind == "vertex":
+        colours = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
+        return MeshTexture(triangles, corner_colours=colours[mesh.faces])
+    if kind == "face":
+        colours = np.asarray(visual.face_colors, np.float32)[:, :3] / 255.0
+        return MeshTexture(triangles, corner_colours=np.repeat(colours[:, None], 3, axis=1))
+    log.warning(
+        "%s has no vertex colours, face colours or texture: the model renders in uniform grey "
+        "(its rotation then shows in its shape and shading only)",
+        path,
+    )
+    return MeshTexture(triangles)
+
+
+def model_files(models_dir: PathLike) -> list[pathlib.Path]:
+    """The files of a models folder the generator reads and copies: models_info.json, an
+    optional classes.json, every obj_XXXXXX.ply it lists and the texture files they name that
+    exist, in a fixed order."""
+    models_dir = pathlib.Path(models_dir)
+    info_path, info = bop.read_models_info(models_dir)
+    files = [info_path]
+    if (models_dir / "classes.json").is_file():
+        files.append(models_dir / "classes.json")
+    for o in sorted(info):
+        ply = models_dir / f"obj_{o:06d}.ply"
+        if not ply.is_file():
+            raise DatasetError(f"{ply}: model file not found (obj_id {o} of {info_path})")
+        files.append(ply)
+        textures = (models_dir / name for name in texture_files(ply))
+        files.extend(p for p in textures if p.is_file() and p not in files)
+    return files
+
+
+def digest(models_dir: PathLike) -> str:
+    """sha256 over the names and bytes of :func:`model_files` (hex): a generated dataset records
+    it, so that a changed model is not mistaken for the one it was rendered from."""
+    h = hashlib.sha256()
+    for path in model_files(models_dir):
+        h.update(path.name.encode() + b"\0")
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def load_models(models_dir: PathLike) -> tuple[meshes.ObjectModel, ...]:
+    """The models of a BOP ``models/`` folder as generator object models, in obj-id order.
+
+    Args:
+      models_dir: the folder (see the module docstring).
+    Returns:
+      tuple of meshes.ObjectModel: obj_id as in models_info.json, name from classes.json (in
+      the folder, else beside it; else obj_XXXXXX), mesh in metres in the model's own frame,
+      appearance a :class:`MeshTexture`, symmetries (their rotation parts) from models_info.json.
+    Raises:
+      DatasetError: naming the file: no models_info.json, a listed PLY missing or without
+        triangles, a diameter that is missing or ≤ 0, malformed symmetries, a mesh whose size
+        disagrees with its diameter (a model in metres, not BOP's millimetres).
+    """
+    models_dir = pathlib.Path(models_dir)
+    if not models_dir.is_dir():
+        raise DatasetError(f"{models_dir}: not a folder (a BOP models/ folder is expected)")
+    info_path, info = bop.read_models_info(models_dir)
+    if not info:
+        raise DatasetError(f"{info_path}: lists no object")
+    obj_ids = sorted(info)
+    names_root = models_dir if (models_dir / "classes.json").is_file() else models_dir.parent
+    names = bop.resolve_class_names(None, obj_ids, names_root)
+    out = []
+    for o, name in zip(obj_ids, names, strict=True):
+        entry, where = info[o], f"obj_id {o}"
+        diameter_m = bop.model_diameter_mm(info, o, info_path) / 1000.0
+        bop.listed_symmetries(entry, file=info_path, where=where)
+        path = models_dir / f"obj_{o:06d}.ply"
+        vertices, faces = load_mesh(path, scale=1e-3)
+        bop.check_units(path, vertices, diameter_m, info_path)
+        mesh = trimesh.load(path, process=False, force="mesh", skip_materials=True)
+        rendered = trimesh.Trimesh(np.asarray(vertices, np.float64), faces, process=False)
+        texture = _texture(path, mesh, np.asarray(rendered.triangles, np.float64))
+        axes = [
+            np.asarray(s["axis"], np.float64) / np.linalg.norm(s["axis"])
+            for s in entry.get("symmetries_continuous") or ()
+        ]
+        discrete = [
+            np.asarray(T, np.float64).reshape(4, 4)[:3, :3]
+            for T in entry.get("symmetries_discrete") or ()
+        ]
+        out.append(
+            meshes.ObjectModel(
+                o,
+                name,
+                str(path),
+                rendered,
+                texture,
+                np.asarray(axes, np.float64).reshape(-1, 3),
+                np.asarray(discrete, np.float64).reshape(-1, 3, 3),
+            )
+        )
+    return tuple(out)
