@@ -272,3 +272,26 @@ def test_models_folder_errors_are_dataset_errors(tmp_path):
     (tmp_path / "empty" / "models_info.json").write_text("{}")
     with pytest.raises(DatasetError, match="lists no object"):
         user_models.load_models(tmp_path / "empty")
+
+
+def test_the_fruit_presets_own_models_folder_renders_the_preset(tmp_path):
+    """The fruit preset's written models/ (vertex colours sampled from its procedural textures,
+    classes.json beside it) given back as a models folder renders the preset's scenes: the same
+    classes, poses within a few mm (the resting poses of the re-read meshes), images within a
+    few 8-bit levels (vertex colours interpolated against the texture at the hit)."""
+    params = dict(num_images=4, image_size=(48, 64), progress=False, split_fractions=(1, 0, 0))
+    preset = synthetic.generate(tmp_path / "preset", **params)
+    again = synthetic.generate(tmp_path / "again", models=preset / "models", **params)
+    assert (again / "classes.json").read_text() == (preset / "classes.json").read_text()
+    scene = "train/000000"
+    gt_a = json.loads((preset / scene / "scene_gt.json").read_text())
+    gt_b = json.loads((again / scene / "scene_gt.json").read_text())
+    for im in gt_a:
+        assert [o["obj_id"] for o in gt_a[im]] == [o["obj_id"] for o in gt_b[im]]
+        for a, b in zip(gt_a[im], gt_b[im], strict=True):
+            assert np.abs(np.subtract(a["cam_t_m2c"], b["cam_t_m2c"])).max() < 10.0  # mm
+    for path in sorted((preset / scene / "rgb").glob("*.png")):
+        a = cv2.imread(str(path)).astype(float)
+        b = cv2.imread(str(again / scene / "rgb" / path.name)).astype(float)
+        assert np.abs(a - b).mean() < 4.0, path.name
+        assert (np.abs(a - b).max(axis=2) > 20).mean() < 0.05, path.name

@@ -681,8 +681,8 @@ def generate(
     classes = {str(m.obj_id): m.name for m in objects}
     (tmp / "classes.json").write_text(json.dumps(classes, indent=2) + "\n")
 
-    name = preset if folder is None else pathlib.Path(folder).name
-    bar = tqdm.tqdm(total=len(jobs), desc=f"{name} images", unit="img", disable=not progress)
+    label = preset if folder is None else "/".join(pathlib.Path(folder).parts[-2:])
+    bar = tqdm.tqdm(total=len(jobs), desc=f"{label} images", unit="img", disable=not progress)
     if workers > 1:
         ctx = multiprocessing.get_context("spawn")
         key = folder if folder is not None else preset
@@ -725,7 +725,7 @@ def generate(
     if root.exists():
         shutil.rmtree(root)
     tmp.rename(root)
-    log.info("wrote %s: %s images %s", root, name, sizes)
+    log.info("wrote %s: %s images %s", root, label, sizes)
     return root
 
 
