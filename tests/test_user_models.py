@@ -1,8 +1,9 @@
 """The synthetic generator on a user's own BOP models folder (``models=``, ``--models``).
 
-Hand-made models in tmp_path: a box with per-vertex colours whose origin is off its centre (the
-frame must be kept), a can with face colours and a continuous symmetry, a textured quad-box; and
-the real BOP ycbv models of the happypose sample (their textures are not in the sample).
+Hand-made models in tmp_path: a box with per-vertex colours whose origin is 20 cm off its centre
+(the frame must be kept, the box placed in view), a can with face colours and a continuous
+symmetry, a textured cube; and the real BOP ycbv models of the happypose sample (their textures
+are not in the sample).
 """
 
 from __future__ import annotations
@@ -22,13 +23,14 @@ from transpose_jax.data.io import DatasetError
 
 SMALL = dict(num_images=5, image_size=(48, 64), objects_per_image=(1, 2), progress=False)
 RED, BLUE, GREEN = (255, 0, 0, 255), (0, 0, 255, 255), (0, 200, 0, 255)
+OFFSET = 200.0  # mm: the box's centre from its model origin, along x
 
 
 def _write_models(folder: pathlib.Path) -> pathlib.Path:
     folder.mkdir(parents=True)
     box = trimesh.creation.box(extents=(60.0, 40.0, 30.0))  # mm
-    box.apply_translation((10.0, 0.0, 0.0))  # the model origin 10 mm off the box's centre
-    colours = np.where(box.vertices[:, :1] > 10.0, [RED], [BLUE]).astype(np.uint8)
+    box.apply_translation((OFFSET, 0.0, 0.0))  # the model origin far off the box
+    colours = np.where(box.vertices[:, :1] > OFFSET, [RED], [BLUE]).astype(np.uint8)
     box.visual.vertex_colors = colours
     (folder / "obj_000003.ply").write_bytes(box.export(file_type="ply", encoding="ascii"))
     can = trimesh.creation.cylinder(radius=25.0, height=70.0, sections=32)
@@ -56,29 +58,42 @@ def dataset(models_dir, tmp_path_factory) -> pathlib.Path:
     return synthetic.generate(tmp_path_factory.mktemp("ds") / "ds", models=models_dir, **SMALL)
 
 
-def _textured_ply(folder: pathlib.Path, texture: str | None) -> pathlib.Path:
-    """A 40 mm cube whose texture is red for u < 0.5 and blue beyond, as an ASCII PLY with
-    per-vertex texture_u / texture_v naming ``texture``."""
+def _textured_ply(
+    folder: pathlib.Path, texture: str | None, *, colours: bool = False
+) -> pathlib.Path:
+    """A 40 mm cube as an ASCII PLY with per-vertex texture_u / texture_v (u = 0.25 where x < 0,
+    0.75 where x > 0; v = 0.25 where y < 0, 0.75 where y > 0) naming ``texture``, a 2×2 image of
+    four colours (QUADRANTS, by (x > 0, y > 0)); with ``colours`` also red vertex colours."""
     cube = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
     v, f = cube.vertices, cube.faces
-    u = (v[:, 0] > 0).astype(float) * 0.5 + 0.25  # x < 0: u = 0.25 (red); x > 0: 0.75 (blue)
+    u, w = np.where(v[:, 0] > 0, 0.75, 0.25), np.where(v[:, 1] > 0, 0.75, 0.25)
     header = ["ply", "format ascii 1.0"]
     header += [f"comment TextureFile {texture}"] if texture else []
     header += [f"element vertex {len(v)}"]
     header += [f"property float {p}" for p in ("x", "y", "z", "texture_u", "texture_v")]
+    header += [f"property uchar {c}" for c in ("red", "green", "blue")] if colours else []
     header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
-    rows = [f"{a} {b} {c} {uu} 0.5" for (a, b, c), uu in zip(v, u, strict=True)]
+    rows = [
+        f"{a} {b} {c} {uu} {vv}" + (" 255 0 0" if colours else "")
+        for (a, b, c), uu, vv in zip(v, u, w, strict=True)
+    ]
     rows += [f"3 {a} {b} {c}" for a, b, c in f]
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "obj_000001.ply"
     path.write_text("\n".join(header + rows) + "\n")
     (folder / "models_info.json").write_text(json.dumps({"1": {"diameter": 40.0 * 3**0.5}}))
     if texture:
-        image = np.zeros((8, 8, 3), np.uint8)
-        image[:, :4] = (0, 0, 255)  # BGR red on the left half (u < 0.5)
-        image[:, 4:] = (255, 0, 0)  # blue on the right
-        cv2.imwrite(str(folder / texture), image)
+        image = np.zeros((2, 2, 3), np.uint8)  # RGB; row 0 is the top (v = 1)
+        for (right, up), rgb in QUADRANTS.items():
+            image[0 if up else 1, 1 if right else 0] = rgb
+        (folder / texture).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(folder / texture), image[:, :, ::-1])
     return path
+
+
+#: The textured cube's colour by (x > 0, y > 0) of the point.
+QUADRANTS = {(False, False): (255, 0, 0), (True, False): (0, 0, 255),
+             (False, True): (0, 255, 0), (True, True): (255, 255, 255)}  # fmt: skip
 
 
 def _albedo(model: meshes.ObjectModel, mask: np.ndarray, look: meshes.InstanceLook) -> np.ndarray:
@@ -90,14 +105,14 @@ def _albedo(model: meshes.ObjectModel, mask: np.ndarray, look: meshes.InstanceLo
 def test_load_models_keeps_frames_names_symmetries_and_colours(models_dir):
     box, can = user_models.load_models(models_dir)
     assert (box.obj_id, box.name, can.obj_id, can.name) == (3, "box", 7, "can")
-    # metres, in the model's own frame: the box spans x in [-20, 40] mm, not centred on 0
-    np.testing.assert_allclose(box.mesh.bounds, [[-0.02, -0.02, -0.015], [0.04, 0.02, 0.015]])
+    # metres, in the model's own frame: the box spans x in [170, 230] mm, not centred on 0
+    np.testing.assert_allclose(box.mesh.bounds, [[0.17, -0.02, -0.015], [0.23, 0.02, 0.015]])
     assert not box.symmetric and can.symmetric
     np.testing.assert_allclose(can.continuous_axes, [[0.0, 0.0, 1.0]])
     look = meshes.InstanceLook()
     centres = box.mesh.triangles.mean(axis=1)[:, 0]
-    red = _albedo(box, centres > 0.039, look)  # the red end's faces
-    blue = _albedo(box, centres < -0.019, look)  # the blue end's
+    red = _albedo(box, centres > 0.229, look)  # the red end's faces
+    blue = _albedo(box, centres < 0.171, look)  # the blue end's
     np.testing.assert_allclose(red, np.tile([1.0, 0.0, 0.0], (len(red), 1)), atol=1e-6)
     np.testing.assert_allclose(blue, np.tile([0.0, 0.0, 1.0], (len(blue), 1)), atol=1e-6)
     green = _albedo(can, np.ones(len(can.mesh.faces), bool), look)
@@ -105,36 +120,88 @@ def test_load_models_keeps_frames_names_symmetries_and_colours(models_dir):
                                atol=1e-5)  # fmt: skip
     # an instance look changes the colours (textures="instance"), the default look does not
     brighter = meshes.InstanceLook(value=0.5, hue_shift=1 / 3)
-    shifted = _albedo(box, centres > 0.039, brighter)
+    shifted = _albedo(box, centres > 0.229, brighter)
     np.testing.assert_allclose(shifted[0], [0.0, 0.5**2.2, 0.0], atol=1e-3)
     with pytest.raises(ValueError, match="needs `tri`"):
         box.albedo(box.mesh.vertices, look)
 
 
 def test_texture_is_sampled_at_the_hit_and_a_missing_one_is_warned_about(tmp_path, caplog):
-    _textured_ply(tmp_path / "tex", "cube.png")
+    """Texels by u right and v up (the image's top row at v = 1), bilinear between texel centres;
+    a texture in a subfolder; a missing texture falls back to the vertex colours, then grey."""
+    _textured_ply(tmp_path / "tex", "maps/cube.png")
     (cube,) = user_models.load_models(tmp_path / "tex")
-    x = cube.mesh.triangles.mean(axis=1)[:, 0]
     look = meshes.InstanceLook()
-    left = _albedo(cube, np.isclose(x, -0.02), look)
-    right = _albedo(cube, np.isclose(x, 0.02), look)
-    np.testing.assert_allclose(left, np.tile([1.0, 0.0, 0.0], (len(left), 1)), atol=1e-6)
-    np.testing.assert_allclose(right, np.tile([0.0, 0.0, 1.0], (len(right), 1)), atol=1e-6)
-    assert [p.name for p in user_models.model_files(tmp_path / "tex")] == [
-        "models_info.json", "obj_000001.ply", "cube.png"
-    ]  # fmt: skip
-    _textured_ply(tmp_path / "lost", "gone.png")
+    # the +z face's corners are at u, v ∈ {0.25, 0.75}: the texel centres of the 2×2 image
+    top = np.flatnonzero(np.isclose(cube.mesh.triangles[:, :, 2], 0.02).all(axis=1))
+    for i in top:
+        for corner in cube.mesh.triangles[i]:
+            point = corner * 0.999 + cube.mesh.triangles[i].mean(axis=0) * 0.001
+            want = np.asarray(QUADRANTS[(bool(point[0] > 0), bool(point[1] > 0))]) / 255.0
+            got = cube.albedo(point[None], look, np.array([i]))[0]
+            np.testing.assert_allclose(got, want**2.2, atol=0.01)
+    centre = cube.albedo(np.array([[0.0, 0.0, 0.02]]), look, top[:1])[0]
+    mean = np.mean([np.asarray(c) / 255.0 for c in QUADRANTS.values()], axis=0)
+    np.testing.assert_allclose(centre, mean**2.2, atol=0.01)  # bilinear: the four texels' mean
+    # the sampler has no row limit (cv2.remap's is 32,767)
+    many = user_models.sample_texture(np.full((4, 4, 3), 128, np.uint8), np.full((40_000, 2), 0.3))
+    np.testing.assert_allclose(many, 128 / 255.0, atol=1e-6)
+    assert [p.relative_to(tmp_path / "tex").as_posix() for p in user_models.model_files(
+        tmp_path / "tex")] == ["models_info.json", "obj_000001.ply", "maps/cube.png"]  # fmt: skip
+    _textured_ply(tmp_path / "lost", "gone.png", colours=True)
     (tmp_path / "lost" / "gone.png").unlink()
     with caplog.at_level(logging.WARNING):
-        (grey,) = user_models.load_models(tmp_path / "lost")
+        (red,) = user_models.load_models(tmp_path / "lost")
+    assert "gone.png is missing or unreadable: the model renders in its vertex colours" in (
+        caplog.text
+    )
+    np.testing.assert_allclose(_albedo(red, np.ones(12, bool), look), np.tile([1, 0, 0], (12, 1)))
+    caplog.clear()
+    _textured_ply(tmp_path / "bare", "gone.png")
+    (tmp_path / "bare" / "gone.png").unlink()
+    with caplog.at_level(logging.WARNING):
+        (grey,) = user_models.load_models(tmp_path / "bare")
     assert "gone.png is missing or unreadable: the model renders in uniform grey" in caplog.text
     albedo = _albedo(grey, np.ones(12, bool), look)
     np.testing.assert_allclose(albedo, np.full((12, 3), 0.6**2.2), atol=1e-6)
     caplog.clear()
+    _textured_ply(tmp_path / "uv_colours", None, colours=True)
+    with caplog.at_level(logging.WARNING):
+        (red,) = user_models.load_models(tmp_path / "uv_colours")
+    assert not caplog.text  # UVs without a texture: the vertex colours, as they are
+    np.testing.assert_allclose(_albedo(red, np.ones(12, bool), look), np.tile([1, 0, 0], (12, 1)))
     _textured_ply(tmp_path / "plain", None)
     with caplog.at_level(logging.WARNING):
         user_models.load_models(tmp_path / "plain")
-    assert "has no vertex colours, face colours or texture" in caplog.text
+    assert "has no texture, vertex colours or face colours" in caplog.text
+    _textured_ply(tmp_path / "outside", "../elsewhere.png")
+    with pytest.raises(DatasetError, match=r"texture \.\./elsewhere\.png lies outside"):
+        user_models.model_files(tmp_path / "outside")
+
+
+def test_uv_seams_are_closed_and_stray_vertices_dropped(tmp_path):
+    """A UV-mapped mesh is split along its seams (a vertex per (position, uv)): rendered, it is
+    merged by position, so it is closed and rests as the solid would; the faces keep their order
+    (the texture is looked up by face); a vertex no face uses is dropped."""
+    cube = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
+    split = cube.vertices[cube.faces].reshape(-1, 3)  # three vertices of its own per face
+    faces = np.arange(len(split)).reshape(-1, 3)
+    split = np.concatenate([split, [[0.0, 0.0, -90.0]]])  # a stray vertex 70 mm below
+    uv = np.tile([[0.1, 0.1], [0.9, 0.1], [0.5, 0.9]], (len(faces), 1))
+    header = ["ply", "format ascii 1.0", f"element vertex {len(split)}"]
+    header += [f"property float {p}" for p in ("x", "y", "z", "texture_u", "texture_v")]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    rows = [f"{a} {b} {c} {u} {v}" for (a, b, c), (u, v) in zip(split, [*uv, (0, 0)], strict=True)]
+    rows += [f"3 {a} {b} {c}" for a, b, c in faces]
+    (tmp_path / "obj_000001.ply").write_text("\n".join(header + rows) + "\n")
+    (tmp_path / "models_info.json").write_text(json.dumps({"1": {"diameter": 40.0 * 3**0.5}}))
+    (cube_model,) = user_models.load_models(tmp_path)
+    mesh = cube_model.mesh
+    assert mesh.is_watertight and len(mesh.vertices) == 8
+    np.testing.assert_allclose(mesh.triangles, split[faces] / 1000.0, atol=1e-7)
+    np.testing.assert_allclose(mesh.bounds, [[-0.02] * 3, [0.02] * 3], atol=1e-7)
+    _, probs = meshes.stable_poses(mesh)
+    assert len(probs) == 6 and np.allclose(probs, 1 / 6)  # a cube's six faces
 
 
 def test_generated_dataset_reads_back_with_the_users_models(dataset, models_dir):
@@ -155,12 +222,19 @@ def test_generated_dataset_reads_back_with_the_users_models(dataset, models_dir)
             record["labels"], record["masks"], record["R"], record["t"], strict=True
         ):
             seen[int(label)].append(record["image"][mask].astype(float).mean(axis=0))
-            # the model's origin (off the box's centre) projects where the pose puts it: the
-            # box's bounding-box centre at x = +10 mm lies inside its visible mask's box
-            centre = R @ np.array([0.01 if label == 0 else 0.0, 0.0, 0.0]) + t
+            # the model's frame is kept: the box's centre, 20 cm from its origin, projects into
+            # its visible mask's box (a re-centred pose would put it ~20 cm away)
+            centre = R @ np.array([OFFSET / 1000.0 if label == 0 else 0.0, 0.0, 0.0]) + t
             u, v = (record["K"] @ centre)[:2] / centre[2]
             ys, xs = np.nonzero(mask)
             assert xs.min() - 2 <= u <= xs.max() + 2 and ys.min() - 2 <= v <= ys.max() + 2
+    assert len(seen[0]) + len(seen[1]) == sum(
+        len(ds[i]["labels"]) for i in range(len(ds))
+    )  # fmt: skip
+    info = [json.loads((dataset / s / "000000/scene_gt_info.json").read_text()) for s in
+            ("train", "val", "test")]  # fmt: skip
+    fractions = [o["visib_fract"] for split in info for im in split.values() for o in im]
+    assert min(fractions) > 0.3  # placed by its centre, the box is in view
     assert seen[0] and seen[1]
     can = np.mean(seen[1], axis=0)
     assert can[1] > 2 * max(can[0], can[2])  # the can renders green
@@ -295,3 +369,43 @@ def test_the_fruit_presets_own_models_folder_renders_the_preset(tmp_path):
         b = cv2.imread(str(again / scene / "rgb" / path.name)).astype(float)
         assert np.abs(a - b).mean() < 4.0, path.name
         assert (np.abs(a - b).max(axis=2) > 20).mean() < 0.05, path.name
+
+
+def test_edited_models_are_rendered_anew_in_one_process(models_dir, tmp_path):
+    """The models are cached per process by their digest: a box moved 30 cm in its folder
+    renders moved (the BOP reader checks every box against the model's image at its pose)."""
+    folder = tmp_path / "models"
+    shutil.copytree(models_dir, folder)
+    params = dict(SMALL, models=folder)
+    root = synthetic.ensure(tmp_path / "ds", **params)
+    ply = folder / "obj_000003.ply"
+    box = trimesh.load(ply, process=False)
+    box.apply_translation((300.0, 0.0, 0.0))
+    ply.write_bytes(box.export(file_type="ply", encoding="ascii"))
+    root = synthetic.ensure(root, replace=True, **params)
+    ds = bop.BOPDataset(root, "train")
+    assert ds.models["meshes"][0][0][:, 0].min() > 0.46  # the copied model, moved
+    boxes = sum(int((ds[i]["labels"] == 0).sum()) for i in range(len(ds)))  # checked on read
+    assert boxes > 0
+
+
+def test_names_beside_the_folder_count_and_the_datasets_copy_stands_in(models_dir, tmp_path):
+    """A classes.json beside the models folder names the classes and enters the digest; with
+    data.models gone (evaluation elsewhere), the copy in data.root/models is read instead."""
+    folder = tmp_path / "user" / "models"
+    shutil.copytree(models_dir, folder)
+    (folder / "classes.json").unlink()
+    unnamed = user_models.digest(folder)
+    (folder.parent / "classes.json").write_text(json.dumps({"3": "widget", "7": "tin"}))
+    assert user_models.class_names(folder) == ["widget", "tin"]
+    assert user_models.digest(folder) != unnamed
+    data = dict(dataset="synthetic", root=str(tmp_path / "ds"), preset="fruit",
+                models=str(folder), num_images=(3, 1, 1), render_size=(24, 32), seed=0)  # fmt: skip
+    pipeline.build_dataset(data, "train")
+    root = tmp_path / "ds"
+    assert user_models.digest(root / "models") == user_models.digest(folder)
+    stamp = (root / "synthetic.json").stat().st_mtime_ns
+    shutil.rmtree(tmp_path / "user")
+    ds = pipeline.build_dataset(data, "test")
+    assert ds.class_names == ["widget", "tin"]
+    assert (root / "synthetic.json").stat().st_mtime_ns == stamp  # reused, not rendered again

@@ -1113,6 +1113,15 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
                         f"{preset!r}: the objects are a models folder's or a preset's; give one"
                     )
                 preset, extra["models"] = None, data_cfg["models"]
+                copy = root / "models"
+                if not pathlib.Path(extra["models"]).expanduser().is_dir() and copy.is_dir():
+                    # evaluate / predict / resume elsewhere: the dataset holds the models' copy,
+                    # which digests as the folder it was rendered from did
+                    log.warning(
+                        "config.data.models=%r is not a folder here: reading %s, the copy of its "
+                        "files in data.root's dataset", data_cfg["models"], copy,
+                    )  # fmt: skip
+                    extra["models"] = str(copy)
             try:
                 synthetic.ensure(
                     root,

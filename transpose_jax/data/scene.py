@@ -93,9 +93,9 @@ def sample_scene(
 
     The table plane faces the camera at a tilt of 0–40° (0 = top-down) and a roll of ±20°, through
     the point (0, 0, D), D ~ U(distance) metres (``K [3, 3]`` of the ``image_size`` (H, W)
-    image). Objects of `num_objects` distinct classes rest on the
-    plane at their lowest vertex, at the plane points seen by pixels drawn from the central 70 % of
-    the image, at least ~0.9·(r_i + r_j) apart (relaxed when crowded). Their rotations: with
+    image). Objects of `num_objects` distinct classes rest on the plane at their lowest vertex,
+    their bounding-box centres above the plane points seen by pixels drawn from the central 70 %
+    of the image, at least ~0.9·(r_i + r_j) apart (relaxed when crowded). Their rotations: with
     `resting` (per model, the (rotations [n, 3, 3] into a +z-up table frame, probabilities [n]) of
     meshes.stable_poses) one resting pose drawn with its probability and turned about the table
     normal by a uniform angle, R = [e1 e2 n] · Rz(φ) · R_pose; without, uniformly random.
@@ -135,13 +135,17 @@ def sample_scene(
             R = R @ pose
         hull = np.einsum("nk,jk->nj", casters[k].hull_vertices, R)
         lowest = float(np.einsum("nk,k->n", hull, normal).min())
+        # The bounding-box centre, not the model origin, goes above the drawn point: a user's
+        # model may have its origin far from its geometry (a preset's are centred: no change).
+        centre = R @ models[k].mesh.bounds.mean(axis=0)
+        along = centre - float(centre @ normal) * normal
         for attempt in range(200):
             uv = rng.uniform([0.15 * W, 0.15 * H], [0.85 * W, 0.85 * H])
             ray = Kinv @ np.array([uv[0], uv[1], 1.0])
             q = float(normal @ point) / float(normal @ ray) * ray
             spacing = 0.9 * (1.0 - attempt / 200.0)
             if all(np.linalg.norm(q - p) >= spacing * (radius + r) for p, r in spots):
-                t = q - lowest * normal
+                t = q - lowest * normal - along
                 if (hull[:, 2] + t[2]).min() > 0.05:
                     break
         else:

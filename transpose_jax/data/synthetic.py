@@ -1,11 +1,13 @@
-"""Synthetic BOP datasets of fruit or YCB-Video objects — the project's download-free default data.
+"""Synthetic BOP datasets of fruit or YCB-Video objects — the project's download-free default data
+— or of a user's own models (``models``: a BOP models folder, :mod:`.user_models`).
 
 :func:`generate` writes a complete BOP dataset (the layout of YCB-V, LM-O, T-LESS …)::
 
     <out>/camera.json                     fx, fy, cx, cy, width, height, depth_scale
     <out>/classes.json                    {"1": "apple", ...}  BOP obj id → class name
     <out>/synthetic.json                  manifest: parameters, split sizes, sources (written last)
-    <out>/models/obj_000001.ply ...       ASCII PLY in mm (normals, vertex colours)
+    <out>/models/obj_000001.ply ...       ASCII PLY in mm (normals, vertex colours); with
+                                          ``models`` the folder's files, copied unchanged
     <out>/models/models_info.json         diameter (from the vertices), min_*, size_*, symmetries_*
     <out>/{train,val,test}/000000/        scenes of up to `images_per_scene` images
         scene_camera.json                 cam_K (row-major), depth_scale (depth PNG × 0.1 = mm)
@@ -188,13 +190,16 @@ class _Job:
     distance: tuple[float, float]
     intrinsics: tuple[float, ...] | None = None  # None: camera_matrix(image_size)
     models: str | None = None  # a user's models folder instead of the preset
+    models_digest: str | None = None  # user_models.digest of it
 
 
 @functools.cache
 def _preset_state(
-    preset: str | None, cues: str = "none", models: str | None = None
+    preset: str | None, cues: str = "none", models: str | None = None, digest: str | None = None
 ) -> tuple[tuple[meshes.ObjectModel, ...], list[render.RayCaster]]:
-    """The object models (a preset's, or with ``models`` a user's folder's) and their casters."""
+    """The object models (a preset's, or with ``models`` a user's folder's) and their casters,
+    cached per process by all four arguments (``digest``, user_models.digest of ``models``,
+    tells an edited folder from the one read before)."""
     objects = (
         user_models.load_models(models) if models is not None else meshes.load_preset(preset, cues)
     )
@@ -207,19 +212,23 @@ _RESTING: dict[str, tuple[tuple[np.ndarray, np.ndarray], ...]] = {}
 
 
 def _resting_poses(
-    preset: str | None, models: str | None = None
+    preset: str | None, models: str | None = None, digest: str | None = None
 ) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-    """meshes.stable_poses of every model of a preset or models folder (cached per process); a
-    mesh that is not watertight (a scan with holes, a CAD shell) rests as its convex hull, whose
-    centre of mass is defined."""
-    key = models if models is not None else preset
+    """meshes.stable_poses of every model of a preset or models folder (cached per process, by
+    the folder's digest too); a mesh that is not watertight (a scan with holes, a CAD shell)
+    rests as its convex hull, whose centre of mass is defined."""
+    key = _resting_key(preset, models, digest)
     if key not in _RESTING:
-        objects, _ = _preset_state(preset, "none", models)
+        objects, _ = _preset_state(preset, "none", models, digest)
         _RESTING[key] = tuple(
             meshes.stable_poses(m.mesh if m.mesh.is_watertight else m.mesh.convex_hull)
             for m in objects
         )
     return _RESTING[key]
+
+
+def _resting_key(preset: str | None, models: str | None, digest: str | None) -> str:
+    return preset if models is None else f"{models}@{digest}"
 
 
 def _init_worker(resting: dict[str, tuple[tuple[np.ndarray, np.ndarray], ...]]) -> None:
@@ -245,7 +254,7 @@ def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
 def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
     """Render, write the image files of one frame and return its (scene_camera, scene_gt,
     scene_gt_info) entries."""
-    models, casters = _preset_state(job.preset, job.cues, job.models)
+    models, casters = _preset_state(job.preset, job.cues, job.models, job.models_digest)
     rng = np.random.default_rng([job.seed, job.split_index, job.index])
     K = camera_matrix(job.image_size, job.intrinsics)
     H, W = job.image_size
@@ -259,7 +268,11 @@ def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
         num_objects=num,
         distance=job.distance,
         textures=job.textures,
-        resting=_resting_poses(job.preset, job.models) if job.poses == "resting" else None,
+        resting=(
+            _resting_poses(job.preset, job.models, job.models_digest)
+            if job.poses == "resting"
+            else None
+        ),
     )
     frame = render.render_scene(
         K, job.image_size, [(casters[o.model], o.R, o.t) for o in scene.objects], scene.plane
@@ -595,9 +608,9 @@ def generate(
         distance=distance,
     )
     images_per_scene = params["images_per_scene"]
-    preset, folder = params["preset"], params["models"]
+    preset, folder, digest = params["preset"], params["models"], params["models_digest"]
     try:
-        objects, _ = _preset_state(preset, params["cues"], folder)
+        objects, _ = _preset_state(preset, params["cues"], folder, digest)
     except DatasetError as e:
         raise ValueError(f"models: {e}") from None
     source = f"preset {preset!r}" if folder is None else f"models {folder}"
@@ -658,14 +671,16 @@ def generate(
                     distance,
                     None if params["intrinsics"] is None else tuple(params["intrinsics"]),
                     folder,
+                    digest,
                 )
             )
     if folder is None:
         meshes.write_models(tmp / "models", objects)
     else:  # the user's files as they are: the dataset's frames and models_info are theirs
-        (tmp / "models").mkdir()
         for path in user_models.model_files(folder):
-            shutil.copyfile(path, tmp / "models" / path.name)
+            target = tmp / "models" / path.relative_to(folder)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, target)
     K = camera_matrix(tuple(params["image_size"]), params["intrinsics"])
     H, W = params["image_size"]
     camera = {
@@ -685,8 +700,10 @@ def generate(
     bar = tqdm.tqdm(total=len(jobs), desc=f"{label} images", unit="img", disable=not progress)
     if workers > 1:
         ctx = multiprocessing.get_context("spawn")
-        key = folder if folder is not None else preset
-        resting = {key: _resting_poses(preset, folder)} if params["poses"] == "resting" else {}
+        key = _resting_key(preset, folder, digest)
+        resting = (
+            {key: _resting_poses(preset, folder, digest)} if params["poses"] == "resting" else {}
+        )
         pool = concurrent.futures.ProcessPoolExecutor(
             workers, mp_context=ctx, initializer=_init_worker, initargs=(resting,)
         )

@@ -7,27 +7,34 @@ The folder is what a BOP dataset ships (and what a user exports from CAD or a sc
     models/classes.json            optional {"<obj_id>": name} (or beside models/; default
                                    obj_XXXXXX)
 
-Each PLY is rendered with its own colours: per-vertex colours, per-face colours, or a texture
-image (``comment TextureFile NAME`` in the PLY header, NAME beside the PLY, with per-vertex
-``texture_u`` / ``texture_v``), interpolated at every ray hit from the hit triangle's barycentric
-coordinates. A PLY without colours, or whose texture file is missing, renders in a uniform grey
-(warned about: the rotation of such an object is visible in its shape and shading only).
+Each PLY is rendered with its own colours: a texture image (``comment TextureFile NAME`` in the
+PLY header, NAME relative to the PLY, with per-vertex ``texture_u`` / ``texture_v`` or per-corner
+``texcoord``), else per-vertex colours, else per-face colours, interpolated at every ray hit from
+the hit triangle's barycentric coordinates (a texture bilinearly, repeating as OpenGL does). A PLY
+with none of them, or whose texture file is missing and that has no colours, renders in a uniform
+grey (warned about: the rotation of such an object is visible in its shape and shading only).
 
 The models keep their frames: poses of the generated dataset are those of the user's models, as
 the trained network's will be. The generator copies the folder's files into the dataset's
-``models/`` unchanged, so its models_info.json (diameters, symmetries) is the user's.
+``models/`` unchanged (texture files at their paths relative to the folder), so its
+models_info.json (diameters, symmetries) is the user's. For rendering, resting poses and shading
+the mesh's vertices are merged by position (a UV-mapped mesh has its vertices split along the
+texture seams, which would leave it open and shade the seams as creases) and vertices no face
+uses are dropped; the faces and the frame stay as they are.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import logging
 import pathlib
 
 import cv2
 import numpy as np
 import trimesh
+from trimesh.exchange.ply import load_ply
 
 from transpose_jax.data import bop, meshes
 from transpose_jax.data.io import DatasetError, PathLike
@@ -47,7 +54,7 @@ class MeshTexture:
       triangles: float64[F, 3, 3] the mesh's triangles (model frame, m).
       corner_colours: float32[F, 3, 3] sRGB in [0, 1] at each triangle corner, or None.
       corner_uv: float32[F, 3, 2] texture coordinates at each corner (OpenGL: v up), or None.
-      image: float32[h, w, 3] sRGB texture in [0, 1] (with ``corner_uv``), or None.
+      image: uint8[h, w, 3] sRGB texture (with ``corner_uv``), or None.
     """
 
     triangles: np.ndarray
@@ -66,17 +73,28 @@ class MeshTexture:
         bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, 1.0)
         bary /= bary.sum(axis=1, keepdims=True)
         if self.corner_uv is not None and self.image is not None:
-            uv = np.einsum("nk,nkj->nj", bary, self.corner_uv[tri]) % 1.0  # repeat, as GL does
-            h, w = self.image.shape[:2]
-            x = (uv[:, 0] * w - 0.5).astype(np.float32).reshape(-1, 1)
-            y = ((1.0 - uv[:, 1]) * h - 0.5).astype(np.float32).reshape(-1, 1)
-            srgb = cv2.remap(self.image, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-            srgb = srgb.reshape(-1, 3)
+            uv = np.einsum("nk,nkj->nj", bary, self.corner_uv[tri])
+            srgb = sample_texture(self.image, uv)
         elif self.corner_colours is not None:
             srgb = np.einsum("nk,nkj->nj", bary, self.corner_colours[tri])
         else:
             srgb = np.broadcast_to(np.asarray(GREY, np.float32), (len(tri), 3))
         return _look(np.asarray(srgb, np.float32), look)
+
+
+def sample_texture(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples float32[N, 3] in [0, 1] of ``image`` uint8[h, w, 3] at texture coordinates
+    uv [N, 2] (OpenGL: u right, v up, texel centres at (i + ½) / size, repeating beyond [0, 1])."""
+    h, w = image.shape[:2]
+    x = np.asarray(uv[:, 0], np.float64) * w - 0.5
+    y = (1.0 - np.asarray(uv[:, 1], np.float64)) * h - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0, y0 = x0.astype(np.int64) % w, y0.astype(np.int64) % h
+    x1, y1 = (x0 + 1) % w, (y0 + 1) % h
+    top = image[y0, x0] * (1.0 - fx) + image[y0, x1] * fx
+    bottom = image[y1, x0] * (1.0 - fx) + image[y1, x1] * fx
+    return ((top * (1.0 - fy) + bottom * fy) / 255.0).astype(np.float32)
 
 
 def _look(srgb: np.ndarray, look: meshes.InstanceLook) -> np.ndarray:
@@ -105,42 +123,58 @@ def texture_files(path: pathlib.Path) -> list[str]:
     return names
 
 
-def _texture(path: pathlib.Path, mesh: trimesh.Trimesh, triangles: np.ndarray) -> MeshTexture:
-    """The colours of the PLY ``path`` loaded as ``mesh`` (see the module docstring)."""
-    visual = mesh.visual
-    uv = getattr(visual, "uv", None)
-    names = texture_files(path)
-    if names and uv is not None and len(uv) == len(mesh.vertices):
+def _texture(path: pathlib.Path, faces: np.ndarray, triangles: np.ndarray) -> MeshTexture:
+    """The colours of the PLY ``path`` whose faces [F, 3] and triangles [F, 3, 3] (m) are given
+    (see the module docstring for the order in which a texture and colours are taken)."""
+    with open(path, "rb") as f:
+        raw = load_ply(f, skip_materials=True)  # the faces of models.load_mesh, in its order
+    count = len(np.asarray(raw["vertices"]))
+    uv = getattr(raw.get("visual"), "uv", None)
+    vertex_colours, face_colours = raw.get("vertex_colors"), raw.get("face_colors")
+    names, missing = texture_files(path), None
+    if names and uv is not None and len(uv) == count:
         image_path = path.parent / names[0]
         image = cv2.imread(str(image_path), cv2.IMREAD_COLOR) if image_path.is_file() else None
         if image is not None:
-            srgb = np.ascontiguousarray(image[:, :, ::-1], np.float32) / 255.0
-            corner_uv = np.asarray(uv, np.float32)[mesh.faces]
-            return MeshTexture(triangles, corner_uv=corner_uv, image=srgb)
+            corner_uv = np.asarray(uv, np.float32)[faces]
+            return MeshTexture(triangles, corner_uv=corner_uv, image=image[:, :, ::-1].copy())
+        missing = image_path
+    if vertex_colours is not None and len(vertex_colours) == count:
+        colours = _unit_colours(vertex_colours)[faces]
+        texture = MeshTexture(triangles, corner_colours=colours)
+        instead = "its vertex colours"
+    elif face_colours is not None and len(face_colours) == len(faces):
+        colours = _unit_colours(face_colours)
+        texture = MeshTexture(triangles, corner_colours=np.repeat(colours[:, None], 3, axis=1))
+        instead = "its face colours"
+    else:
+        texture, instead = MeshTexture(triangles), "uniform grey"
+    if missing is not None:
         log.warning(
-            "%s: its texture %s is missing or unreadable: the model renders in uniform grey",
-            path, image_path,
+            "%s: its texture %s is missing or unreadable: the model renders in %s",
+            path, missing, instead,
         )  # fmt: skip
-        return MeshTexture(triangles)
-    kind = getattr(visual, "kind", None)
-    if kind == "vertex":
-        colours = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
-        return MeshTexture(triangles, corner_colours=colours[mesh.faces])
-    if kind == "face":
-        colours = np.asarray(visual.face_colors, np.float32)[:, :3] / 255.0
-        return MeshTexture(triangles, corner_colours=np.repeat(colours[:, None], 3, axis=1))
-    log.warning(
-        "%s has no vertex colours, face colours or texture: the model renders in uniform grey "
-        "(its rotation then shows in its shape and shading only)",
-        path,
-    )
-    return MeshTexture(triangles)
+    elif texture.corner_colours is None:
+        log.warning(
+            "%s has no texture, vertex colours or face colours: the model renders in uniform grey "
+            "(its rotation then shows in its shape and shading only)",
+            path,
+        )
+    return texture
+
+
+def _unit_colours(colours: np.ndarray) -> np.ndarray:
+    """PLY colours [n, 3 or 4] (uint8, or floats in [0, 1]) as float32 RGB in [0, 1]."""
+    colours = np.asarray(colours)[:, :3]
+    if np.issubdtype(colours.dtype, np.integer):
+        return colours.astype(np.float32) / 255.0
+    return np.clip(colours.astype(np.float32), 0.0, 1.0)
 
 
 def model_files(models_dir: PathLike) -> list[pathlib.Path]:
     """The files of a models folder the generator reads and copies: models_info.json, an
     optional classes.json, every obj_XXXXXX.ply it lists and the texture files they name that
-    exist, in a fixed order."""
+    exist (relative to the PLY, which may be in a subfolder), in a fixed order."""
     models_dir = pathlib.Path(models_dir)
     info_path, info = bop.read_models_info(models_dir)
     files = [info_path]
@@ -151,19 +185,39 @@ def model_files(models_dir: PathLike) -> list[pathlib.Path]:
         if not ply.is_file():
             raise DatasetError(f"{ply}: model file not found (obj_id {o} of {info_path})")
         files.append(ply)
-        textures = (models_dir / name for name in texture_files(ply))
-        files.extend(p for p in textures if p.is_file() and p not in files)
+        for name in texture_files(ply):
+            texture = models_dir / name
+            if not texture.resolve().is_relative_to(models_dir.resolve()):
+                raise DatasetError(
+                    f"{ply}: its texture {name} lies outside {models_dir}; keep the textures "
+                    "in the models folder (the dataset copies that folder)"
+                )
+            if texture.is_file() and texture not in files:
+                files.append(texture)
     return files
 
 
 def digest(models_dir: PathLike) -> str:
-    """sha256 over the names and bytes of :func:`model_files` (hex): a generated dataset records
-    it, so that a changed model is not mistaken for the one it was rendered from."""
+    """sha256 (hex) over the class names (:func:`class_names`) and the paths relative to the
+    folder and bytes of :func:`model_files`: a generated dataset records it, so that changed
+    models or names are not mistaken for those it was rendered from, while a copy of the folder
+    (the dataset's own ``models/`` among them) digests the same."""
+    models_dir = pathlib.Path(models_dir)
     h = hashlib.sha256()
+    h.update(json.dumps(class_names(models_dir)).encode() + b"\0")
     for path in model_files(models_dir):
-        h.update(path.name.encode() + b"\0")
+        h.update(path.relative_to(models_dir).as_posix().encode() + b"\0")
         h.update(path.read_bytes())
     return h.hexdigest()
+
+
+def class_names(models_dir: PathLike) -> list[str]:
+    """The class names of a models folder, in obj-id order: from its classes.json, else from a
+    classes.json beside it (a dataset root's), else obj_XXXXXX."""
+    models_dir = pathlib.Path(models_dir)
+    _, info = bop.read_models_info(models_dir)
+    root = models_dir if (models_dir / "classes.json").is_file() else models_dir.parent
+    return bop.resolve_class_names(None, sorted(info), root)
 
 
 def load_models(models_dir: PathLike) -> tuple[meshes.ObjectModel, ...]:
@@ -187,8 +241,7 @@ def load_models(models_dir: PathLike) -> tuple[meshes.ObjectModel, ...]:
     if not info:
         raise DatasetError(f"{info_path}: lists no object")
     obj_ids = sorted(info)
-    names_root = models_dir if (models_dir / "classes.json").is_file() else models_dir.parent
-    names = bop.resolve_class_names(None, obj_ids, names_root)
+    names = class_names(models_dir)
     out = []
     for o, name in zip(obj_ids, names, strict=True):
         entry, where = info[o], f"obj_id {o}"
@@ -197,9 +250,10 @@ def load_models(models_dir: PathLike) -> tuple[meshes.ObjectModel, ...]:
         path = models_dir / f"obj_{o:06d}.ply"
         vertices, faces = load_mesh(path, scale=1e-3)
         bop.check_units(path, vertices, diameter_m, info_path)
-        mesh = trimesh.load(path, process=False, force="mesh", skip_materials=True)
         rendered = trimesh.Trimesh(np.asarray(vertices, np.float64), faces, process=False)
-        texture = _texture(path, mesh, np.asarray(rendered.triangles, np.float64))
+        texture = _texture(path, faces, np.asarray(rendered.triangles, np.float64))
+        rendered.merge_vertices()  # closes UV seams; keeps the faces and their order
+        rendered.remove_unreferenced_vertices()
         axes = [
             np.asarray(s["axis"], np.float64) / np.linalg.norm(s["axis"])
             for s in entry.get("symmetries_continuous") or ()
