@@ -4,6 +4,7 @@ import argparse
 import json
 import logging
 import pathlib
+import re
 import textwrap
 
 import pytest
@@ -559,3 +560,22 @@ def test_a_config_file_that_is_not_the_runs_own_is_named_key_by_key(tmp_path, ca
     assert caplog.text.count("differs from the run's") == 1
     assert "in 2 keys (saved -> used): data.image_size: (96, 96) -> (64, 64); data.resize_mode" \
         in caplog.text  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[1, 2]", "expected an object of config sections, got a list"),
+        ('{"model": null}', "config.model is None, expected a section"),
+        ('{"data": 5}', "config.data is 5, expected a section"),
+    ],
+)
+def test_a_damaged_run_config_is_a_config_error(tmp_path, text, message):
+    """bin/predict and bin/evaluate on a run whose config.json was damaged raised
+    AttributeError / TypeError / UnicodeDecodeError tracebacks instead of naming the file."""
+    (tmp_path / "config.json").write_text(text)
+    with pytest.raises(cfg.ConfigError, match=re.escape(message)):
+        cfg.load_run_config(tmp_path)
+    (tmp_path / "config.json").write_bytes(b"\xff\xfe\x00binary")
+    with pytest.raises(cfg.ConfigError, match="not valid JSON"):
+        cfg.load_run_config(tmp_path)

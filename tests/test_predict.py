@@ -4,6 +4,7 @@ import logging
 import pathlib
 import re
 
+import cv2
 import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
@@ -189,13 +190,30 @@ def test_empty_input_list_is_refused(tmp_path):
 
 
 def test_an_image_that_cannot_be_written_raises(tmp_path):
-    """cv2.imwrite's False return (full disk, no permission) was ignored: the overlay was lost."""
-    (tmp_path / "a_overlay.png").mkdir()  # imwrite cannot write over a folder
+    """cv2.imwrite's False return (full disk, no permission) was ignored: the overlay was lost.
+    The JSON is written last, so a failed picture leaves no JSON that looks finished."""
+    (tmp_path / "a_overlay.png").mkdir()  # no file can be written over a folder
     image = np.zeros((48, 64, 3), np.uint8)
     info = dict(bbox_min=[[-0.02] * 3], bbox_max=[[0.02] * 3])
-    with pytest.raises(OSError, match=r"a_overlay\.png: "):
+    with pytest.raises(OSError, match=r"a_overlay\.png: cannot write the image"):
         predict._write(tmp_path, "a", image, K, [], np.ones((12, 16)), info, "")
-    assert (tmp_path / "a.json").is_file()
+    assert not (tmp_path / "a.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_overlay.png"]  # no temporary left
+
+
+def test_depths_beyond_the_png_range_are_counted_and_warned(tmp_path, caplog):
+    """_depth_mm.png (uint16 mm) clipped depths beyond 65.535 m without a word (KITTI's 80 m)."""
+    import json
+
+    image = np.zeros((48, 64, 3), np.uint8)
+    depth = np.full((48, 64), 10.0)
+    depth[:2] = 70.0
+    with caplog.at_level(logging.WARNING):
+        predict._write(tmp_path, "a", image, K, [], depth, {}, "", networks=("depth",))
+    assert "a: 128 depth pixels beyond 65.535 m saturate a_depth_mm.png" in caplog.text
+    assert json.loads((tmp_path / "a.json").read_text())["depth_mm_saturated"] == 128
+    mm = cv2.imread(str(tmp_path / "a_depth_mm.png"), cv2.IMREAD_UNCHANGED)
+    assert mm[0, 0] == 65535 and mm[10, 0] == 10000
 
 
 def test_out_pointing_at_a_file_is_refused(tmp_path, capsys):
@@ -254,7 +272,7 @@ def test_written_json_is_strict_json_without_nan(tmp_path):
     assert all(np.isfinite(d["t1"]).all() for d in record["detections"][:2])
 
 
-@pytest.mark.parametrize("key", ["t2", "depth", "scores"])
+@pytest.mark.parametrize("key", ["t2", "depth", "scores", "boxes", "quaternion"])
 def test_a_non_finite_prediction_is_refused_not_written(key):
     """NaN in a pose or the depth map was written to the JSON and the pictures, exit status 0
     (bin/evaluate stops on it); bin/predict now stops naming what is not finite."""
@@ -489,9 +507,10 @@ def test_each_image_takes_its_own_camera_file_from_a_folder(tmp_path, monkeypatc
               "b.png": np.full((40, 60, 3), 90, np.uint8)}  # fmt: skip
     (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
     code, out = _cli(tmp_path, monkeypatch, images, tmp_path / "cam.json", "one")
-    assert code == 2
+    assert code == 1  # the image of the other size is named and skipped, the first predicted
     err = capsys.readouterr().err
     assert "cam.json: one camera matrix for images of two sizes (a.png 64x48, b.png 60x40)" in err
+    assert (out / "a.json").is_file() and not (out / "b.json").exists()
     calib = tmp_path / "calib"
     calib.mkdir()
     (calib / "a.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
@@ -624,7 +643,7 @@ def test_an_unreadable_image_of_a_folder_is_named_and_the_others_predicted(
     assert code == 1
     err = capsys.readouterr().err
     assert "a.png: cannot decode the image" in err and "; skipped" in err, err
-    assert "1 of 2 images could not be read and have no outputs: a.png" in err
+    assert "1 of 2 images were skipped and have no outputs: a.png" in err
     assert (out / "b.json").is_file() and not (out / "a.json").exists()
 
 
@@ -751,3 +770,167 @@ def test_the_virtual_camera_needs_the_runs_camera_file(tmp_path):
     with pytest.raises(ValueError, match=r"camera.json holds a skewed camera \(K\[0\]\[1\] = "
                                          r"0.5\); a virtual camera needs zero skew"):  # fmt: skip
         predict.Predictor(config, tmp_path, virtual_camera=True)
+
+
+def _huge_png() -> bytes:
+    """A 60-byte PNG whose header declares 50,000 x 50,000 pixels: cv2.imdecode raises."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = zlib.crc32(kind + data) & 0xFFFFFFFF
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+
+    header = struct.pack(">IIBBBBB", 50_000, 50_000, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
+            + chunk(b"IDAT", zlib.compress(b"\0" * 100)) + chunk(b"IEND", b""))  # fmt: skip
+
+
+def test_images_opencv_refuses_or_that_are_no_files_are_skipped_by_name(
+    tmp_path, monkeypatch, capsys, caplog
+):
+    """A PNG past OpenCV's pixel limit raised cv2.error out of the run (a traceback, the later
+    images lost); a broken link, a pipe, a folder or a hidden file named as an image vanished
+    from the run without a word. Now the unreadable are named and skipped (exit 1), the folders
+    and hidden entries counted in the log."""
+    import os
+
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "b.png").write_bytes(_huge_png())
+    (tmp_path / "in" / "c.png").symlink_to(tmp_path / "gone.png")
+    os.mkfifo(tmp_path / "in" / "d.png")
+    (tmp_path / "in" / "e.png").mkdir()
+    (tmp_path / "in" / ".f.png").write_bytes(b"")
+    images = {
+        "a.png": np.full((48, 64, 3), 90, np.uint8),
+        "g.png": np.full((48, 64, 3), 9, np.uint8),
+    }
+    with caplog.at_level(logging.INFO):
+        code, out = _cli(tmp_path, monkeypatch, images, tmp_path / "cam.json", "out")
+    assert code == 1
+    err = capsys.readouterr().err + caplog.text
+    assert "b.png: cannot decode the image (OpenCV: " in err
+    assert "OPENCV_IO_MAX_IMAGE_PIXELS raises that limit; skipped" in err
+    assert "c.png: a broken link, no image file behind it; skipped" in err
+    assert "d.png: not a regular file (a folder, a pipe?), no image; skipped" in err
+    assert "1 hidden entries and 1 folders skipped" in err
+    assert "3 of 5 images were skipped and have no outputs: b.png, c.png, d.png" in err
+    assert sorted(p.name for p in out.glob("*.json")) == ["a.json", "g.json"]
+
+
+def test_a_camera_file_that_does_not_read_stops_the_run_before_it_writes(
+    tmp_path, monkeypatch, capsys
+):
+    """A per-image camera file without cy was found when the loop reached its image, after the
+    images before it were written (and a rerun then refused their outputs); the --out folder was
+    created for a command refused at once."""
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    (calib / "a.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    (calib / "b.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5}')
+    images = {
+        "a.png": np.full((48, 64, 3), 90, np.uint8),
+        "b.png": np.full((48, 64, 3), 9, np.uint8),
+    }
+    code, _ = _cli(tmp_path, monkeypatch, images, calib, "deep/out")
+    assert code == 2
+    assert "b.json" in capsys.readouterr().err
+    assert not (tmp_path / "deep").exists()
+
+
+def test_overwrite_removes_an_images_earlier_outputs(tmp_path, monkeypatch, capsys):
+    """--overwrite after an image had become unreadable left the earlier run's outputs of it
+    beside the new run's, as if predicted."""
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    images = {
+        "a.png": np.full((48, 64, 3), 90, np.uint8),
+        "b.png": np.full((48, 64, 3), 9, np.uint8),
+    }
+    code, out = _cli(tmp_path, monkeypatch, images, tmp_path / "cam.json", "out")
+    assert code == 0 and len(list(out.iterdir())) == 8
+    (tmp_path / "in" / "b.png").write_bytes(b"\x89PNG\r\n\x1a\n cut short")
+    code, out = _cli(tmp_path, monkeypatch, {}, tmp_path / "cam.json", "out", "--overwrite")
+    assert code == 1
+    assert sorted(p.name for p in out.iterdir()) == [
+        "a.json", "a_depth.png", "a_depth_mm.png", "a_overlay.png"
+    ]  # fmt: skip
+
+
+def test_ctrl_c_stops_after_whole_outputs(tmp_path, monkeypatch, capsys):
+    """Ctrl-C was a KeyboardInterrupt traceback, possibly over a half-written picture; now the
+    run stops naming what it wrote (exit 130), every file it leaves whole."""
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    stand_in = _stand_in_predictor()
+    calls = []
+
+    def interrupted(image, K):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return PREDICTOR.__call__(stand_in, image, K)
+
+    class Interrupted:
+        def __getattr__(self, name):
+            return getattr(stand_in, name)
+
+        __call__ = staticmethod(interrupted)
+
+    monkeypatch.setattr(predict, "Predictor", lambda *a, **k: Interrupted())
+    (tmp_path / "in").mkdir()
+    for name in ("a.png", "b.png", "c.png"):
+        cv2.imwrite(str(tmp_path / "in" / name), np.full((48, 64, 3), 90, np.uint8))
+    argv = ["--config", str(pathlib.Path(__file__).parents[1] / "configs" / "tiny.py"),
+            "--workdir", str(tmp_path / "run"), "--input", str(tmp_path / "in"),
+            "--intrinsics", str(tmp_path / "cam.json"), "--out", str(tmp_path / "out"),
+            "--score-threshold", "0"]  # fmt: skip
+    assert predict.main(argv) == 130
+    err = capsys.readouterr().err
+    assert "interrupted: 1 of 3 images predicted, their outputs written whole" in err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "a.json", "a_depth.png", "a_depth_mm.png", "a_overlay.png"
+    ]  # fmt: skip
+
+
+def test_a_video_without_frames_is_an_error_and_leaves_no_file(tmp_path, monkeypatch):
+    """A source that opens but delivers no frame (a busy camera) printed '0 frames' and exit 0
+    with no overlay.mp4 written."""
+    import argparse
+    import json
+
+    class NoFrames:
+        def __init__(self, source):
+            pass
+
+        def isOpened(self):
+            return True
+
+        def read(self):
+            return False, None
+
+        def get(self, prop):
+            return 0.0
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(predict.cv2, "VideoCapture", NoFrames)
+    (tmp_path / "cam.json").write_text(json.dumps(dict(fx=80.0, fy=80.0, cx=31.5, cy=23.5)))
+    args = argparse.Namespace(video="0", intrinsics=str(tmp_path / "cam.json"), max_frames=0)
+    with pytest.raises(ValueError, match="--video 0: no frame could be read"):
+        predict._run_video(args, _stand_in_predictor(), tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cam.json"]
+
+
+def test_a_camera_folder_spelled_another_way_than_the_input_folder(tmp_path, monkeypatch):
+    """A YCB-Video folder given as --input 0049 and --intrinsics /abs/.../0049 counted the image
+    itself as a second camera file of it ('2 camera files for 000001-color.png')."""
+    (tmp_path / "0049").mkdir()
+    image = tmp_path / "0049" / "000001-color.png"
+    cv2.imwrite(str(image), np.zeros((4, 4, 3), np.uint8))
+    (tmp_path / "0049" / "000001-meta.mat").write_bytes(b"")
+    monkeypatch.chdir(tmp_path)
+    found = predict.intrinsics_file(
+        (tmp_path / "0049").absolute(), pathlib.Path("0049") / image.name
+    )
+    assert found.name == "000001-meta.mat"

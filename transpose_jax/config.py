@@ -255,8 +255,12 @@ def load_run_config(
         raise ConfigError(f"{path} not found: pass --config, or a --workdir that training wrote")
     try:
         saved = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(saved, dict):
+        raise ConfigError(
+            f"{path}: expected an object of config sections, got a {type(saved).__name__}"
+        )
     config = default_config()
     _lay_over(config, saved, path, "")
     if "textures" not in saved.get("data", {}):
@@ -691,7 +695,11 @@ def _lay_over(node: ml_collections.ConfigDict, saved: dict, path: pathlib.Path, 
         if key not in node:
             raise ConfigError(f"{path}: config.{where}{key} is not a key of this version")
         current = node[key]
-        if isinstance(current, ml_collections.ConfigDict) and isinstance(value, dict) and current:
+        if isinstance(current, ml_collections.ConfigDict) and current:
+            if not isinstance(value, dict):
+                raise ConfigError(
+                    f"{path}: config.{where}{key} is {value!r}, expected a section (an object)"
+                )
             _lay_over(current, value, path, f"{where}{key}.")
             continue
         if isinstance(current, tuple) and isinstance(value, list):

@@ -30,6 +30,7 @@ two sizes is refused. Outputs that exist already are refused unless ``--overwrit
 from __future__ import annotations
 
 import argparse
+import functools
 import glob
 import json
 import logging
@@ -46,6 +47,7 @@ import numpy as np
 
 from transpose_jax import boxes as box_ops
 from transpose_jax import geometry, refine
+from transpose_jax.atomic import write_atomic
 from transpose_jax.intrinsics import FORMATS, IntrinsicsError, load_intrinsics
 from transpose_jax.overlay import colour_depth, draw_overlay
 from transpose_jax.run_files import (
@@ -308,7 +310,7 @@ class Predictor:
             that is no camera matrix (a transposed one, a 9-vector).
           ValueError: with ``virtual_camera``, a skewed K (the warp scales the axes alone).
           NonFinitePredictionError: (:mod:`transpose_jax.evaluate`) a score, the depth map, or
-            a kept detection's R, t, t2 or valid t1 holds NaN or inf.
+            a kept detection's box, R, quaternion, t, t2 or valid t1 holds NaN or inf.
         """
         from transpose_jax.data import io, pipeline
         from transpose_jax.evaluate import NonFinitePredictionError
@@ -331,7 +333,11 @@ class Predictor:
         if "depth" in out and not np.isfinite(out["depth"]).all():
             bad.append(f"depth at {int((~np.isfinite(out['depth'][0])).sum())} pixels")
         for q in range(keep):
-            keys = [k for k in ("R", "t", "t2") if not np.isfinite(out[k][0, q]).all()]
+            keys = [
+                k
+                for k in ("boxes", "R", "quaternion", "t", "t2")
+                if k in out and not np.isfinite(out[k][0, q]).all()
+            ]
             if out["t1_valid"][0, q] and not np.isfinite(out["t1"][0, q]).all():
                 keys.append("t1")
             if keys:
@@ -432,7 +438,13 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
     pattern = not path.exists() and any(c in spec for c in "*?[")
     if pattern or path.is_dir():
         found = [pathlib.Path(p) for p in (glob.glob(spec) if pattern else path.iterdir())]
-        found = [p for p in found if p.is_file() and not p.name.startswith(".")]
+        hidden = [p for p in found if p.name.startswith(".")]
+        folders = [p for p in found if p.is_dir() and p not in hidden]
+        if hidden or folders:
+            log.info("--input %s: %d hidden entries and %d folders skipped", spec, len(hidden),
+                     len(folders))  # fmt: skip
+        # a broken link or a pipe named as an image stays in: it is named and skipped, exit 1
+        found = [p for p in found if p not in hidden and p not in folders]
         images = sorted(p for p in found if p.suffix.lower() in IMAGE_SUFFIXES)
         others = sorted({p.suffix.lower() or "(none)" for p in found} - set(IMAGE_SUFFIXES))
         if others:
@@ -552,7 +564,9 @@ def intrinsics_file(spec: str | pathlib.Path, image: pathlib.Path) -> pathlib.Pa
     if not spec.is_dir():
         return spec
     stems = {image.stem, image.stem.removesuffix("-color") + "-meta"}
-    found = sorted(p for p in spec.iterdir() if p.is_file() and p.stem in stems and p != image)
+    folder = spec.resolve()
+    by_stem = _files_by_stem(folder, folder.stat().st_mtime_ns)
+    found = sorted(p for s in stems for p in by_stem.get(s, ()) if p != image.resolve())
     if len(found) != 1:
         what = "no camera file" if not found else f"{len(found)} camera files"
         raise IntrinsicsError(
@@ -560,6 +574,18 @@ def intrinsics_file(spec: str | pathlib.Path, image: pathlib.Path) -> pathlib.Pa
             f"searched for {' or '.join(sorted(s + '.*' for s in stems))})"
         )
     return found[0]
+
+
+@functools.lru_cache(maxsize=8)
+def _files_by_stem(folder: pathlib.Path, mtime_ns: int) -> dict[str, list[pathlib.Path]]:
+    """The files of ``folder`` (resolved) by stem, listed once while the folder's modification
+    time ``mtime_ns`` stays (a file added or removed changes it): a folder of per-image camera
+    files is searched for every image."""
+    out: dict[str, list[pathlib.Path]] = {}
+    for p in folder.iterdir():
+        if p.is_file():
+            out.setdefault(p.stem, []).append(p.resolve())
+    return out
 
 
 def _check_scene_camera(inputs: Sequence[pathlib.Path], intrinsics: pathlib.Path) -> None:
@@ -645,45 +671,47 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _imwrite(path: pathlib.Path, rgb: np.ndarray) -> None:
-    """Write a uint8 RGB image; cv2.imwrite's False (a full disk, no permission) raises.
+def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
+    """Write ``image`` (uint8 BGR or uint16 grey) as a PNG whole or not at all (encoded, then
+    :func:`transpose_jax.atomic.write_atomic`): a full disk or Ctrl-C leaves no truncated file.
 
     Raises:
       OSError: naming ``path``.
     """
     try:
-        ok = cv2.imwrite(str(path), rgb[..., ::-1])
+        ok, data = cv2.imencode(".png", image)
     except cv2.error as e:
-        raise OSError(f"{path}: cannot write the image ({e})") from None
+        raise OSError(f"{path}: cannot encode the image ({e})") from None
     if not ok:
-        raise OSError(f"{path}: cv2.imwrite failed (disk full, no permission, or not a file?)")
+        raise OSError(f"{path}: cannot encode the image")
+    try:
+        write_atomic(path, data.tobytes())
+    except OSError as e:
+        raise OSError(f"{path}: cannot write the image ({e.strerror or e})") from None
 
 
-def _write_depth_mm(path: pathlib.Path, depth: np.ndarray) -> None:
-    """``depth`` [H, W] (m, 0 = none) as a uint16 PNG of millimetres (BOP, ``depth_scale`` 1),
-    rounded; depths beyond 65.535 m saturate.
-
-    Raises:
-      OSError: naming ``path``.
-    """
-    mm = np.clip(np.rint(np.asarray(depth, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
-    if not cv2.imwrite(str(path), mm):
-        raise OSError(f"{path}: cv2.imwrite failed (disk full, no permission, or not a file?)")
+def depth_mm(depth: np.ndarray) -> tuple[np.ndarray, int]:
+    """``depth`` [H, W] (m, 0 = none) as uint16 millimetres (BOP, ``depth_scale`` 1), rounded,
+    and the number of pixels beyond 65.535 m, which saturate at 65535."""
+    mm = np.rint(np.asarray(depth, np.float64) * 1000.0)
+    return np.clip(mm, 0, 65535).astype(np.uint16), int((mm > 65535).sum())
 
 
 def _write(
     out_dir: pathlib.Path, name: str, image, K, dets, depth, info, note, score_threshold=None,
     networks: Sequence[str] = ("detector", "depth"), checkpoint: Mapping[str, Any] | None = None,
 ) -> None:  # fmt: skip
-    """Write ``<name>.json``, ``<name>_overlay.png``, ``<name>_depth.png`` (colour-mapped) and
-    ``<name>_depth_mm.png`` (millimetres) into ``out_dir``: the overlay only with a detector, the
+    """Write ``<name>_overlay.png``, ``<name>_depth.png`` (colour-mapped),
+    ``<name>_depth_mm.png`` (millimetres) and, last, ``<name>.json`` into ``out_dir``, each whole
+    or not at all (a JSON there marks the image done): the overlay only with a detector, the
     depth pictures only with a depth network (``networks``, which the JSON names); the JSON
-    records the ``score_threshold`` its detections passed and the ``checkpoint`` (step, whose
-    parameters) that predicted them, where given.
+    records the ``score_threshold`` its detections passed, the ``checkpoint`` (step, whose
+    parameters) that predicted them, where given, and ``depth_mm_saturated``, the pixels of the
+    depth beyond the PNG's 65.535 m (warned about), where any.
 
     Raises:
       OSError: a file that cannot be written, naming it.
-      ValueError: a NaN or inf in ``dets`` (naming the JSON file, which is not written).
+      ValueError: a NaN or inf in ``dets`` (naming the JSON file; nothing is written).
     """
     record = dict(image=name, K=np.asarray(K).tolist(), networks=list(networks), detections=dets)
     if score_threshold is not None:
@@ -692,26 +720,35 @@ def _write(
         record["checkpoint"] = dict(checkpoint)
     if note:
         record["note"] = note
+    mm, saturated = depth_mm(depth) if "depth" in networks else (None, 0)
+    if saturated:
+        record["depth_mm_saturated"] = saturated
+        log.warning("%s: %d depth pixels beyond 65.535 m saturate %s_depth_mm.png (its uint16 "
+                    "millimetres)", name, saturated, name)  # fmt: skip
     try:  # NaN is no JSON (the Predictor refuses non-finite predictions before this)
         text = json.dumps(record, indent=1, allow_nan=False)
     except ValueError as e:
         raise ValueError(f"{out_dir / f'{name}.json'}: not written, {e}") from None
-    (out_dir / f"{name}.json").write_text(text)
     if "detector" in networks:
-        _imwrite(out_dir / f"{name}_overlay.png", draw_overlay(image, dets, K, info))
+        _write_png(out_dir / f"{name}_overlay.png", draw_overlay(image, dets, K, info)[..., ::-1])
     if "depth" in networks:
-        _imwrite(out_dir / f"{name}_depth.png", colour_depth(depth))
-        _write_depth_mm(out_dir / f"{name}_depth_mm.png", depth)
+        _write_png(out_dir / f"{name}_depth.png", colour_depth(depth)[..., ::-1])
+        _write_png(out_dir / f"{name}_depth_mm.png", mm)
+    try:
+        write_atomic(out_dir / f"{name}.json", text)
+    except OSError as e:
+        path = out_dir / f"{name}.json"
+        raise OSError(f"{path}: cannot be written ({e.strerror or e})") from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``bin/predict``: predict every input image or video frame and write its JSON, overlay and
     depth picture; the exit code (0; 1 for a non-finite prediction, naming the image, or for
-    input images that cannot be decoded, each named and skipped while the others are predicted;
+    input images that cannot be decoded or whose camera does not fit them, each named and
+    skipped while the others are predicted; 130 when interrupted, every output written whole;
     or 2 with a one-line error naming the flag or file)."""
     from transpose_jax import config as config_lib
     from transpose_jax import logs
-    from transpose_jax.data.io import EXIF_ORIENTATIONS, DatasetError, exif_orientation, read_rgb
     from transpose_jax.evaluate import NonFinitePredictionError
 
     parser = build_parser()
@@ -731,73 +768,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.video and intrinsics.is_dir():
         parser.error(f"--intrinsics {args.intrinsics}: a folder; --video needs one camera file")
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        parser.error(f"--out {args.out}: cannot create the output folder ({e})")
-    try:
         inputs = list_inputs(args.input) if args.input else []
         names = output_names(inputs)
         _check_outputs(inputs, names, out_dir, video=bool(args.video), overwrite=args.overwrite)
         cameras = {path: intrinsics_file(intrinsics, path) for path in inputs}
         for path, camera in cameras.items():
             _check_scene_camera([path], camera)
+            # the camera file's fields now, before the run loads (its size needs the image)
+            load_intrinsics(camera, _image_id(path))
+        try:  # after the inputs are checked: a refused command leaves no folder behind
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OSError(f"--out {args.out}: cannot create the output folder ({e})") from None
         predictor = Predictor(config, args.workdir, score_threshold=args.score_threshold,
                               step=args.step, virtual_camera=args.virtual_camera)  # fmt: skip
         if args.input:
-            sizes: dict[pathlib.Path, tuple[pathlib.Path, tuple[int, int]]] = {}
-            unreadable: list[str] = []
-            for path, name in zip(inputs, names, strict=True):
-                try:
-                    image = read_rgb(path)
-                except DatasetError as e:  # one damaged file of a folder: the others go on
-                    log.error("%s; skipped", e)
-                    unreadable.append(path.name)
-                    continue
-                turn = exif_orientation(path)
-                if turn != 1:  # a phone's portrait photo: its K is the sensor's, as stored
-                    log.warning(
-                        "%s: EXIF orientation %d (a viewer shows it %s); predicted as stored, "
-                        "unturned, so --intrinsics must be the camera's for the stored pixels "
-                        "and the outputs show them unturned",
-                        path.name, turn, EXIF_ORIENTATIONS[turn],
-                    )  # fmt: skip
-                camera = cameras[path]
-                first, hw = sizes.setdefault(camera, (path, image.shape[:2]))
-                if hw != image.shape[:2] and camera.name != "scene_camera.json":
-                    raise IntrinsicsError(
-                        f"--intrinsics {camera}: one camera matrix for images of two sizes "
-                        f"({first.name} {hw[1]}x{hw[0]}, {path.name} "
-                        f"{image.shape[1]}x{image.shape[0]}); give each image its own, "
-                        "--intrinsics a folder of files named as the images"
-                    )
-                K = load_intrinsics(camera, _image_id(path), image.shape[:2])
-                note = _resize_note(image.shape[:2], predictor.image_size, predictor.resize_mode)
-                try:
-                    dets, depth = predictor(image, K)
-                except NonFinitePredictionError as e:
-                    raise NonFinitePredictionError(f"{path}: {e}") from None
-                except ValueError as e:  # a skewed camera under --virtual-camera
-                    raise ValueError(f"{path} (--intrinsics {camera}): {e}") from None
-                if predictor.virtual_camera:
-                    note = _virtual_note(predictor)
-                _write(
-                    out_dir, name, image, K, dets, depth, predictor.info, note,
-                    predictor.score_threshold, predictor.networks,
-                    predictor.checkpoint._asdict(),
-                )  # fmt: skip
-                if "detector" not in predictor.networks:
-                    log.info("%s: depth written%s", path.name, f" ({note})" if note else "")
-                    continue
-                hint = "" if dets else (f" scoring ≥ --score-threshold {args.score_threshold} "
-                                        f"(the best query scored {predictor.best_score:.3f}; a "
-                                        "lower threshold shows the weaker ones)")  # fmt: skip
-                log.info("%s: %d detections%s%s", path.name, len(dets), hint,
-                         f" ({note})" if note else "")  # fmt: skip
-            if unreadable:
-                log.error("%d of %d images could not be read and have no outputs: %s",
-                          len(unreadable), len(inputs), ", ".join(unreadable[:10]))  # fmt: skip
-                return 1
-            return 0
+            return _predict_images(args, predictor, inputs, names, cameras, out_dir)
         if "detector" not in predictor.networks:
             raise ValueError(
                 f"--video {args.video}: a run of the depth network alone "
@@ -811,6 +797,97 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("%s", e)
         return 1
     return 2
+
+
+def _predict_images(
+    args: argparse.Namespace,
+    predictor: Predictor,
+    inputs: Sequence[pathlib.Path],
+    names: Sequence[str],
+    cameras: Mapping[pathlib.Path, pathlib.Path],
+    out_dir: pathlib.Path,
+) -> int:
+    """Predict and write every input image (``bin/predict --input``); an image that cannot be
+    read, whose camera does not fit it (another size than the camera file's or the first image
+    of a one-file camera, a skewed camera under ``--virtual-camera``) is named and skipped, and
+    the others are predicted. Under ``--overwrite`` an image's earlier outputs are removed first,
+    so none is left from another run. Ctrl-C stops after the image being written, whole.
+
+    Returns:
+      0; 1 when an image was skipped (each named in the log); 130 when interrupted.
+    Raises:
+      NonFinitePredictionError: naming the image (the model, not the image, is at fault).
+      OSError: an output that cannot be written, naming it.
+    """
+    from transpose_jax.data.io import EXIF_ORIENTATIONS, DatasetError, exif_orientation, read_rgb
+    from transpose_jax.evaluate import NonFinitePredictionError
+
+    sizes: dict[pathlib.Path, tuple[pathlib.Path, tuple[int, int]]] = {}
+    skipped: list[str] = []
+    done = 0
+    try:
+        for path, name in zip(inputs, names, strict=True):
+            if args.overwrite:  # no file of an earlier run stays beside this run's
+                for suffix in OUTPUT_SUFFIXES:
+                    (out_dir / f"{name}{suffix}").unlink(missing_ok=True)
+            camera = cameras[path]
+            try:
+                image = read_rgb(path)
+                first, hw = sizes.setdefault(camera, (path, image.shape[:2]))
+                if hw != image.shape[:2] and camera.name != "scene_camera.json":
+                    raise IntrinsicsError(
+                        f"--intrinsics {camera}: one camera matrix for images of two sizes "
+                        f"({first.name} {hw[1]}x{hw[0]}, {path.name} "
+                        f"{image.shape[1]}x{image.shape[0]}); give each image its own, "
+                        "--intrinsics a folder of files named as the images"
+                    )
+                K = load_intrinsics(camera, _image_id(path), image.shape[:2])
+            except (DatasetError, IntrinsicsError) as e:  # this image only
+                log.error("%s; skipped", e)
+                skipped.append(path.name)
+                continue
+            turn = exif_orientation(path)
+            if turn != 1:  # a phone's portrait photo: its K is the sensor's, as stored
+                log.warning(
+                    "%s: EXIF orientation %d (a viewer shows it %s); predicted as stored, "
+                    "unturned, so --intrinsics must be the camera's for the stored pixels "
+                    "and the outputs show them unturned",
+                    path.name, turn, EXIF_ORIENTATIONS[turn],
+                )  # fmt: skip
+            note = _resize_note(image.shape[:2], predictor.image_size, predictor.resize_mode)
+            try:
+                dets, depth = predictor(image, K)
+            except NonFinitePredictionError as e:
+                raise NonFinitePredictionError(f"{path}: {e}") from None
+            except ValueError as e:  # a skewed camera under --virtual-camera: this image only
+                log.error("%s (--intrinsics %s): %s; skipped", path, camera, e)
+                skipped.append(path.name)
+                continue
+            if predictor.virtual_camera:
+                note = _virtual_note(predictor)
+            _write(
+                out_dir, name, image, K, dets, depth, predictor.info, note,
+                predictor.score_threshold, predictor.networks, predictor.checkpoint._asdict(),
+            )  # fmt: skip
+            done += 1
+            if "detector" not in predictor.networks:
+                log.info("%s: depth written%s", path.name, f" ({note})" if note else "")
+                continue
+            hint = "" if dets else (f" scoring ≥ --score-threshold {args.score_threshold} "
+                                    f"(the best query scored {predictor.best_score:.3f}; a "
+                                    "lower threshold shows the weaker ones)")  # fmt: skip
+            log.info("%s: %d detections%s%s", path.name, len(dets), hint,
+                     f" ({note})" if note else "")  # fmt: skip
+    except KeyboardInterrupt:
+        log.error("interrupted: %d of %d images predicted, their outputs written whole; "
+                  "rerun with --overwrite (or another --out) for the rest",
+                  done, len(inputs))  # fmt: skip
+        return 130
+    if skipped:
+        log.error("%d of %d images were skipped and have no outputs: %s",
+                  len(skipped), len(inputs), ", ".join(skipped[:10]))  # fmt: skip
+        return 1
+    return 0
 
 
 def _virtual_note(predictor: Predictor) -> str:
@@ -855,6 +932,9 @@ def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.
     if not cap.isOpened():
         raise ValueError(f"--video {args.video}: cannot be opened")
     K, writer, frames, start = None, None, 0, time.perf_counter()
+    target = out_dir / "overlay.mp4"
+    partial = out_dir / ".overlay.partial.mp4"  # renamed to overlay.mp4 once the video is whole
+    finished = False
     try:
         while args.max_frames <= 0 or frames < args.max_frames:
             ok, bgr = cap.read()
@@ -875,10 +955,10 @@ def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.
                 rate = cap.get(cv2.CAP_PROP_FPS)  # 0 (or NaN) where unknown, as cameras give
                 rate = rate if np.isfinite(rate) and rate > 0 else 30.0
                 writer = cv2.VideoWriter(
-                    str(out_dir / "overlay.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), rate, (w, h)
+                    str(partial), cv2.VideoWriter_fourcc(*"mp4v"), rate, (w, h)
                 )
                 if not writer.isOpened():
-                    raise OSError(f"{out_dir / 'overlay.mp4'}: cannot be opened for writing")
+                    raise OSError(f"{target}: cannot be opened for writing")
             writer.write(overlay[..., ::-1])
             frames += 1
             if frames == 1:
@@ -890,10 +970,21 @@ def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.
                     len(dets),
                     (frames - 1) / (time.perf_counter() - start),
                 )
+        finished = True
+    except KeyboardInterrupt:  # the frames so far make a whole video
+        log.warning("interrupted after %d frames: %s holds them", frames, target)
+        finished = True
     finally:
         cap.release()
         if writer is not None:
             writer.release()
+        if finished and frames:
+            os.replace(partial, target)
+        else:  # a failed frame, or none: no half-written video is left
+            partial.unlink(missing_ok=True)
+    if not frames:
+        raise ValueError(f"--video {args.video}: no frame could be read (a busy camera, an empty "
+                         "or unsupported video?)")  # fmt: skip
     fps = (frames - 1) / max(time.perf_counter() - start, 1e-9) if frames > 1 else 0.0
-    print(f"{frames} frames, {fps:.1f} FPS (after the first frame) -> {out_dir / 'overlay.mp4'}")
+    print(f"{frames} frames, {fps:.1f} FPS (after the first frame) -> {target}")
     return 0

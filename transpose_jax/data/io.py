@@ -34,14 +34,27 @@ def _decode(path: PathLike, flags: int, what: str, *, lossless: bool = False) ->
     moves a label's or mask's values at every edge."""
     path = pathlib.Path(path)
     if not path.is_file():
+        if path.is_symlink() and not path.exists():
+            raise DatasetError(f"{path}: a broken link, no {what} file behind it")
+        if path.exists():
+            raise DatasetError(f"{path}: not a regular file (a folder, a pipe?), no {what}")
         raise DatasetError(f"{path}: {what} file not found")
-    data = np.fromfile(path, dtype=np.uint8)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as e:  # no permission, an I/O error
+        raise DatasetError(f"{path}: cannot read the {what} ({e})") from None
     if lossless and data[:3].tobytes() == b"\xff\xd8\xff":
         raise DatasetError(
             f"{path}: the {what} is a JPEG: its lossy compression changes the values at every "
             "edge; store labels and masks as PNG"
         )
-    image = cv2.imdecode(data, flags) if data.size else None
+    try:
+        image = cv2.imdecode(data, flags) if data.size else None
+    except cv2.error as e:  # a damaged header, or one past OpenCV's pixel limit
+        hint = ""
+        if "CV_IO_MAX_IMAGE_PIXELS" in str(e):
+            hint = "; the environment variable OPENCV_IO_MAX_IMAGE_PIXELS raises that limit"
+        raise DatasetError(f"{path}: cannot decode the {what} (OpenCV: {e.err}){hint}") from None
     if image is None:
         raise DatasetError(f"{path}: cannot decode the {what} (corrupt or not an image)")
     return image
