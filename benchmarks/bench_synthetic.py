@@ -115,6 +115,7 @@ def _time_frames(size, count, root: pathlib.Path) -> _Clock:
             textures="model",
             poses="resting",
             cues="none",
+            distance=synthetic.PRESET_DISTANCE["fruit"],
         )
         for i in range(count + 1)
     ]
