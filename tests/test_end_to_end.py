@@ -74,6 +74,10 @@ def test_evaluation_writes_tables_plots_and_results(run, caplog):
         results = evaluate.evaluate(config, workdir, split="test")
     out = workdir / "eval_test"
     saved = json.loads((out / "results.json").read_text())
+    # the refined tables say which fusion weights they are of
+    assert re.fullmatch(r"calibration\.json \(fitted at step \d+\)", saved["refinement"]["source"])
+    assert len(saved["refinement"]["w1"]) == len(saved["refinement"]["depth_offset"]) == 5
+    assert "; refinement: calibration.json (fitted at step" in (out / "tables.md").read_text()
     for key in ("refined", "unrefined"):
         assert set(saved[key]) == {"classes", "class_mean", "pooled", "class_mean_interval"}
         for metric in evaluate.POSE_METRICS:
@@ -102,6 +106,10 @@ def test_evaluation_writes_tables_plots_and_results(run, caplog):
     assert header == "scene_id,im_id,obj_id,score,R,t,time"
     assert "Table III" in (out / "tables.md").read_text()
     assert "95 % bootstrap interval" in (out / "tables.md").read_text()
+    assert (
+        "— from 4 images only, too few for the interval to mean much"
+        in (out / "tables.md").read_text()
+    )
     assert saved["counts"]["virtual_camera"] is False
     assert saved["counts"]["depth_max_m"] == config.depth.max_depth
     assert saved["counts"]["depth_crop"] is None

@@ -11,6 +11,7 @@ import pytest
 
 from transpose_jax import evaluate, metrics, run_files
 from transpose_jax.config import ConfigError, load_config
+from transpose_jax.data import pipeline
 from transpose_jax.data.ycbv import YCBVideo
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -104,6 +105,15 @@ def test_a_non_finite_prediction_is_named_not_a_crash_or_a_miss():
     with pytest.raises(evaluate.NonFinitePredictionError, match="scores of 3 queries"):
         evaluate._check_finite(batch, out, 1, pick)
     evaluate._check_finite(batch, finite, 1, evaluate.pick_batch(batch, finite, 0.0))
+    # a t1 of no valid depth (a box at the border, on invalid depth) is NaN by design and t
+    # falls back to t2: scored, not refused; a NaN t1 flagged valid is refused
+    t1 = finite["t1"].copy()
+    t1[0, 0] = np.nan
+    fallback = dict(finite, t1=t1, t1_valid=np.array([[False, True, True]]))
+    evaluate._check_finite(batch, fallback, 1, evaluate.pick_batch(batch, fallback, 0.0))
+    claimed = dict(fallback, t1_valid=np.ones((1, 3), bool))
+    with pytest.raises(evaluate.NonFinitePredictionError, match="t1 of query 0"):
+        evaluate._check_finite(batch, claimed, 1, evaluate.pick_batch(batch, claimed, 0.0))
 
 
 def test_overlays_draw_the_detection_scored_for_each_object(monkeypatch, tmp_path):
@@ -154,26 +164,43 @@ def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_pat
     class Reader:
         obj_ids = None
 
-    evaluate._write_all(tmp_path, results, rows, models, [], Reader(), "test")
+    evaluate._write_all(tmp_path / "bop", results, rows, models, [], Reader())
     (tmp_path / "ycbv").mkdir()
+    out = tmp_path / "bop"
 
     def refuse(token):
         raise AssertionError(f"{token} in a JSON file")
 
-    saved = json.loads((tmp_path / "results.json").read_text(), parse_constant=refuse)
+    saved = json.loads((out / "results.json").read_text(), parse_constant=refuse)
     b = saved["refined"]["classes"]["b"]
     assert b["mean_rot_deg"] is None and b["add_auc"] == 0.0 and b["misses"] == 2
     for name in ("table_add.json", "table_add_s.json"):
-        json.loads((tmp_path / name).read_text(), parse_constant=refuse)
-    assert (tmp_path / "bop_results.csv").read_text().count("\n") == 1 + 2  # header, 2 hits
+        json.loads((out / name).read_text(), parse_constant=refuse)
+    assert (out / "bop_results.csv").read_text().count("\n") == 1 + 2  # header, 2 hits
 
     class OriginalLayout(Reader):
         bop_model_frame = False  # as YCBVideo: poses in points.xyz's frame, not BOP's
 
     assert YCBVideo.bop_model_frame is False
-    evaluate._write_all(tmp_path / "ycbv", results, rows, models, [], OriginalLayout(), "test")
+    evaluate._write_all(tmp_path / "ycbv", results, rows, models, [], OriginalLayout())
     assert (tmp_path / "ycbv" / "results.json").is_file()
     assert not (tmp_path / "ycbv" / "bop_results.csv").exists()
+    # written again over an earlier evaluation: replaced whole, nothing of the earlier left
+    (out / "traces" / "gone.png").write_bytes(b"")
+    (out / "table_depth.csv").write_text("stale")
+    models["names"] = ["apple/red", "b"]  # a class name with a path separator
+    evaluate._write_all(out, results, rows, models, [], Reader())
+    assert not (out / "table_depth.csv").exists() and not (out / "traces" / "gone.png").exists()
+    assert [p.name for p in (out / "traces").iterdir()] == ["apple_red.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bop", "ycbv"]  # no staging left
+    # a folder of other files, or a file, is refused before the evaluation runs
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("")
+    with pytest.raises(ConfigError, match=r"--out .*mine: holds files but no results\.json"):
+        evaluate._check_out_dir(tmp_path / "mine", "--out")
+    with pytest.raises(ConfigError, match=r"--out .*notes\.txt: a file, not a folder"):
+        evaluate._check_out_dir(tmp_path / "mine" / "notes.txt", "--out")
+    evaluate._check_out_dir(out, "--out")  # an evaluation's folder: replaced
 
 
 @pytest.fixture(scope="module")
@@ -599,11 +626,11 @@ def test_a_split_of_another_camera_is_warned_about(tmp_path, caplog):
                for s in (1.0, 1.0, 0.5)]  # fmt: skip
     data_cfg = dict(image_size=(48, 64), resize_mode="fit")
     with caplog.at_level(logging.WARNING, logger="transpose_jax.evaluate"):
-        evaluate._check_cameras(tmp_path, records, data_cfg, "test")  # no camera.json
+        evaluate._check_cameras(tmp_path, records, data_cfg, "test", "fit")  # no camera.json
         run_files.save_camera_info(tmp_path, K_train[None], (48, 64))
-        evaluate._check_cameras(tmp_path, records[:2], data_cfg, "test")
+        evaluate._check_cameras(tmp_path, records[:2], data_cfg, "test", "fit")
         assert not caplog.records
-        evaluate._check_cameras(tmp_path, records, data_cfg, "test")
+        evaluate._check_cameras(tmp_path, records, data_cfg, "test", "fit")
     assert len(caplog.records) == 1
     assert re.search(r"split 'test': its cameras' focal length at the network input is up to "
                      r"0.50 times the 100.0 px .* about 2.00 times the true ones",
@@ -612,8 +639,48 @@ def test_a_split_of_another_camera_is_warned_about(tmp_path, caplog):
     caplog.clear()
     stretched = [dict(K=K_train * [[1.1], [1 / 1.1], [1]], image=records[0]["image"])]
     with caplog.at_level(logging.WARNING, logger="transpose_jax.evaluate"):
-        evaluate._check_cameras(tmp_path, stretched, data_cfg, "test")
+        evaluate._check_cameras(tmp_path, stretched, data_cfg, "test", "fit")
     assert len(caplog.records) == 1 and caplog.records[0].getMessage().startswith(
         "split 'test': its cameras' pixel aspect fx/fy at the network input is up to 1.21 times "
         "that of the images the run trained on"
     )
+    # trained with data.resize_mode='crop' (640x480 covering 128x128: fx 600 -> 160), scored
+    # through 'fit' (fx 120): warned, as the evaluation feeds fx 120 to the network
+    K_wide = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    wide = [dict(K=K_wide, image=np.zeros((480, 640, 3), np.uint8))]
+    crop = dict(image_size=(128, 128), resize_mode="crop")
+    (Ks, windows) = pipeline.sample_cameras(wide, crop)
+    run_files.save_camera_info(tmp_path, Ks, (128, 128), windows)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.evaluate"):
+        evaluate._check_cameras(tmp_path, wide, crop, "test", "crop")
+        assert not caplog.records
+        evaluate._check_cameras(tmp_path, wide, crop, "test", "fit")
+    assert "up to 0.75 times" in caplog.records[0].getMessage()
+
+
+def test_depth_under_the_virtual_camera_scores_its_window_only():
+    """Training images 480x480 fitted into a 120x160 input fill a (120, 120) window; a 640x480
+    test image seen through that camera fills it too, the rest padding. Table I scored the
+    padding's prediction over the image pixels beyond the window (87.5 % covered where the warp
+    keeps 75 %): abs_rel 0.154 for a prediction exact inside the window."""
+    K_train = np.array([[600.0, 0, 239.5], [0, 600.0, 239.5], [0, 0, 1]])
+    Ks, windows = pipeline.sample_cameras(
+        [dict(K=K_train, image=np.zeros((480, 480, 3), np.uint8))],
+        dict(image_size=(120, 160), resize_mode="fit"),
+    )
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    gt = np.full((480, 640), 1.0, np.float32)
+    record = dict(id="a", image=np.zeros((480, 640, 3), np.uint8), depth=gt, K=K,
+                  labels=np.zeros(0, int), R=np.zeros((0, 3, 3)), t=np.zeros((0, 3)),
+                  boxes=np.zeros((0, 4)), visib_fract=np.zeros(0))  # fmt: skip
+    window = tuple(int(v) for v in windows[0])
+    out, _ = pipeline.resize(record, (120, 160), camera=Ks[0], window=window)
+    pred = np.full((30, 40), 5.0, np.float32)  # the quarter-resolution depth map
+    pred[:, :30] = 1.0  # exact over the window's 30 columns, anything over the padding
+    cfg = load_config(REPO / "configs" / "tiny.py")
+    errs, share = evaluate.native_depth_errors(pred, out["K"], (120, 160), gt, K, cfg, window)
+    assert window == (120, 120) and share == pytest.approx(0.75, abs=0.01)
+    assert float(errs["abs_rel"]) == pytest.approx(0.0, abs=1e-6)
+    _, whole = evaluate.native_depth_errors(pred, out["K"], (120, 160), gt, K, cfg)
+    assert whole == pytest.approx(0.875, abs=0.01)  # what the padding gave before

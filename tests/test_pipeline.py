@@ -864,3 +864,12 @@ def test_the_loader_hands_objects_out_of_a_virtual_cameras_view_over_apart():
     plain = _loader(ListDataset([rec]), batch_size=1, hidden=True)
     assert not len(next(iter(plain))["outside_view"][0]["labels"])
     plain.close()
+    # a hidden object (no box to tell by) beyond the view is handed over too, by its centre;
+    # one inside stays a hidden object
+    rec["hidden"] = dict(labels=np.array([3, 4]), R=np.stack([np.eye(3)] * 2),
+                         t=np.array([[0.9, 0.0, 1.0], [0.0, 0.0, 1.0]]))  # fmt: skip
+    loader = _loader(ListDataset([rec]), batch_size=1, camera=camera, hidden=True)
+    batch = next(iter(loader))
+    loader.close()
+    assert batch["outside_view"][0]["labels"].tolist() == [2, 3]
+    assert batch["hidden"][0]["labels"].tolist() == [4]

@@ -218,3 +218,22 @@ def test_camera_info_round_trips_and_a_damaged_file_is_named(tmp_path):
         path.write_text(damaged)
         with pytest.raises(DatasetError, match=match):
             run_files.load_camera_info(tmp_path)
+
+
+def test_refinement_source_says_where_the_fusion_weights_come_from(tmp_path):
+    """results.json did not record whether its refined tables were of a calibration: a run
+    without calibration.json is fused with w1 = 0.5 and no depth offset, a warning only."""
+    import json
+
+    from transpose_jax.config import default_config
+
+    config = default_config()
+    assert run_files.refinement_source(config, tmp_path) == (
+        "no calibration.json: w1 = 0.5, no depth offset (uncalibrated)"
+    )
+    (tmp_path / "calibration.json").write_text(json.dumps(dict(step=1800, w1=[0.3])))
+    assert run_files.refinement_source(config, tmp_path) == "calibration.json (fitted at step 1800)"
+    config.refine.w1 = 0.25
+    assert run_files.refinement_source(config, tmp_path) == (
+        "w1 = config.refine.w1, depth offsets of calibration.json (fitted at step 1800)"
+    )

@@ -5,6 +5,7 @@ RGB | GT depth | predicted depth rows (Fig. 4)."""
 from __future__ import annotations
 
 import pathlib
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -142,7 +143,9 @@ def pose_traces(
         axes[1, 0].legend(fontsize=7)
         fig.suptitle(f"{names[c]}: {idx.size} sampled objects")
         fig.tight_layout()
-        path = folder / f"{names[c]}.png"
+        # a class name is the user's ("apple/red", "..."): one file name of safe characters
+        safe = re.sub(r"[^\w.-]+", "_", names[c]).strip(".") or f"class_{c}"
+        path = folder / f"{safe}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         out.append(path)

@@ -32,6 +32,7 @@ import json
 import logging
 import math
 import pathlib
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -46,6 +47,9 @@ from transpose_jax.run_files import load_run
 log = logging.getLogger(__name__)
 
 POSE_METRICS = ("add_auc", "add_s_auc", "add_or_add_s_auc", "add_01d")
+#: Under this many images the tables say that the bootstrap interval means little: resampling
+#: one image gives a single value, two images of one class each span 0 to 95.
+FEW_INTERVAL_IMAGES = 20
 #: Class-mean AUCs that get a 95 % bootstrap interval (``class_mean_interval``).
 INTERVAL_METRICS = ("add_auc", "add_s_auc")
 #: Ground-truth objects per image the evaluation holds (more is an error naming the image).
@@ -304,6 +308,7 @@ def native_depth_errors(
     gt: np.ndarray,
     K_image: np.ndarray,
     config: Any,
+    window: tuple[int, int] | None = None,
 ) -> tuple[dict[str, Any], float]:
     """Table I's errors of one image at the camera's resolution, as the KITTI protocol scores.
 
@@ -312,6 +317,8 @@ def native_depth_errors(
       K_input, input_hw: the network input's intrinsics and ``(H, W)``.
       gt: the record's own ground-truth depth ``[h, w]`` (m, 0 = none), with ``K_image``.
       config: reads ``eval.depth_crop`` and ``depth.max_depth``.
+      window: the input rows and columns ``(rh, rw)`` the image fills under a virtual camera
+        (its training window); the padding beyond is not scored. None: the whole input.
     Returns:
       (``metrics.depth_errors`` of the image, the share of its pixels the prediction covers:
       below 1 only where a ``crop`` resize or a virtual camera's narrower view cut the image).
@@ -320,7 +327,8 @@ def native_depth_errors(
 
     sy, sx = depth.shape[0] / input_hw[0], depth.shape[1] / input_hw[1]
     K_depth = pipeline.scale_intrinsics(K_input, sx, sy)
-    pred, covered = pipeline.unresize_depth(depth, K_depth, K_image, gt.shape)
+    cells = None if window is None else (window[0] * sy, window[1] * sx)
+    pred, covered = pipeline.unresize_depth(depth, K_depth, K_image, gt.shape, cells)
     return _depth_errors(gt, pred, covered, config), float(covered.mean())
 
 
@@ -336,18 +344,20 @@ def _depth_errors(
 
 
 def _check_cameras(
-    workdir: pathlib.Path, dataset: Any, data_cfg: Mapping[str, Any], split: str
+    workdir: pathlib.Path, dataset: Any, data_cfg: Mapping[str, Any], split: str, resize_mode: str
 ) -> None:
     """Warn when the split's cameras (``pipeline.sample_cameras``) have another focal length at
     the network input than the run's training images (``camera.json``) by more than
     ``predict.FOCAL_TOLERANCE``: its depths are then scored at a focal length it did not learn;
-    or whose pixel aspect ``fx / fy`` differs from theirs by more."""
+    or whose pixel aspect ``fx / fy`` differs from theirs by more. ``resize_mode`` is the one the
+    evaluation resizes with (``pipeline.scoring_resize_mode``: ``fit`` where a run trained with
+    ``crop`` is scored), which gives the cameras it feeds."""
     from transpose_jax.data import pipeline
 
     camera = run_files.load_camera_info(workdir)
     if camera is None:
         return
-    Ks, _ = pipeline.sample_cameras(dataset, data_cfg)
+    Ks, _ = pipeline.sample_cameras(dataset, {**data_cfg, "resize_mode": resize_mode})
     ratios = [run_files.focal_ratio(camera, K) for K in Ks]
     worst = max(ratios, key=lambda r: abs(math.log(r[0])), default=(1.0, 0.0, 0.0))
     ratio, lo, hi = worst
@@ -433,7 +443,9 @@ def evaluate(
     virtual = bool(config.eval.virtual_camera)
     if virtual:
         name += "_virtual"  # beside the resized images' results
+    given = out_dir is not None
     out_dir = pathlib.Path(out_dir) if out_dir else workdir / name
+    _check_out_dir(out_dir, "--out" if given else "the evaluation folder")
     variables, restored = load_run(config, workdir, step)  # first: a wrong --workdir fails now
     dataset = pipeline.build_dataset(data_cfg, split)
     if len(dataset) == 0:
@@ -456,14 +468,14 @@ def evaluate(
         log.info("every image seen through the run's training camera (eval.virtual_camera): "
                  "objects outside its view are scored as misses")  # fmt: skip
     else:
-        _check_cameras(workdir, dataset, data_cfg, split)
+        mode = pipeline.scoring_resize_mode(data_cfg, has_detector)
+        _check_cameras(workdir, dataset, data_cfg, split, mode)
     # ADD and ADD-S over the dataset's own model points (YCB-Video: points.xyz, as its toolbox
     # scores, cut to the smallest file's 2,620), not the data.num_points subset of the losses
     own = np.shape(dataset.models["points"])[1] if has_detector else data_cfg["num_points"]
     num_points = int(config.eval.num_points) or int(own)
     models = pipeline.model_arrays(dataset.models, num_points, int(data_cfg["seed"]))
     models["names"] = list(dataset.models["names"])
-    out_dir.mkdir(parents=True, exist_ok=True)
     fn = predict.make_predict_fn(
         TransPose(**config.model.to_dict()) if has_detector else None,
         DepthNetwork(**config.depth.to_dict()) if has_depth else None,
@@ -546,7 +558,7 @@ def evaluate(
                 if has_depth and (gt_native > 0).any():
                     errs, share = native_depth_errors(
                         out["depth"][b], batch["K"][b], batch["depth"][b].shape, gt_native,
-                        K_native, config,
+                        K_native, config, window,
                     )  # fmt: skip
                     covered_shares.append(share)
                     row = {k: float(errs[k]) for k in DEPTH_METRICS}
@@ -623,8 +635,14 @@ def evaluate(
                         "so the class means leave them out: %s", len(absent),
                         len(models["names"]), n_images, ", ".join(absent))  # fmt: skip
     results["checkpoint"] = restored._asdict()
+    if "w1" in variables:  # both networks: the refined tables' fusion, and where it comes from
+        results["refinement"] = dict(
+            source=run_files.refinement_source(config, workdir),
+            w1=np.asarray(variables["w1"], np.float64).round(4).tolist(),
+            depth_offset=np.asarray(variables["depth_offset"], np.float64).round(5).tolist(),
+        )
     results["counts"]["virtual_camera"] = virtual
-    _write_all(out_dir, results, rows_np, models, samples, dataset, split)
+    _write_all(out_dir, results, rows_np, models, samples, dataset)
     log.info("evaluation of %d images (%.1f frames/s) written to %s", n_images, fps, out_dir)
     return results
 
@@ -654,7 +672,8 @@ class _Subset:
 def _check_finite(batch, out, n: int, pick: np.ndarray | None) -> None:
     """Raise :class:`NonFinitePredictionError` naming the first of the batch's ``n`` images whose
     depth map (any pixel), query scores (any query: a NaN score is below every threshold, so its
-    objects would pass for misses) or scored detections (rotation, t, t1 or t2) hold NaN or inf."""
+    objects would pass for misses) or scored detections (rotation, t, t2, or t1 where
+    ``t1_valid``: a t1 of no valid depth is NaN by design, t falls back to t2) hold NaN or inf."""
     for b in range(n):
         bad = []
         if "depth" in out and not np.isfinite(out["depth"][b]).all():
@@ -663,7 +682,10 @@ def _check_finite(batch, out, n: int, pick: np.ndarray | None) -> None:
             bad.append(f"scores of {int((~np.isfinite(out['scores'][b])).sum())} queries")
         if pick is not None:
             for q in np.unique(pick[b][pick[b] >= 0]):
-                keys = [k for k in ("R", "t", "t2", "t1") if not np.isfinite(out[k][b, q]).all()]
+                keys = [k for k in ("R", "t", "t2") if not np.isfinite(out[k][b, q]).all()]
+                valid = out["t1_valid"][b, q] if "t1_valid" in out else True
+                if valid and not np.isfinite(out["t1"][b, q]).all():
+                    keys.append("t1")
                 if keys:
                     bad.append(f"{', '.join(keys)} of query {q}")
         if bad:
@@ -855,8 +877,13 @@ def format_tables(results: Mapping[str, Any]) -> str:
             spans.append(f"{name} t2 {pair[0][0]:.2f}–{pair[0][1]:.2f}, refined "
                          f"{pair[1][0]:.2f}–{pair[1][1]:.2f}")  # fmt: skip
     if spans:
+        few = (
+            f" — from {c['images']} images only, too few for the interval to mean much"
+            if c["images"] < FEW_INTERVAL_IMAGES
+            else ""
+        )
         parts.append(
-            "Class mean, 95 % bootstrap interval (test images resampled): " + "; ".join(spans)
+            "Class mean, 95 % bootstrap interval (test images resampled): " + "; ".join(spans) + few
         )
     fallbacks = f"{c['t1_fallbacks']} depth fallbacks to t2, " if c.get("refinement", True) else ""
     parts.append(
@@ -867,16 +894,61 @@ def format_tables(results: Mapping[str, Any]) -> str:
 
 
 def _checkpoint_line(results: Mapping[str, Any]) -> list[str]:
-    """The tables' last line: the checkpoint step scored and whose parameters (none for results
-    written before ``results.json`` recorded them)."""
+    """The tables' last line: the checkpoint step scored, whose parameters and where the
+    refinement's weights came from (none for results written before ``results.json`` recorded
+    them)."""
     ckpt = results.get("checkpoint")
     if not ckpt:
         return []
     whose = {"average": "their moving average (optimizer.ema_decay)", "own": "the step's own"}
-    return [f"Checkpoint step {ckpt['step']}, parameters: {whose[ckpt['parameters']]}"]
+    line = f"Checkpoint step {ckpt['step']}, parameters: {whose[ckpt['parameters']]}"
+    if results.get("refinement"):
+        line += f"; refinement: {results['refinement']['source']}"
+    return [line]
 
 
-def _write_all(out_dir, results, rows, models, samples, dataset, split) -> None:
+def _check_out_dir(out_dir: pathlib.Path, what: str) -> None:
+    """Refuse, before the evaluation runs, an output folder that is a file, or one holding files
+    but no ``results.json`` (not an earlier evaluation's, which :func:`_write_all` replaces).
+
+    Raises:
+      ConfigError: naming ``what`` (``--out``) and the folder.
+    """
+    from transpose_jax import config as config_lib
+
+    if out_dir.exists() and not out_dir.is_dir():
+        raise config_lib.ConfigError(f"{what} {out_dir}: a file, not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "results.json").is_file():
+        raise config_lib.ConfigError(
+            f"{what} {out_dir}: holds files but no results.json, so it is no earlier "
+            "evaluation's folder, which a new one replaces whole; give a new or empty folder"
+        )
+
+
+def _write_all(out_dir, results, rows, models, samples, dataset) -> None:
+    """Write results.json, the tables and the plots into a staging folder beside ``out_dir``,
+    then put it in ``out_dir``'s place: an earlier evaluation's files (traces of classes this one
+    has no hit of, a table_depth.csv of a depth run) are not left among the new ones, and a
+    failure part-way (a full disk, Ctrl-C) leaves the earlier folder as it was."""
+    staging = out_dir.with_name(f".{out_dir.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        _write_files(staging, results, rows, models, samples, dataset)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    if out_dir.exists():
+        old = out_dir.with_name(f".{out_dir.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        out_dir.rename(old)
+        staging.rename(out_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        staging.rename(out_dir)
+
+
+def _write_files(out_dir, results, rows, models, samples, dataset) -> None:
     from transpose_jax import eval_plots
 
     public = {

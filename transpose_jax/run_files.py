@@ -37,6 +37,10 @@ MODEL_INFO_FILE = "models.json"
 CAMERA_FILE = "camera.json"
 
 
+#: The refinement's weights, written at the end of training (``train._write_calibration``).
+CALIBRATION_FILE = "calibration.json"
+
+
 class RestoredCheckpoint(NamedTuple):
     """Which checkpoint of a run was read: its ``step`` and whose ``parameters``, ``"average"``
     (the moving average of a run with ``optimizer.ema_decay`` > 0) or ``"own"`` (the step's own:
@@ -161,6 +165,22 @@ def _retrain_hint(workdir: pathlib.Path, step: int | None, what: str) -> str:
     )
 
 
+def refinement_source(config: Any, workdir: str | pathlib.Path) -> str:
+    """Where :func:`load_run`'s refinement weights come from, in words, for the records of an
+    evaluation (``results.json`` ``refinement``): ``calibration.json`` and the step it was
+    fitted at, ``config.refine.w1`` fixing the weight, or neither (w1 = 0.5, no depth offset:
+    the refined tables are then of no calibration)."""
+    path = pathlib.Path(workdir) / CALIBRATION_FILE
+    fixed = float(config.refine.w1) >= 0
+    if path.is_file():
+        step = json.loads(path.read_text()).get("step")  # read and checked by load_run
+        fitted = f"{CALIBRATION_FILE} (fitted at step {step})"
+        return f"w1 = config.refine.w1, depth offsets of {fitted}" if fixed else fitted
+    if fixed:
+        return "w1 = config.refine.w1, no depth offset (no calibration.json)"
+    return "no calibration.json: w1 = 0.5, no depth offset (uncalibrated)"
+
+
 def _calibration(
     config: Any, workdir: pathlib.Path, num_classes: int, step: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -176,7 +196,7 @@ def _calibration(
         ``num_classes`` values; the message names the file and says how to calibrate the run
         again.
     """
-    path = workdir / "calibration.json"
+    path = workdir / CALIBRATION_FILE
     if path.is_file():
         hint = _retrain_hint(workdir, step, "the calibration is written again")
         try:

@@ -250,14 +250,21 @@ def scale_intrinsics(
 
 
 def unresize_depth(
-    depth: np.ndarray, K_input: np.ndarray, K_image: np.ndarray, image_hw: tuple[int, int]
+    depth: np.ndarray,
+    K_input: np.ndarray,
+    K_image: np.ndarray,
+    image_hw: tuple[int, int],
+    window: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A depth map of the network input ``[H, W]`` (m), or of a stride of it (the depth network's
     quarter resolution, with :func:`scale_intrinsics`' K), brought back to the camera's image
     ``image_hw = (h, w)``: the inverse of :func:`resize`'s ``u' = (u + ½) s − ½ − o``, whose
     scales and offsets are read off the two intrinsics (``fx' = s_x fx``, ``cx' = (cx + ½) s_x −
     ½ − o_x``), sampled bilinearly from the cells over the real image only (a ``fit`` padding
-    takes no part; the edge cells extend to the image's border).
+    takes no part; the edge cells extend to the image's border). ``window`` (rows, columns of
+    ``depth``'s cells, from its top-left corner): where the input holds the image in a part of
+    itself only — a virtual camera's training window, its rest padding — the cells beyond take
+    no part either, and the image pixels they would give are not covered.
 
     Returns:
       (depth float32 [h, w], covered bool [h, w]): covered is False where the image pixel falls
@@ -270,6 +277,8 @@ def unresize_depth(
     h, w = int(image_hw[0]), int(image_hw[1])
     H, W = np.shape(depth)
     y_end, x_end = h * sy - oy - 0.5, w * sx - ox - 0.5  # the real image's far edge, in cells
+    if window is not None:
+        y_end, x_end = min(y_end, window[0] - 0.5), min(x_end, window[1] - 0.5)
     rh, rw = min(H, math.ceil(y_end + 0.5 - 1e-6)), min(W, math.ceil(x_end + 0.5 - 1e-6))
     to_input = np.array([[sx, 0, 0.5 * sx - 0.5 - ox], [0, sy, 0.5 * sy - 0.5 - oy]])
     real = np.ascontiguousarray(np.asarray(depth, np.float32)[:rh, :rw])
@@ -545,6 +554,35 @@ def _through_camera(
         out["obj_map"] = np.full((H, W), -1, np.int16)
         out["obj_map"][:rh, :rw] = np.where(outside, -1, _renumber(warped, keep))
     return out, (rh, rw)
+
+
+def split_by_view(
+    objects: Mapping[str, np.ndarray], camera: np.ndarray, window: tuple[int, int]
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """``objects`` (labels [n], R [n, 3, 3], t [n, 3] m of the record's camera, which the
+    virtual ``camera`` shares its centre with) split into those whose centre t projects inside
+    the virtual view's ``window`` (rh, rw) and those beyond it (or behind the camera): a hidden
+    object has no box to tell by, and one beyond the view is a miss whatever was detected."""
+    t = np.asarray(objects["t"], np.float64).reshape(-1, 3)
+    z = t[:, 2]
+    uv = (t @ np.asarray(camera, np.float64).T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
+    rh, rw = window
+    inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= rw - 0.5)
+    inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= rh - 0.5)
+    pick = {k: np.asarray(objects[k]) for k in ("labels", "R", "t")}
+    return {k: v[inside] for k, v in pick.items()}, {k: v[~inside] for k, v in pick.items()}
+
+
+def _joined(
+    a: Mapping[str, np.ndarray] | None, b: Mapping[str, np.ndarray]
+) -> dict[str, np.ndarray] | None:
+    """Two object sets (labels, R, t) as one; None where both are None or empty."""
+    if a is None and not len(b["labels"]):
+        return None
+    if a is None:
+        return dict(b)
+    return {k: np.concatenate([np.asarray(a[k]).reshape((-1, *np.shape(b[k])[1:])), b[k]])
+            for k in ("labels", "R", "t")}  # fmt: skip
 
 
 def _renumber(obj_map: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -914,7 +952,12 @@ class Loader:
                     examples[-1]["native_depth"] = (depth, np.asarray(K, "f8"))
                 left_out = examples[-1].pop("left_out", None)
                 if self.hidden:
-                    examples[-1]["hidden"] = record.get("hidden", NO_HIDDEN)
+                    hidden = record.get("hidden", NO_HIDDEN)
+                    if self.camera is not None:  # hidden objects beyond the view: misses too
+                        window = self.camera_window or self.image_size
+                        hidden, beyond = split_by_view(hidden, self.camera, window)
+                        left_out = _joined(left_out, beyond)
+                    examples[-1]["hidden"] = hidden
                     examples[-1]["outside_view"] = NO_HIDDEN if left_out is None else left_out
             except Exception as error:
                 name = record.get("id") if isinstance(record, Mapping) else None
