@@ -579,3 +579,56 @@ def test_a_damaged_run_config_is_a_config_error(tmp_path, text, message):
     (tmp_path / "config.json").write_bytes(b"\xff\xfe\x00binary")
     with pytest.raises(cfg.ConfigError, match="not valid JSON"):
         cfg.load_run_config(tmp_path)
+
+
+def test_a_config_file_that_replaces_a_section_is_refused_by_name(tmp_path):
+    """``c.model = dict(num_classes=5)`` (instead of ``c.model.update(...)``) ended in a
+    KeyError traceback from the value checks; a frozen config in an AttributeError."""
+    replaced = tmp_path / "replaced.py"
+    replaced.write_text(
+        textwrap.dedent("""
+        from transpose_jax.config import default_config
+
+        def get_config():
+            c = default_config()
+            c.model = dict(num_classes=5)
+            return c
+    """)
+    )
+    with pytest.raises(cfg.ConfigError, match=r"replaced\.py: config\.model\.\w+ is missing "
+                       r"\(\d+ keys in all\): the file replaced a section"):  # fmt: skip
+        cfg.load_config(replaced)
+    frozen = tmp_path / "frozen.py"
+    frozen.write_text(
+        textwrap.dedent("""
+        import ml_collections
+        from transpose_jax.config import default_config
+
+        def get_config():
+            return ml_collections.FrozenConfigDict(default_config())
+    """)
+    )
+    assert cfg.load_config(frozen, ["train.steps=3"]).train.steps == 3
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("data.models=2024", "config.data.models=2024: must be None or the path of a BOP models"),
+        ("data.distance=(0.9, 0.4)", "config.data.distance=(0.9, 0.4): must be None or (min, max)"),
+        ("train.eval_every=-1", "config.train.eval_every=-1: must be an int ≥ 0"),
+        ("optimizer.warmup_steps=-1", "config.optimizer.warmup_steps=-1: must be an int ≥ 0"),
+    ],
+)
+def test_values_of_path_distance_and_interval_keys_are_checked(override, message, tmp_path):
+    """data.models=2024 was a TypeError traceback where the generator read it; a config
+    file's checkpoint_every=True saved every step."""
+    with pytest.raises(cfg.ConfigError, match=re.escape(message)):
+        cfg.load_config(CONFIGS[0].parent / "tiny.py", [override])
+    every = tmp_path / "every.py"
+    every.write_text(
+        "from transpose_jax.config import default_config\n\n\ndef get_config():\n"
+        "    c = default_config()\n    c.train.checkpoint_every = True\n    return c\n"
+    )
+    with pytest.raises(cfg.ConfigError, match="checkpoint_every=True: must be an int ≥ 1"):
+        cfg.load_config(every)

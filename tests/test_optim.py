@@ -100,6 +100,9 @@ def test_step_decay_within_the_warmup_is_refused_naming_the_keys():
     for fine in ({**step, "warmup_steps": 10}, {**step, "schedule": "cosine"}):
         optim.check_step_decay(fine, 100)
     optim.check_step_decay(step, 40)  # the ramp outlasts the run: no drop to misplace
+    # a drop at or after the last step never comes: refused as well
+    with pytest.raises(ConfigError, match=r"decays at step 10, after the last step"):
+        optim.check_step_decay({**step, "warmup_steps": 0, "decay_at": 0.96}, 10)
     ok = optim.learning_rate_schedule({**step, "warmup_steps": 10}, 100)
     np.testing.assert_allclose([ok(5), ok(10), ok(49), ok(50)], [5e-3, 1e-2, 1e-2, 1e-3])
 

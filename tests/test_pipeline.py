@@ -873,3 +873,23 @@ def test_the_loader_hands_objects_out_of_a_virtual_cameras_view_over_apart():
     loader.close()
     assert batch["outside_view"][0]["labels"].tolist() == [2, 3]
     assert batch["hidden"][0]["labels"].tolist() == [4]
+
+
+def test_keys_other_datasets_do_not_read_are_warned_about(caplog):
+    """data.num_images, data.cues, … (the synthetic generator's) and a data.split_files entry of
+    no split in data.splits were ignored without a word for a BOP, YCB-Video or KITTI dataset."""
+    data = dict(dataset="bop", num_images=(100, 10, 10), cues="natural", preset="fruit")
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.pipeline"):
+        pipeline._warn_synthetic_keys(data, "bop")
+        pipeline._warn_synthetic_keys(data, "bop")  # once per value
+    assert caplog.text.count("config.data.num_images=(100, 10, 10) is read for synthetic") == 1
+    assert "config.data.cues='natural' is read for synthetic datasets only: unread for " \
+        "data.dataset='bop'" in caplog.text  # fmt: skip
+    assert "data.preset" not in caplog.text  # its default
+    caplog.clear()
+    stray = dict(dataset="ycbv", root="/nowhere", splits=("train", "val", "test"),
+                 split_files={"trian": "mine.txt"})  # fmt: skip
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.pipeline"):
+        with pytest.raises(DatasetError, match="data folder not found"):  # warned before
+            pipeline.build_dataset(stray, "train")
+    assert "config.data.split_files names ['trian'], no split of config.data.splits" in caplog.text

@@ -65,6 +65,10 @@ def test_resuming_with_other_network_settings_is_refused_naming_them(caplog):
     resume.check_config_changes(older, load_config(tiny_py), 7, ("detector",), REPO)
     older["model"]["gone"] = 3  # a key the code has since dropped: nothing to restore
     resume.check_config_changes(older, load_config(tiny_py), 7, ("detector",), REPO)
+    # set off its default, a key newer than the checkpoint changes what the weights were
+    # trained under (its default then): refused, not warned
+    with pytest.raises(ConfigError, match=r"model.rotation_frame \(None -> 'allocentric'\)"):
+        resume.check_config_changes(older, turned, 7, ("detector",), REPO)
 
 
 def test_a_checkpoint_that_does_not_fit_names_the_config_keys(tmp_path):

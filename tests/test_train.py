@@ -1069,6 +1069,15 @@ def test_resuming_past_a_damaged_newest_checkpoint(tiny, tmp_path, caplog):
     ck.close()
     assert int(state.step) == 10 and meta["step"] == 10
     assert json.loads((workdir / "calibration.json").read_text())["objects"] > 0
+    # a step folder copied in from another step (or run) was resumed as that step, the loop
+    # counting from its name while the schedule read the step inside: refused, naming it
+    import shutil
+
+    from transpose_jax.config import ConfigError
+
+    shutil.copytree(workdir / "checkpoints" / "5", workdir / "checkpoints" / "15")
+    with pytest.raises(ConfigError, match=r"checkpoints/15: the folder of step 15 holds step 5"):
+        train_lib.train(config, workdir, task=task, datasets=boxes_data())
 
 
 def test_micro_batches_keep_each_devices_rows():
@@ -1208,3 +1217,17 @@ def test_the_jitted_step_keeps_the_average_across_a_save_and_resume(tmp_path):
                     strict=True):  # fmt: skip
         np.testing.assert_array_equal(a, b)
     assert int(optim._ema_state(resumed.opt_state).count) == 3
+
+
+def test_a_workdir_that_is_the_dataset_root_is_refused(tmp_path, monkeypatch):
+    """--workdir equal to data.root put the run's camera.json over the synthetic dataset's;
+    "--workdir=~/x" (no shell expands ~ after =) made a folder named "~" in the working
+    directory. Both paths are expanded, and the two refused as one folder."""
+    from transpose_jax.config import ConfigError
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "data.root=~/data"))
+    with pytest.raises(ConfigError, match=r"--workdir .*data is config.data.root"):
+        train_lib.train(config, "~/data")
+    assert not (tmp_path / "~").exists()

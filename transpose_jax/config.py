@@ -229,6 +229,8 @@ def load_config(
         raise
     except Exception as e:  # a syntax error, a value of the wrong type for its key (TypeError)
         raise ConfigError(f"{_file_line(path, e)}: {type(e).__name__}: {e}") from e
+    if isinstance(config, ml_collections.FrozenConfigDict):  # overrides need a mutable one
+        config = ml_collections.ConfigDict(config)
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not ConfigDict")
     _check_keys(config, default_config(), path)
@@ -410,6 +412,14 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: hasattr(v, "items") and all(_frames(x) for x in v.values()),
     ),
     "data.depth_root": ("None or a folder path", lambda v: v is None or _path(v)),
+    "data.models": (
+        "None or the path of a BOP models folder (a string)",
+        lambda v: v is None or _path(v),
+    ),
+    "data.distance": (
+        "None or (min, max) metres, 0 < min ≤ max",
+        lambda v: v is None or (_numbers(v, 2) and 0 < v[0] <= v[1] < float("inf")),
+    ),
     "data.intrinsics": (
         "None (YCB-Video's camera scaled to data.render_size), (fx, fy, cx, cy): four numbers "
         "in pixels of data.render_size, or the path of a camera file (bin/predict --intrinsics)",
@@ -432,6 +442,11 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         lambda v: _ints([v]) and v >= 0,
     ),
     "train.keep_checkpoints": ("an int ≥ 1", lambda v: _ints([v]) and v >= 1),
+    "train.log_every": ("an int ≥ 1 (steps)", lambda v: _ints([v]) and v >= 1),
+    "train.eval_every": ("an int ≥ 0 (steps; 0: no validation)", lambda v: _ints([v]) and v >= 0),
+    "train.checkpoint_every": ("an int ≥ 1 (steps)", lambda v: _ints([v]) and v >= 1),
+    "train.plot_every": ("an int ≥ 1 (steps)", lambda v: _ints([v]) and v >= 1),
+    "optimizer.warmup_steps": ("an int ≥ 0 (steps)", lambda v: _ints([v]) and v >= 0),
     "train.eval_batches": (
         "an int ≥ 1 (validation batches; train.eval_every=0 turns validation off)",
         lambda v: _ints([v]) and v >= 1,
@@ -678,12 +693,22 @@ def _check_keys(
     """Refuse keys a config file set that :func:`default_config` does not have (a misspelt key
     would otherwise be carried along unread), suggesting the close ones."""
     known = set(_flat_keys(reference))
-    for key in _flat_keys(config):
+    given = _flat_keys(config)
+    for key in given:
         if key in known or any(key.startswith(f + ".") for f in FREE_SECTIONS):
             continue
         close = difflib.get_close_matches(key, sorted(known), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join('config.' + c for c in close)}?" if close else ""
         raise ConfigError(f"{path}: config.{key} is not a config key{hint}")
+    missing = [k for k in sorted(known - set(given)) if not any(
+        k.startswith(f + ".") for f in FREE_SECTIONS)]  # fmt: skip
+    if missing:
+        section = missing[0].rsplit(".", 1)[0] if "." in missing[0] else missing[0]
+        raise ConfigError(
+            f"{path}: config.{missing[0]} is missing ({len(missing)} keys in all): the file "
+            f"replaced a section (config.{section} = dict(...)?) or built its config from "
+            "nothing; start from default_config() and set keys, or c.<section>.update(...)"
+        )
 
 
 def _lay_over(node: ml_collections.ConfigDict, saved: dict, path: pathlib.Path, where: str) -> None:

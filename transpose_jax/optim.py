@@ -150,9 +150,10 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
 
 def check_step_decay(cfg: Mapping[str, Any], total_steps: int) -> None:
     """Refuse to train a ``step`` schedule whose drop, ``round(decay_at * total_steps)``, is not
-    after the warmup of a run longer than it: :func:`learning_rate_schedule` would drop the lr
-    one step after its peak. ``bin/train`` checks runs that train; a stopped run calibrated at
-    its step (``--config.train.steps=S``, README) builds that schedule without training on it.
+    after the warmup of a run longer than it (:func:`learning_rate_schedule` would drop the lr
+    one step after its peak), or not before the last step (no drop at all). ``bin/train``
+    checks runs that train; a stopped run calibrated at its step (``--config.train.steps=S``,
+    README) builds that schedule without training on it.
 
     Raises:
       ConfigError: naming ``optimizer.decay_at``, ``train.steps`` and ``optimizer.warmup_steps``.
@@ -164,6 +165,12 @@ def check_step_decay(cfg: Mapping[str, Any], total_steps: int) -> None:
             f"config.optimizer.decay_at={decay_at} of config.train.steps={total_steps} decays at "
             f"step {drop}, not after config.optimizer.warmup_steps={warmup}: the lr would drop "
             "as soon as it peaks; raise decay_at or lower warmup_steps"
+        )
+    if cfg["schedule"] == "step" and warmup < total_steps and drop >= total_steps:
+        raise ConfigError(
+            f"config.optimizer.decay_at={decay_at} of config.train.steps={total_steps} decays at "
+            f"step {drop}, after the last step: the run never drops its lr; lower decay_at, or "
+            "use config.optimizer.schedule='constant'"
         )
 
 

@@ -83,15 +83,17 @@ def check_config_changes(
     from transpose_jax.pretrained import COMPUTE_ONLY_SETTINGS
 
     old, new = _flat(saved), _flat(json.loads(config.to_json_best_effort()))
+    # a key newer than the checkpoint's config: the run trained with its default then
+    defaults = _flat(json.loads(config_lib.default_config().to_json_best_effort()))
     sections = tuple(f"{NETWORK_SECTIONS[n]}." for n in networks if n in NETWORK_SECTIONS)
     defining = [
         k
         for k in _differences(old, new)
         if k.startswith(sections)
-        and k in old
         and k in new
+        and (new[k] != defaults.get(k) if k not in old else True)
         and k.split(".", 1)[1] not in COMPUTE_ONLY_SETTINGS
-    ]  # a key newer (or older) than the checkpoint's config: no setting to restore
+    ]  # a key older than this version (in old only): no setting to restore
     if defining:
         raise config_lib.ConfigError(
             f"cannot resume {where} at step {step}: its networks were trained with other "

@@ -850,6 +850,15 @@ def _start_or_resume(
             raise CheckpointMismatch(
                 f"{e}{resume.mismatch_hint(ckpt.directory.parent, config)}"
             ) from None
+        inside = int(jax.device_get(state.step))
+        if inside != start or meta.get("step", start) != start or "data" not in meta:
+            what = ("no loader position (meta 'data')" if "data" not in meta
+                    else f"step {inside} inside")  # fmt: skip
+            raise config_lib.ConfigError(
+                f"cannot resume {ckpt.directory / str(start)}: the folder of step {start} holds "
+                f"{what}: a step folder copied or renamed from another run or step; move it "
+                "out of checkpoints/ (the newest intact step before it is then resumed)"
+            )
         try:
             loader.restore(meta["data"])
         except ValueError as e:
@@ -936,8 +945,15 @@ def train(
         validation split without a target object (BOP layout).
     """
     lock: list[Any] = []  # the run folder's lock, held until the run returns or raises
+    workdir = pathlib.Path(workdir).expanduser()  # "--workdir=~/x": no shell expands it there
+    root = pathlib.Path(str(config.data.root)).expanduser()
+    if workdir.absolute() == root.absolute():
+        raise config_lib.ConfigError(
+            f"--workdir {workdir} is config.data.root: the run's files (camera.json, "
+            "checkpoints/) would go among the dataset's; give the run a folder of its own"
+        )
     try:
-        return _train(config, pathlib.Path(workdir), task, datasets, lock)
+        return _train(config, workdir, task, datasets, lock)
     finally:
         for handle in lock:
             handle.close()  # releases the flock
@@ -1084,7 +1100,8 @@ def _train(
             config.to_json_best_effort()), **dict(extra)}  # fmt: skip
         ckpt.save(step, _host_copy(state), meta)
         saved_step = step
-        if not config_written:
+        if not config_written:  # once the save holding this config is on disk
+            ckpt.wait()
             write_atomic(workdir / "config.json", config.to_json_best_effort(indent=2) + "\n")
             config_written = True
 
@@ -1179,8 +1196,13 @@ def _make_workdir(workdir: pathlib.Path) -> None:
         (workdir / "checkpoints").mkdir(exist_ok=True)  # a file of that name: FileExistsError
         for folder in (workdir, workdir / "checkpoints"):
             probe = folder / f".write-probe-{os.getpid()}"
-            probe.write_bytes(b"")
-            probe.unlink()
+            try:  # a block of data, flushed: an empty file takes no block of a full disk
+                with open(probe, "wb") as f:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+                    os.fsync(f.fileno())
+            finally:
+                probe.unlink(missing_ok=True)
     except OSError as e:
         raise config_lib.ConfigError(
             f"--workdir {workdir}: cannot write the run there ({e.strerror or e}"

@@ -1108,8 +1108,14 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
     kind = data_cfg["dataset"]
     if kind not in DATASETS:
         raise ValueError(f"data.dataset={kind!r}: expected one of {DATASETS}")
-    root = pathlib.Path(data_cfg["root"])
+    root = pathlib.Path(data_cfg["root"]).expanduser()  # "--config.data.root=~/d": no shell did
     split_files = dict(_cfg_get(data_cfg, "split_files", {}))
+    named = set(_cfg_get(data_cfg, "splits", (split,))) | {split}
+    stray = sorted(set(split_files) - named)
+    if stray and (tuple(stray), kind) not in _WARNED_SPLIT_FILES:
+        _WARNED_SPLIT_FILES.add((tuple(stray), kind))
+        log.warning("config.data.split_files names %s, no split of config.data.splits=%s: "
+                    "unread (a misspelt split name?)", stray, sorted(named))  # fmt: skip
     for key, (readers, instead) in READER_KEYS.items():
         value = _cfg_get(data_cfg, key)
         if hasattr(value, "to_dict"):  # a ConfigDict compares unequal to a dict
@@ -1121,6 +1127,8 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
                 f"data.{key}={data_cfg[key]!r} is read for data.dataset "
                 f"{' and '.join(repr(r) for r in readers)} only, not {kind!r}{instead}"
             )
+    if kind != "synthetic":
+        _warn_synthetic_keys(data_cfg, kind)
     image_ids = _cfg_get(data_cfg, "image_ids")
     if kind in ("bop", "synthetic"):
         if kind == "synthetic":
@@ -1254,6 +1262,30 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
             f"'<image> <depth> <focal>' or monodepth2 lines '<date>/<drive> <frame> l|r') at "
             f"{root / (split + '.txt')}, or name it in data.split_files[{split!r}] in a config file"
         ) from e
+
+
+#: The synthetic generator's keys that have a value of their own by default (so not in
+#: READER_KEYS, whose keys refuse anything but None for other datasets): set otherwise for a
+#: ``bop`` / ``ycbv`` / ``kitti`` dataset they are warned about as unread, once per value — a
+#: fruit config turned to data.dataset=bop keeps its num_images, which the BOP split ignores.
+SYNTHETIC_KEYS = ("preset", "num_images", "render_size", "textures", "poses", "cues",
+                  "regenerate")  # fmt: skip
+_WARNED_SYNTHETIC: set[tuple[str, str]] = set()
+_WARNED_SPLIT_FILES: set[tuple[tuple[str, ...], str]] = set()
+
+
+def _warn_synthetic_keys(data_cfg: Mapping[str, Any], kind: str) -> None:
+    """Warn about the :data:`SYNTHETIC_KEYS` set off their defaults for a ``kind`` dataset."""
+    from transpose_jax.config import default_config
+
+    defaults = default_config().data
+    for key in SYNTHETIC_KEYS:
+        value = _cfg_get(data_cfg, key, defaults[key])
+        value = tuple(value) if isinstance(value, list) else value
+        if value != defaults[key] and (key, repr(value)) not in _WARNED_SYNTHETIC:
+            _WARNED_SYNTHETIC.add((key, repr(value)))
+            log.warning("config.data.%s=%r is read for synthetic datasets only: unread for "
+                        "data.dataset=%r", key, value, kind)  # fmt: skip
 
 
 def _under_root(path: str | os.PathLike, root: pathlib.Path) -> pathlib.Path:
