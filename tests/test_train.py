@@ -1231,3 +1231,17 @@ def test_a_workdir_that_is_the_dataset_root_is_refused(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match=r"--workdir .*data is config.data.root"):
         train_lib.train(config, "~/data")
     assert not (tmp_path / "~").exists()
+
+
+def test_a_workdir_refused_is_refused_before_the_data_render(tmp_path):
+    """A --workdir that is a file (or a run another bin/train holds) was refused only after the
+    synthetic dataset had rendered, minutes later."""
+    from transpose_jax.config import ConfigError
+
+    (tmp_path / "afile").write_text("")
+    config = load_config(
+        REPO / "configs" / "tiny.py", (*OVERRIDES, f"data.root={tmp_path / 'data'}")
+    )
+    with pytest.raises(ConfigError, match=r"--workdir .*afile: cannot write the run there"):
+        train_lib.train(config, tmp_path / "afile")
+    assert not (tmp_path / "data").exists()

@@ -994,6 +994,10 @@ def _train(
     networks = tuple(sorted(task.modules))
     _check_inits(config, networks, workdir)
     data_cfg = config.data.to_dict()
+    if primary and config.train.tensorboard:
+        summary_writer_class()  # installed, or a ConfigError before the data are rendered
+    if primary and (workdir.is_dir() or workdir.exists()):  # an existing run: before rendering
+        _claim_workdir(workdir, lock)
     datasets = _datasets(config, datasets, networks)
     train_ds = datasets["train"]
     refinement = "detector" in networks and "depth" in networks
@@ -1005,16 +1009,8 @@ def _train(
             init_state(task, mesh), inits, task, mesh, class_names=class_names,
             complete=steps == 0,
         )  # fmt: skip
-    if primary and config.train.tensorboard:
-        summary_writer_class()  # installed, or a ConfigError before the run folder is made
-    if primary:  # after the checks: a refused config leaves no run folder behind
-        try:
-            _make_workdir(workdir)
-            lock.append(_lock_workdir(workdir))
-        except config_lib.ConfigError as error:  # the others go on to the first collectives
-            if jax.process_count() > 1:
-                error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
-            raise
+    if primary and not lock:  # after the checks: a refused config leaves no run folder behind
+        _claim_workdir(workdir, lock)
     models_np = {}
     if "detector" in networks:
         models_np = pipeline.model_arrays(
@@ -1181,6 +1177,23 @@ def _train(
     if status == "done" and last["train"]:
         log.info("training done at step %d: %s", final_step, _summary(last["train"]))
     return {"status": status, "step": final_step, **last}
+
+
+def _claim_workdir(workdir: pathlib.Path, lock: list[Any]) -> None:
+    """Make (or find) the run folder, prove it writable and take its lock into ``lock``; a
+    refusal on the primary process of a multi-host run is noted as its alone (the others go on
+    to the first collectives).
+
+    Raises:
+      ConfigError: from :func:`_make_workdir` or :func:`_lock_workdir`.
+    """
+    try:
+        _make_workdir(workdir)
+        lock.append(_lock_workdir(workdir))
+    except config_lib.ConfigError as error:
+        if jax.process_count() > 1:
+            error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
+        raise
 
 
 def _make_workdir(workdir: pathlib.Path) -> None:
