@@ -535,7 +535,11 @@ def test_a_hangup_saves_unless_nohup_ignores_it():
 @pytest.mark.parametrize("key, value", [("log_every", 0), ("checkpoint_every", 0),
                                         ("plot_every", -1), ("eval_every", -1)])  # fmt: skip
 def test_bad_intervals_name_the_key(tiny, tmp_path, key, value):
-    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, f"train.{key}={value}"))
+    """Refused when the config loads (train() checks them too, for a config built otherwise)."""
+    with pytest.raises(train_lib.config_lib.ConfigError, match=f"config.train.{key}={value}"):
+        load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, f"train.{key}={value}"))
+    config = load_config(REPO / "configs" / "tiny.py", OVERRIDES).copy_and_resolve_references()
+    config.train[key] = value  # past the load's checks
     with pytest.raises(train_lib.config_lib.ConfigError, match=f"config.train.{key}={value}"):
         train_lib.train(config, tmp_path / "run", task=tiny[1], datasets=boxes_data())
     assert not (tmp_path / "run").exists()
@@ -929,6 +933,7 @@ def test_resuming_with_other_data_settings_names_them(tiny, tmp_path):
 
     config, task = tiny
     state = train_lib.init_state(task, train_lib.make_mesh())
+    state = state.replace(step=jnp.asarray(3, state.step.dtype))  # as a save at step 3 holds
     with pipeline.build_loader(BoxesDataset(), config.data.to_dict(), train=True,
                                batch_size=4) as loader:  # fmt: skip
         saved = loader.state()

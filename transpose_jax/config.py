@@ -105,6 +105,7 @@ def default_config() -> ml_collections.ConfigDict:
         depth_noise=None,  # depth noise std at 1 m (m), growing with z²
         intrinsics=None,  # the camera: (fx, fy, cx, cy) px at render_size, or a camera file
         distance=None,  # (min, max) m from the camera to the table (None: by preset / models)
+        backgrounds=None,  # synthetic: a folder of photos the tables wear (None: patterns)
         seed=0,  # synthetic scenes and pipeline order (an int ≥ 0)
         splits=("train", "val", "test"),  # split names for train / validation / test
         image_size=(120, 160),  # network input (H, W); images are resized and K updated
@@ -414,6 +415,10 @@ VALUE_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "data.depth_root": ("None or a folder path", lambda v: v is None or _path(v)),
     "data.models": (
         "None or the path of a BOP models folder (a string)",
+        lambda v: v is None or _path(v),
+    ),
+    "data.backgrounds": (
+        "None or the path of a folder of photos (a string)",
         lambda v: v is None or _path(v),
     ),
     "data.distance": (

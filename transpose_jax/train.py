@@ -1209,11 +1209,8 @@ def _make_workdir(workdir: pathlib.Path) -> None:
         (workdir / "checkpoints").mkdir(exist_ok=True)  # a file of that name: FileExistsError
         for folder in (workdir, workdir / "checkpoints"):
             probe = folder / f".write-probe-{os.getpid()}"
-            try:  # a block of data, flushed: an empty file takes no block of a full disk
-                with open(probe, "wb") as f:
-                    f.write(b"\0" * 65536)
-                    f.flush()
-                    os.fsync(f.fileno())
+            try:  # a block of data: an empty file takes no block of a full disk
+                probe.write_bytes(b"\0" * 65536)
             finally:
                 probe.unlink(missing_ok=True)
     except OSError as e:

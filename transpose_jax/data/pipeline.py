@@ -78,6 +78,7 @@ READER_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
     "intrinsics": (("synthetic",), ": the dataset's own files give its cameras"),
     "models": (("synthetic",), ": a BOP dataset's models are its root/models folder"),
     "distance": (("synthetic",), ""),
+    "backgrounds": (("synthetic",), ""),
     "depth_root": (("kitti",), ""),
     "depth_source": (("kitti",), ""),
     "split_files": (
@@ -90,6 +91,7 @@ READER_KEYS: dict[str, tuple[tuple[str, ...], str]] = {
 #: its errors about them are ConfigErrors naming the key.
 CONFIG_NAMED = (
     "intrinsics", "models", "distance", "cues", "objects_per_image", "textures", "poses",
+    "backgrounds",
     "preset", "rgb_noise", "depth_noise", "images_per_scene", "seed",
 )  # fmt: skip
 #: The values of :data:`READER_KEYS` that mean "not set" (besides None).
@@ -1152,6 +1154,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
                 "cues",
                 "intrinsics",
                 "distance",
+                "backgrounds",
             )
             for key in keys:
                 if _cfg_get(data_cfg, key) is not None:
@@ -1164,15 +1167,9 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
                         f"{preset!r}: the objects are a models folder's or a preset's; give one"
                     )
                 preset, extra["models"] = None, data_cfg["models"]
-                copy = root / "models"
-                if not pathlib.Path(extra["models"]).expanduser().is_dir() and copy.is_dir():
-                    # evaluate / predict / resume elsewhere: the dataset holds the models' copy,
-                    # which digests as the folder it was rendered from did
-                    log.warning(
-                        "config.data.models=%r is not a folder here: reading %s, the copy of its "
-                        "files in data.root's dataset", data_cfg["models"], copy,
-                    )  # fmt: skip
-                    extra["models"] = str(copy)
+            for key in ("models", "backgrounds"):  # the dataset keeps a copy of both
+                if key in extra:
+                    extra[key] = _or_copy(extra[key], root / key, key)
             try:
                 synthetic.ensure(
                     root,
@@ -1272,6 +1269,17 @@ SYNTHETIC_KEYS = ("preset", "num_images", "render_size", "textures", "poses", "c
                   "regenerate")  # fmt: skip
 _WARNED_SYNTHETIC: set[tuple[str, str]] = set()
 _WARNED_SPLIT_FILES: set[tuple[tuple[str, ...], str]] = set()
+
+
+def _or_copy(value: str, copy: pathlib.Path, key: str) -> str:
+    """``value``, the ``data.<key>`` folder a synthetic dataset was rendered from, or where it is
+    not a folder here (evaluating, predicting or resuming on another machine) the dataset's own
+    copy of its files, ``copy``, which digests as that folder did."""
+    if not pathlib.Path(value).expanduser().is_dir() and copy.is_dir():
+        log.warning("config.data.%s=%r is not a folder here: reading %s, the copy of its files in "
+                    "data.root's dataset", key, value, copy)  # fmt: skip
+        return str(copy)
+    return value
 
 
 def _warn_synthetic_keys(data_cfg: Mapping[str, Any], kind: str) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from transpose_jax.data import meshes, render
+from transpose_jax.data.user_models import sample_texture
 
 BACKGROUNDS = ("planks", "tiles", "checker", "mottled")
 # "model": every instance of a class wears its model's texture (the PLY's vertex colours), as in
@@ -42,14 +43,18 @@ class Light:
 
 @dataclasses.dataclass(frozen=True)
 class Background:
-    """Procedural texture of the ground plane: kind in BACKGROUNDS, two linear-RGB colours, the
-    pattern period (m), its in-plane rotation (rad) and a noise seed."""
+    """Texture of the ground plane: kind in BACKGROUNDS, two linear-RGB colours, the pattern
+    period (m), its in-plane rotation (rad) and a noise seed — or, with ``photo`` (uint8 sRGB
+    [h, w, 3], one of the user's ``backgrounds``), that photo tiled with its width spanning
+    ``photo_width`` m, turned by the same angle."""
 
     kind: str
     colours: np.ndarray
     period: float
     angle: float
     seed: int
+    photo: np.ndarray | None = None
+    photo_width: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +93,7 @@ def sample_scene(
     distance: tuple[float, float],
     textures: str = "model",
     resting: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    photos: Sequence[np.ndarray] = (),
 ) -> Scene:
     """Draw a random scene.
 
@@ -100,7 +106,9 @@ def sample_scene(
     meshes.stable_poses) one resting pose drawn with its probability and turned about the table
     normal by a uniform angle, R = [e1 e2 n] · Rz(φ) · R_pose; without, uniformly random.
     `textures` (one of TEXTURES) picks a random look per instance or the model's own; both draw the
-    same random numbers, so the two differ in the textures only.
+    same random numbers, so the two differ in the textures only. With ``photos`` (uint8 sRGB
+    images) the table wears one of them instead of a procedural pattern, its width 0.3–1.2 m,
+    chosen by the pattern's draws (the same random numbers: the scenes differ in the table only).
     """
     H, W = image_size
     if textures not in TEXTURES:
@@ -173,6 +181,12 @@ def sample_scene(
         angle=float(rng.uniform(0.0, np.pi)),
         seed=int(rng.integers(0, 2**31 - 1)),
     )
+    if len(photos):
+        background = dataclasses.replace(
+            background,
+            photo=photos[background.seed % len(photos)],
+            photo_width=0.3 + 0.9 * (background.period - 0.04) / 0.16,
+        )
     return Scene(plane, placed, light, background)
 
 
@@ -180,6 +194,12 @@ def sample_scene(
 def background_albedo(bg: Background, coords: np.ndarray) -> np.ndarray:
     """Linear-RGB albedo [N, 3] of the plane at in-plane coordinates [N, 2] (m)."""
     c, s = np.cos(bg.angle), np.sin(bg.angle)
+    if bg.photo is not None:  # tiled: u across the photo's width, v down its height
+        turned = np.einsum("nk,kj->nj", coords, np.array([[c, -s], [s, c]]))
+        h, w = bg.photo.shape[:2]
+        uv = np.stack([turned[:, 0] / bg.photo_width,
+                       1.0 - turned[:, 1] / (bg.photo_width * h / w)], axis=1)  # fmt: skip
+        return np.power(sample_texture(bg.photo, uv), 2.2).astype(np.float32)
     a = np.einsum("nk,kj->nj", coords, np.array([[c, -s], [s, c]]) / bg.period)
     c0, c1 = bg.colours[0], bg.colours[1]
     if bg.kind == "planks":

@@ -9,6 +9,7 @@
     <out>/models/obj_000001.ply ...       ASCII PLY in mm (normals, vertex colours); with
                                           ``models`` the folder's files, copied unchanged
     <out>/models/models_info.json         diameter (from the vertices), min_*, size_*, symmetries_*
+    <out>/backgrounds/                    with ``backgrounds``: the table photos, copied
     <out>/{train,val,test}/000000/        scenes of up to `images_per_scene` images
         scene_camera.json                 cam_K (row-major), depth_scale (depth PNG × 0.1 = mm)
         scene_gt.json                     obj_id, cam_R_m2c (row-major), cam_t_m2c (mm)
@@ -60,6 +61,7 @@ import cv2
 import numpy as np
 import tqdm
 
+from transpose_jax.data import backgrounds as table_photos
 from transpose_jax.data import bop, meshes, render, user_models
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.scene import TEXTURES, sample_scene, shade
@@ -191,6 +193,8 @@ class _Job:
     intrinsics: tuple[float, ...] | None = None  # None: camera_matrix(image_size)
     models: str | None = None  # a user's models folder instead of the preset
     models_digest: str | None = None  # user_models.digest of it
+    backgrounds: str | None = None  # a folder of photos for the table
+    backgrounds_digest: str | None = None  # backgrounds.digest of it
 
 
 @functools.cache
@@ -225,6 +229,13 @@ def _resting_poses(
             for m in objects
         )
     return _RESTING[key]
+
+
+@functools.cache
+def _photos(folder: str | None, digest: str | None) -> tuple[np.ndarray, ...]:
+    """The background photos of ``folder`` (none without), read once per process and digest."""
+    del digest  # part of the cache key: an edited folder is read again
+    return () if folder is None else tuple(table_photos.load_photos(folder))
 
 
 def _resting_key(preset: str | None, models: str | None, digest: str | None) -> str:
@@ -273,6 +284,7 @@ def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
             if job.poses == "resting"
             else None
         ),
+        photos=_photos(job.backgrounds, job.backgrounds_digest),
     )
     frame = render.render_scene(
         K, job.image_size, [(casters[o.model], o.R, o.t) for o in scene.objects], scene.plane
@@ -379,6 +391,14 @@ def _params(**params) -> dict:
             raise ValueError(f"models: {e}") from None
         bound["models"] = str(folder)
     bound["distance"] = _distance(bound["distance"])
+    bound["backgrounds_digest"] = None
+    if bound["backgrounds"] is not None:
+        folder = pathlib.Path(bound["backgrounds"]).expanduser().absolute()
+        try:
+            bound["backgrounds_digest"] = table_photos.digest(folder)
+        except DatasetError as e:
+            raise ValueError(f"backgrounds: {e}") from None
+        bound["backgrounds"] = str(folder)
     size = _integers("image_size", bound["image_size"])
     if len(size) != 2 or min(size) < 8:
         raise ValueError(f"image_size: need (H, W) with both ≥ 8, got {bound['image_size']!r}")
@@ -547,6 +567,7 @@ def generate(
     cues: str = "none",
     intrinsics: Any = None,
     distance: tuple[float, float] | None = None,
+    backgrounds: str | pathlib.Path | None = None,
     workers: int = 1,
     progress: bool = True,
 ) -> pathlib.Path:
@@ -585,6 +606,8 @@ def generate(
       distance: (min, max) metres from the camera to the table point it looks at, drawn per
         image; None: PRESET_DISTANCE of the preset, or for a models folder MODELS_DISTANCE times
         the models' median diameter (the fruit preset's framing).
+      backgrounds: None (procedural table patterns), or a folder of photos that the tables wear
+        instead (:mod:`transpose_jax.data.backgrounds`); the manifest records its digest.
       workers: processes rendering in parallel (output does not depend on it).
       progress: show a tqdm progress bar.
     Returns:
@@ -606,6 +629,7 @@ def generate(
         cues=cues,
         intrinsics=intrinsics,
         distance=distance,
+        backgrounds=backgrounds,
     )
     images_per_scene = params["images_per_scene"]
     preset, folder, digest = params["preset"], params["models"], params["models_digest"]
@@ -672,6 +696,8 @@ def generate(
                     None if params["intrinsics"] is None else tuple(params["intrinsics"]),
                     folder,
                     digest,
+                    params["backgrounds"],
+                    params["backgrounds_digest"],
                 )
             )
     if folder is None:
@@ -681,6 +707,10 @@ def generate(
             target = tmp / "models" / path.relative_to(folder)
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(path, target)
+    if params["backgrounds"] is not None:  # kept with the dataset, as the models are
+        (tmp / "backgrounds").mkdir()
+        for path in table_photos.photo_files(params["backgrounds"]):
+            shutil.copyfile(path, tmp / "backgrounds" / path.name)
     K = camera_matrix(tuple(params["image_size"]), params["intrinsics"])
     H, W = params["image_size"]
     camera = {
@@ -795,15 +825,19 @@ def ensure(out_dir: str | pathlib.Path, *, replace: bool = False, **params) -> p
     # `distance` parameters existed used per-instance looks, uniformly random rotations, no
     # marks, the default camera, a preset and its distances.
     older = {"textures": "instance", "poses": "uniform", "cues": "none", "intrinsics": None,
-             "models": None, "models_digest": None, "distance": None}  # fmt: skip
+             "models": None, "models_digest": None, "distance": None, "backgrounds": None,
+             "backgrounds_digest": None}  # fmt: skip
     stored = {**older, **manifest.get("params", {})}
-    # The same models' files moved elsewhere make the same dataset: the digest tells.
-    digest = stored["models_digest"]
-    moved = digest is not None and digest == wanted["models_digest"]
+    # The same files moved elsewhere make the same dataset: the digest tells.
+    moved = {
+        k
+        for k in ("models", "backgrounds")
+        if stored[f"{k}_digest"] is not None and stored[f"{k}_digest"] == wanted[f"{k}_digest"]
+    }
     differences = {
         k: (stored.get(k), wanted.get(k))
         for k in sorted(set(stored) | set(wanted))
-        if stored.get(k) != wanted.get(k) and not (moved and k == "models")
+        if stored.get(k) != wanted.get(k) and k not in moved
     }
     if manifest.get("format_version") != FORMAT_VERSION:
         differences["format_version"] = (manifest.get("format_version"), FORMAT_VERSION)
@@ -923,7 +957,8 @@ _FLAGS = {"objects_per_image": "--objects", "image_size": "--image-size",
           "num_images": "--num-images", "rgb_noise": "--rgb-noise",
           "depth_noise": "--depth-noise", "workers": "--workers", "seed": "--seed",
           "intrinsics": "--intrinsics", "preset": "--preset", "models": "--models",
-          "distance": "--distance", "cues": "--cues"}  # fmt: skip
+          "distance": "--distance", "cues": "--cues",
+          "backgrounds": "--backgrounds"}  # fmt: skip
 
 
 def _flag_names(message: str) -> str:
@@ -969,6 +1004,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar=("MIN", "MAX"),
         help="camera-to-table distance range in m; default: the preset's, or for --models 4.2 to "
         "8.9 times the models' median diameter",
+    )
+    parser.add_argument(
+        "--backgrounds",
+        metavar="DIR",
+        help="a folder of photos (PNG, JPEG, ...) the tables wear instead of procedural patterns: "
+        "of your table, bin or belt, or any textures",
     )
     parser.add_argument(
         "--num-images", type=int, default=1000, help="total images over train/val/test"
@@ -1072,6 +1113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset=args.preset,
         models=args.models,
         distance=None if args.distance is None else tuple(args.distance),
+        backgrounds=args.backgrounds,
         num_images=args.num_images,
         seed=args.seed,
         image_size=tuple(args.image_size),
