@@ -79,8 +79,14 @@ def test_background_errors_name_the_folder_or_file(tmp_path):
         synthetic.generate(tmp_path / "out", backgrounds=tmp_path / "absent", **SMALL)
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "cut.png").write_bytes(b"\x89PNG\r\n\x1a\n cut short")
-    with pytest.raises(ValueError, match=r"cut\.png: cannot decode the image"):
-        backgrounds.load_photos(tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"backgrounds: .*cut\.png: cannot decode the photo"):
+        synthetic.generate(tmp_path / "out", backgrounds=tmp_path / "bad", **SMALL)  # at once
+    assert not (tmp_path / "out.partial").exists()  # refused before any rendering
+    deep = tmp_path / "deep"
+    deep.mkdir()
+    cv2.imwrite(str(deep / "camera.tif"), np.full((8, 8, 3), 40000, np.uint16))  # 16 bits
+    (photo,) = backgrounds.load_photos(deep)
+    assert photo.dtype == np.uint8 and (photo == 40000 >> 8).all()
     large = tmp_path / "large"
     large.mkdir()
     cv2.imwrite(str(large / "big.png"), np.zeros((1500, 3000, 3), np.uint8))
@@ -99,3 +105,23 @@ def test_config_data_backgrounds_and_the_datasets_copy(tmp_path):
     shutil.rmtree(folder)
     assert len(pipeline.build_dataset(data, "test")) == 1
     assert (tmp_path / "ds" / "synthetic.json").stat().st_mtime_ns == stamp
+
+
+def test_a_photo_is_laid_unmirrored():
+    """A plane seen straight on shows one tile of the photo as stored: its top-left quadrant at
+    the view's top-left (the tables showed the photos mirrored top to bottom)."""
+    from transpose_jax.data import render, scene
+
+    normal, point = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, 1.0])
+    e1 = np.array([1.0, 0.0, 0.0])
+    plane = render.Plane(normal, point, np.stack([e1, np.cross(normal, e1)]))
+    photo = np.zeros((64, 64, 3), np.uint8)  # row 0 = top
+    photo[:32, :32], photo[:32, 32:] = [255, 0, 0], [0, 255, 0]
+    photo[32:, :32], photo[32:, 32:] = [0, 0, 255], [255, 255, 255]
+    bg = scene.Background("planks", np.zeros((2, 3)), 0.1, 0.0, 0, photo=photo, photo_width=0.4)
+    # one tile spans x 0..0.4 m and, the camera's y growing down the image, y -0.4..0 m
+    quadrants = {(0.1, -0.3): [1, 0, 0], (0.3, -0.3): [0, 1, 0], (0.1, -0.1): [0, 0, 1],
+                 (0.3, -0.1): [1, 1, 1]}  # fmt: skip
+    for (x, y), want in quadrants.items():
+        coords = render.plane_coords(plane, np.array([[x, y, 1.0]]))
+        np.testing.assert_allclose(scene.background_albedo(bg, coords)[0], want, atol=1e-6)

@@ -378,6 +378,11 @@ def test_run_config_older_than_textures_poses_and_cues_keeps_its_data(tmp_path):
     assert cfg.load_run_config(tmp_path).data.textures == "instance"
     assert cfg.load_run_config(tmp_path, ["data.textures=model"]).data.textures == "model"
     assert cfg.load_run_config(tmp_path, ["data.poses=resting"]).data.poses == "resting"
+    # a BOP run of that age: the synthetic keys keep their defaults (no 'unread' warnings)
+    saved["data"]["dataset"] = "bop"
+    (tmp_path / "config.json").write_text(json.dumps(saved, default=list))
+    loaded = cfg.load_run_config(tmp_path).data
+    assert (loaded.textures, loaded.poses) == ("model", "resting")
 
 
 def test_run_config_errors_name_the_file(tmp_path):

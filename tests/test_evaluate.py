@@ -185,22 +185,23 @@ def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_pat
     evaluate._write_all(tmp_path / "ycbv", results, rows, models, [], OriginalLayout())
     assert (tmp_path / "ycbv" / "results.json").is_file()
     assert not (tmp_path / "ycbv" / "bop_results.csv").exists()
-    # written again over an earlier evaluation: replaced whole, nothing of the earlier left
+    # written again over an earlier evaluation: its outputs this one does not write are
+    # removed (they would pass for this one's), the user's own files in the folder stay
     (out / "traces" / "gone.png").write_bytes(b"")
     (out / "table_depth.csv").write_text("stale")
+    (out / "my_scores.txt").write_text("the BOP toolkit's")
+    (out / "checkpoints").mkdir()  # --out a run folder: nothing of it is touched
     models["names"] = ["apple/red", "b"]  # a class name with a path separator
     evaluate._write_all(out, results, rows, models, [], Reader())
     assert not (out / "table_depth.csv").exists() and not (out / "traces" / "gone.png").exists()
     assert [p.name for p in (out / "traces").iterdir()] == ["apple_red.png"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bop", "ycbv"]  # no staging left
-    # a folder of other files, or a file, is refused before the evaluation runs
-    (tmp_path / "mine").mkdir()
-    (tmp_path / "mine" / "notes.txt").write_text("")
-    with pytest.raises(ConfigError, match=r"--out .*mine: holds files but no results\.json"):
-        evaluate._check_out_dir(tmp_path / "mine", "--out")
-    with pytest.raises(ConfigError, match=r"--out .*notes\.txt: a file, not a folder"):
-        evaluate._check_out_dir(tmp_path / "mine" / "notes.txt", "--out")
-    evaluate._check_out_dir(out, "--out")  # an evaluation's folder: replaced
+    assert (out / "my_scores.txt").read_text() == "the BOP toolkit's"
+    assert (out / "checkpoints").is_dir()
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]  # whole files only
+    # a file is refused before the evaluation runs
+    with pytest.raises(ConfigError, match=r"--out .*my_scores\.txt: a file, not a folder"):
+        evaluate._check_out_dir(out / "my_scores.txt", "--out")
+    evaluate._check_out_dir(out, "--out")
 
 
 @pytest.fixture(scope="module")
@@ -352,8 +353,7 @@ def test_a_subset_of_the_images_writes_the_readers_bop_object_ids(tmp_path):
         score=np.array([0.9]), R=np.eye(3)[None], t=np.array([[0.1, 0.0, 0.5]]),
         time=np.array([0.02]),
     )  # fmt: skip
-    evaluate._write_bop_csv(tmp_path / "r.csv", rows, evaluate._Subset(Reader(), 2))
-    line = (tmp_path / "r.csv").read_text().splitlines()[1].split(",")
+    line = evaluate._bop_csv(rows, evaluate._Subset(Reader(), 2)).splitlines()[1].split(",")
     assert line[:3] == ["2", "48", "8"] and line[5] == "100.000 0.000 500.000"
 
 
@@ -478,7 +478,7 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
 
     monkeypatch.setattr(evaluate, "load_run", load_run)
     monkeypatch.setattr(evaluate.predict, "make_predict_fn", _stand_in_predict_fn)
-    monkeypatch.setattr(eval_plots, "write_plots", lambda *a, **k: None)
+    monkeypatch.setattr(eval_plots, "write_plots", lambda *a, **k: [])
     with caplog.at_level("WARNING", logger="transpose_jax.evaluate"):
         results = evaluate.evaluate(config, tmp_path / "run", split="test", step=7)
     # bin/evaluate --step 7: that checkpoint, its results beside the newest one's, not over them
@@ -601,8 +601,7 @@ def test_bop_results_write_R_row_major_and_t_in_millimetres(tmp_path):
     rows = dict(hit=np.array([True]), id=np.array(["000002/000048"]), label=np.array([0]),
                 score=np.array([0.9]), R=R[None], t=np.array([[0.1, 0.0, 0.5]]),
                 time=np.array([0.02]))  # fmt: skip
-    evaluate._write_bop_csv(tmp_path / "r.csv", rows, object())
-    line = (tmp_path / "r.csv").read_text().splitlines()[1].split(",")
+    line = evaluate._bop_csv(rows, object()).splitlines()[1].split(",")
     assert line[:3] == ["2", "48", "1"]
     np.testing.assert_allclose(np.array(line[4].split(), float).reshape(3, 3), R, atol=1e-6)
     np.testing.assert_allclose(np.array(line[5].split(), float), [100.0, 0.0, 500.0])

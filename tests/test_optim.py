@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,7 +85,7 @@ def test_schedules():
     np.testing.assert_array_equal([none(0), none(5)], [0.0, 0.0])
 
 
-def test_step_decay_within_the_warmup_is_refused_naming_the_keys():
+def test_step_decay_within_the_warmup_is_refused_naming_the_keys(caplog):
     """round(decay_at * steps) at or before warmup_steps would drop the lr one step after its
     peak (the schedule clamps it there, which a calibration at a stopped step may build); a run
     that trains on it is refused, the error naming the three settings and their values."""
@@ -100,9 +102,10 @@ def test_step_decay_within_the_warmup_is_refused_naming_the_keys():
     for fine in ({**step, "warmup_steps": 10}, {**step, "schedule": "cosine"}):
         optim.check_step_decay(fine, 100)
     optim.check_step_decay(step, 40)  # the ramp outlasts the run: no drop to misplace
-    # a drop at or after the last step never comes: refused as well
-    with pytest.raises(ConfigError, match=r"decays at step 10, after the last step"):
+    # a drop past the last step never comes: warned (a one-step smoke run of a paper config)
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.optim"):
         optim.check_step_decay({**step, "warmup_steps": 0, "decay_at": 0.96}, 10)
+    assert "decays at step 10, past the run's steps 0-9: the lr never drops" in caplog.text
     ok = optim.learning_rate_schedule({**step, "warmup_steps": 10}, 100)
     np.testing.assert_allclose([ok(5), ok(10), ok(49), ok(50)], [5e-3, 1e-2, 1e-2, 1e-3])
 

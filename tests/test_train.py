@@ -1247,6 +1247,11 @@ def test_a_workdir_refused_is_refused_before_the_data_render(tmp_path):
     config = load_config(
         REPO / "configs" / "tiny.py", (*OVERRIDES, f"data.root={tmp_path / 'data'}")
     )
-    with pytest.raises(ConfigError, match=r"--workdir .*afile: cannot write the run there"):
+    with pytest.raises(ConfigError, match=r"--workdir .*afile: a file, not a folder"):
         train_lib.train(config, tmp_path / "afile")
     assert not (tmp_path / "data").exists()
+    (tmp_path / "home").mkdir()  # an existing folder that is no run: nothing made in it
+    bad = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.init_depth=nowhere"))
+    with pytest.raises(FileNotFoundError, match="nowhere"):  # refused after the data are read
+        train_lib.train(bad, tmp_path / "home", datasets=boxes_data())
+    assert not any((tmp_path / "home").iterdir())

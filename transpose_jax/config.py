@@ -266,10 +266,11 @@ def load_run_config(
         )
     config = default_config()
     _lay_over(config, saved, path, "")
-    if "textures" not in saved.get("data", {}):
+    synthetic = config.data.dataset == "synthetic"  # the keys mean nothing for other data
+    if synthetic and "textures" not in saved.get("data", {}):
         # Saved before data.textures existed: its synthetic data had per-instance looks.
         config.data.textures = "instance"
-    if "poses" not in saved.get("data", {}):
+    if synthetic and "poses" not in saved.get("data", {}):
         # Saved before data.poses existed: its synthetic objects had uniformly random rotations.
         config.data.poses = "uniform"
     for item in overrides:

@@ -145,6 +145,8 @@ def pose_traces(
         fig.tight_layout()
         # a class name is the user's ("apple/red", "..."): one file name of safe characters
         safe = re.sub(r"[^\w.-]+", "_", names[c]).strip(".") or f"class_{c}"
+        if (folder / f"{safe}.png") in out:  # "apple/red" and "apple_red": both kept
+            safe = f"{safe}_{c}"
         path = folder / f"{safe}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)

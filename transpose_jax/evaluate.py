@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import logging
 import math
 import pathlib
-import shutil
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -42,6 +42,7 @@ import jax
 import numpy as np
 
 from transpose_jax import metrics, predict, run_files
+from transpose_jax.atomic import write_atomic
 from transpose_jax.run_files import load_run
 
 log = logging.getLogger(__name__)
@@ -908,77 +909,82 @@ def _checkpoint_line(results: Mapping[str, Any]) -> list[str]:
 
 
 def _check_out_dir(out_dir: pathlib.Path, what: str) -> None:
-    """Refuse, before the evaluation runs, an output folder that is a file, or one holding files
-    but no ``results.json`` (not an earlier evaluation's, which :func:`_write_all` replaces).
+    """Refuse, before the evaluation runs, an output folder that is a file.
 
     Raises:
-      ConfigError: naming ``what`` (``--out``) and the folder.
+      ConfigError: naming ``what`` (``--out``) and the path.
     """
     from transpose_jax import config as config_lib
 
     if out_dir.exists() and not out_dir.is_dir():
         raise config_lib.ConfigError(f"{what} {out_dir}: a file, not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "results.json").is_file():
-        raise config_lib.ConfigError(
-            f"{what} {out_dir}: holds files but no results.json, so it is no earlier "
-            "evaluation's folder, which a new one replaces whole; give a new or empty folder"
-        )
+
+
+#: The files an evaluation writes (besides ``traces/<class>.png``): those an earlier evaluation
+#: left in the folder that this one does not write again are removed, no other file is touched.
+OUTPUT_FILES = (
+    "results.json", "tables.md", "table_add.csv", "table_add.json", "table_add_s.csv",
+    "table_add_s.json", "table_depth.csv", "table_depth.json", "bop_results.csv",
+    "accuracy_curves.png", "overlays.png", "depth.png",
+)  # fmt: skip
 
 
 def _write_all(out_dir, results, rows, models, samples, dataset) -> None:
-    """Write results.json, the tables and the plots into a staging folder beside ``out_dir``,
-    then put it in ``out_dir``'s place: an earlier evaluation's files (traces of classes this one
-    has no hit of, a table_depth.csv of a depth run) are not left among the new ones, and a
-    failure part-way (a full disk, Ctrl-C) leaves the earlier folder as it was."""
-    staging = out_dir.with_name(f".{out_dir.name}.partial")
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    try:
-        _write_files(staging, results, rows, models, samples, dataset)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    if out_dir.exists():
-        old = out_dir.with_name(f".{out_dir.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        out_dir.rename(old)
-        staging.rename(out_dir)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        staging.rename(out_dir)
-
-
-def _write_files(out_dir, results, rows, models, samples, dataset) -> None:
+    """Write results.json (first), the tables and the plots into ``out_dir``, each file whole or
+    not at all, then remove what an earlier evaluation there wrote that this one did not (traces
+    of classes this one has no hit of, a depth run's table_depth): :data:`OUTPUT_FILES` and
+    ``traces/*.png`` only — the folder's other files are the user's and stay."""
     from transpose_jax import eval_plots
 
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = _write_files(out_dir, results, rows, dataset)
+    written += eval_plots.write_plots(out_dir, results, rows, models, samples)
+    kept = {pathlib.Path(p).resolve() for p in written}
+    traces = out_dir / "traces"
+    stale = [out_dir / name for name in OUTPUT_FILES]
+    stale += sorted(traces.glob("*.png")) if traces.is_dir() else []
+    for path in stale:
+        if path.is_file() and path.resolve() not in kept:
+            path.unlink()
+
+
+def _csv_text(rows: Sequence[Sequence[Any]]) -> str:
+    buffer = io.StringIO()
+    csv.writer(buffer).writerows(rows)
+    return buffer.getvalue()
+
+
+def _write_files(out_dir, results, rows, dataset) -> list[pathlib.Path]:
+    """results.json, tables.md, the table CSV / JSON files and bop_results.csv (each through
+    ``write_atomic``); returns their paths."""
     public = {
         k: ({kk: vv for kk, vv in v.items() if kk != "errors"} if isinstance(v, dict) else v)
         for k, v in results.items()
     }
-    (out_dir / "results.json").write_text(strict_json(public))
+    files = {"results.json": strict_json(public)}
     text = format_tables(public)
-    (out_dir / "tables.md").write_text(text + "\n")
+    files["tables.md"] = text + "\n"
     print(text)
     for name, metric in (("table_add", "add_auc"), ("table_add_s", "add_s_auc")):
         if "refined" not in public:
             break
         headers, body = pose_table(public, metric)
-        with open(out_dir / f"{name}.csv", "w", newline="") as f:
-            csv.writer(f).writerows([headers, *body])
-        (out_dir / f"{name}.json").write_text(
-            strict_json([dict(zip(headers, r, strict=True)) for r in body])
-        )
+        files[f"{name}.csv"] = _csv_text([headers, *body])
+        files[f"{name}.json"] = strict_json([dict(zip(headers, r, strict=True)) for r in body])
     if public["depth"]:
-        with open(out_dir / "table_depth.csv", "w", newline="") as f:
-            csv.writer(f).writerows([DEPTH_METRICS, [public["depth"][k] for k in DEPTH_METRICS]])
-        (out_dir / "table_depth.json").write_text(strict_json(public["depth"]))
+        files["table_depth.csv"] = _csv_text(
+            [DEPTH_METRICS, [public["depth"][k] for k in DEPTH_METRICS]]
+        )
+        files["table_depth.json"] = strict_json(public["depth"])
     if "refined" in public and getattr(dataset, "bop_model_frame", True):
-        _write_bop_csv(out_dir / "bop_results.csv", rows, dataset)
+        files["bop_results.csv"] = _bop_csv(rows, dataset)
     elif "refined" in public:
         log.info("bop_results.csv not written: these poses are in the original YCB-Video models' "
                  "frame, and BOP's ycbv models are recentred on their bounding boxes; evaluate "
                  "the BOP layout (data.dataset=bop) for the BOP toolkit")  # fmt: skip
-    eval_plots.write_plots(out_dir, results, rows, models, samples)
+    for name, content in files.items():
+        write_atomic(out_dir / name, content)
+    return [out_dir / name for name in files]
 
 
 def strict_json(value: Any) -> str:
@@ -998,21 +1004,20 @@ def strict_json(value: Any) -> str:
     return json.dumps(clean(value), indent=1, allow_nan=False)
 
 
-def _write_bop_csv(path: pathlib.Path, rows: Mapping[str, np.ndarray], dataset: Any) -> None:
+def _bop_csv(rows: Mapping[str, np.ndarray], dataset: Any) -> str:
     """The BOP challenge results format: scene_id,im_id,obj_id,score,R,t,time (R row-major,
     space-separated; t in mm; time in seconds per image)."""
     obj_ids = getattr(dataset, "obj_ids", None)
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
-        for i in np.nonzero(rows["hit"])[0] if len(rows["hit"]) else []:
-            parts = str(rows["id"][i]).split("/")
-            scene, im = (int(parts[-2]), int(parts[-1])) if len(parts) >= 2 else (0, i)
-            label = int(rows["label"][i])
-            obj = obj_ids[label] if obj_ids is not None else label + 1
-            R = " ".join(f"{v:.6f}" for v in np.asarray(rows["R"][i]).reshape(-1))
-            t = " ".join(f"{v * 1000:.3f}" for v in np.asarray(rows["t"][i]))
-            w.writerow([scene, im, obj, f"{rows['score'][i]:.4f}", R, t, f"{rows['time'][i]:.4f}"])
+    lines = [["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]]
+    for i in np.nonzero(rows["hit"])[0] if len(rows["hit"]) else []:
+        parts = str(rows["id"][i]).split("/")
+        scene, im = (int(parts[-2]), int(parts[-1])) if len(parts) >= 2 else (0, i)
+        label = int(rows["label"][i])
+        obj = obj_ids[label] if obj_ids is not None else label + 1
+        R = " ".join(f"{v:.6f}" for v in np.asarray(rows["R"][i]).reshape(-1))
+        t = " ".join(f"{v * 1000:.3f}" for v in np.asarray(rows["t"][i]))
+        lines.append([scene, im, obj, f"{rows['score'][i]:.4f}", R, t, f"{rows['time'][i]:.4f}"])
+    return _csv_text(lines)
 
 
 # ------------------------------------------------------------------------------ command line

@@ -31,6 +31,7 @@ scores the raw ones).
 
 from __future__ import annotations
 
+import logging
 import re
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
@@ -40,6 +41,8 @@ import jax.numpy as jnp
 import optax
 
 from transpose_jax.config import ConfigError
+
+log = logging.getLogger(__name__)
 
 SCHEDULES = ("cosine", "step", "constant")
 
@@ -151,7 +154,7 @@ def learning_rate_schedule(cfg: Mapping[str, Any], total_steps: int) -> optax.Sc
 def check_step_decay(cfg: Mapping[str, Any], total_steps: int) -> None:
     """Refuse to train a ``step`` schedule whose drop, ``round(decay_at * total_steps)``, is not
     after the warmup of a run longer than it (:func:`learning_rate_schedule` would drop the lr
-    one step after its peak), or not before the last step (no drop at all). ``bin/train``
+    one step after its peak); warn where it falls past the last step (no drop). ``bin/train``
     checks runs that train; a stopped run calibrated at its step (``--config.train.steps=S``,
     README) builds that schedule without training on it.
 
@@ -167,11 +170,11 @@ def check_step_decay(cfg: Mapping[str, Any], total_steps: int) -> None:
             "as soon as it peaks; raise decay_at or lower warmup_steps"
         )
     if cfg["schedule"] == "step" and warmup < total_steps and drop >= total_steps:
-        raise ConfigError(
-            f"config.optimizer.decay_at={decay_at} of config.train.steps={total_steps} decays at "
-            f"step {drop}, after the last step: the run never drops its lr; lower decay_at, or "
-            "use config.optimizer.schedule='constant'"
-        )
+        log.warning(
+            "config.optimizer.decay_at=%s of config.train.steps=%d decays at step %d, past the "
+            "run's steps 0-%d: the lr never drops (a smoke run; else lower decay_at)",
+            decay_at, total_steps, drop, total_steps - 1,
+        )  # fmt: skip
 
 
 def clip_by_global_norm_per_network(max_norm: float) -> optax.GradientTransformation:

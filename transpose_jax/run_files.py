@@ -174,7 +174,8 @@ def refinement_source(config: Any, workdir: str | pathlib.Path) -> str:
     fixed = float(config.refine.w1) >= 0
     if path.is_file():
         step = json.loads(path.read_text()).get("step")  # read and checked by load_run
-        fitted = f"{CALIBRATION_FILE} (fitted at step {step})"
+        at = f"step {step}" if step is not None else "a step it does not record"
+        fitted = f"{CALIBRATION_FILE} (fitted at {at})"
         return f"w1 = config.refine.w1, depth offsets of {fitted}" if fixed else fitted
     if fixed:
         return "w1 = config.refine.w1, no depth offset (no calibration.json)"

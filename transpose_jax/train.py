@@ -996,8 +996,15 @@ def _train(
     data_cfg = config.data.to_dict()
     if primary and config.train.tensorboard:
         summary_writer_class()  # installed, or a ConfigError before the data are rendered
-    if primary and (workdir.is_dir() or workdir.exists()):  # an existing run: before rendering
-        _claim_workdir(workdir, lock)
+    if primary and workdir.exists():  # refused before the data render, nothing made there
+        try:
+            if not workdir.is_dir():
+                raise config_lib.ConfigError(f"--workdir {workdir}: a file, not a folder")
+            if (workdir / "train.lock").is_file():  # a run folder: its lock now
+                lock.append(_lock_workdir(workdir))
+        except config_lib.ConfigError as error:
+            _note_alone(error)
+            raise
     datasets = _datasets(config, datasets, networks)
     train_ds = datasets["train"]
     refinement = "detector" in networks and "depth" in networks
@@ -1009,7 +1016,7 @@ def _train(
             init_state(task, mesh), inits, task, mesh, class_names=class_names,
             complete=steps == 0,
         )  # fmt: skip
-    if primary and not lock:  # after the checks: a refused config leaves no run folder behind
+    if primary:  # after the checks: a refused config leaves no run folder behind
         _claim_workdir(workdir, lock)
     models_np = {}
     if "detector" in networks:
@@ -1189,11 +1196,18 @@ def _claim_workdir(workdir: pathlib.Path, lock: list[Any]) -> None:
     """
     try:
         _make_workdir(workdir)
-        lock.append(_lock_workdir(workdir))
+        if not lock:
+            lock.append(_lock_workdir(workdir))
     except config_lib.ConfigError as error:
-        if jax.process_count() > 1:
-            error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
+        _note_alone(error)
         raise
+
+
+def _note_alone(error: BaseException) -> None:
+    """Note on ``error`` that this process of a multi-host run raised it alone (the others go
+    on to the first collectives: ``bin/train`` then exits without waiting for them)."""
+    if jax.process_count() > 1:
+        error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
 
 
 def _make_workdir(workdir: pathlib.Path) -> None:

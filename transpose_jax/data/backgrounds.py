@@ -16,7 +16,7 @@ import pathlib
 import cv2
 import numpy as np
 
-from transpose_jax.data.io import DatasetError, PathLike, read_rgb
+from transpose_jax.data.io import DatasetError, PathLike, as_rgb
 
 #: File suffixes read as photos (lower case).
 SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -54,7 +54,8 @@ def digest(folder: PathLike) -> str:
 
 
 def load_photos(folder: PathLike) -> list[np.ndarray]:
-    """The photos of ``folder`` as uint8 sRGB ``[h, w, 3]``, longer side at most MAX_SIDE.
+    """The photos of ``folder`` as uint8 sRGB ``[h, w, 3]``, longer side at most MAX_SIDE (grey
+    ones repeated over the channels, alpha dropped, 16-bit ones scaled to 8 bits).
 
     Raises:
       DatasetError: naming a photo that cannot be decoded (and the folder cases of
@@ -62,7 +63,18 @@ def load_photos(folder: PathLike) -> list[np.ndarray]:
     """
     photos = []
     for path in photo_files(folder):
-        image = read_rgb(path)
+        data = np.fromfile(path, np.uint8)
+        try:
+            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+        except cv2.error as e:
+            raise DatasetError(f"{path}: cannot decode the photo (OpenCV: {e.err})") from None
+        if image is None:
+            raise DatasetError(f"{path}: cannot decode the photo (corrupt or not an image)")
+        if image.dtype == np.uint16:  # a camera's 16-bit TIFF or PNG
+            image = (image >> 8).astype(np.uint8)
+        if image.ndim == 3 and image.shape[2] in (3, 4):  # cv2's BGR(A)
+            image = image[..., [2, 1, 0, 3][: image.shape[2]]]
+        image = as_rgb(image, what=str(path))
         scale = MAX_SIDE / max(image.shape[:2])
         if scale < 1.0:
             size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))

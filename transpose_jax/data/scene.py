@@ -107,8 +107,9 @@ def sample_scene(
     normal by a uniform angle, R = [e1 e2 n] · Rz(φ) · R_pose; without, uniformly random.
     `textures` (one of TEXTURES) picks a random look per instance or the model's own; both draw the
     same random numbers, so the two differ in the textures only. With ``photos`` (uint8 sRGB
-    images) the table wears one of them instead of a procedural pattern, its width 0.3–1.2 m,
-    chosen by the pattern's draws (the same random numbers: the scenes differ in the table only).
+    images) the table wears one of them instead of a procedural pattern, its width 0.3–1.2 m
+    times D / 0.55 m (as many pixels whatever the framing), chosen by the pattern's draws (the
+    same random numbers: the scenes differ in the table only).
     """
     H, W = image_size
     if textures not in TEXTURES:
@@ -185,7 +186,8 @@ def sample_scene(
         background = dataclasses.replace(
             background,
             photo=photos[background.seed % len(photos)],
-            photo_width=0.3 + 0.9 * (background.period - 0.04) / 0.16,
+            # 0.3-1.2 m at the fruit preset's mean distance, scaled with the scene's
+            photo_width=(0.3 + 0.9 * (background.period - 0.04) / 0.16) * float(point[2]) / 0.55,
         )
     return Scene(plane, placed, light, background)
 
@@ -194,11 +196,13 @@ def sample_scene(
 def background_albedo(bg: Background, coords: np.ndarray) -> np.ndarray:
     """Linear-RGB albedo [N, 3] of the plane at in-plane coordinates [N, 2] (m)."""
     c, s = np.cos(bg.angle), np.sin(bg.angle)
-    if bg.photo is not None:  # tiled: u across the photo's width, v down its height
+    if bg.photo is not None:  # tiled: u across the photo's width, v up its height
         turned = np.einsum("nk,kj->nj", coords, np.array([[c, -s], [s, c]]))
         h, w = bg.photo.shape[:2]
+        # the plane's second axis points up the image (its normal faces the camera): v along it
+        # keeps the photo unmirrored, its top row up where the plane is seen straight on
         uv = np.stack([turned[:, 0] / bg.photo_width,
-                       1.0 - turned[:, 1] / (bg.photo_width * h / w)], axis=1)  # fmt: skip
+                       turned[:, 1] / (bg.photo_width * h / w)], axis=1)  # fmt: skip
         return np.power(sample_texture(bg.photo, uv), 2.2).astype(np.float32)
     a = np.einsum("nk,kj->nj", coords, np.array([[c, -s], [s, c]]) / bg.period)
     c0, c1 = bg.colours[0], bg.colours[1]

@@ -643,6 +643,10 @@ def generate(
             f"objects_per_image: max {params['objects_per_image'][1]} > {len(objects)} classes "
             f"of {source}"
         )
+    try:  # every photo decoded now, not at the frame that first draws it
+        _photos(params["backgrounds"], params["backgrounds_digest"])
+    except DatasetError as e:
+        raise ValueError(f"backgrounds: {e}") from None
     if params["distance"] is not None:
         distance = tuple(params["distance"])
     elif folder is None:
