@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 
-from transpose_jax.data import pipeline
+from transpose_jax.data import resize
 from transpose_jax.data.augment import (
     DEFAULT_AUGMENT,
     colour_jitter,
@@ -111,7 +111,7 @@ def test_an_object_turned_out_of_the_image_is_left_out_and_counted(caplog, monke
     """An object near a corner of the 4:3 image leaves it under a quarter turn: it is dropped
     with a warning, and the one left keeps its label; the part of an object that leaves the
     image lowers its visib_fract."""
-    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "next": 1})
+    monkeypatch.setattr(resize, "_CROPPED", {"objects": 0, "next": 1})
     eye = np.eye(3)
     corner = np.array([(6 - K[0, 2]) / K[0, 0], (6 - K[1, 2]) / K[1, 1], 1.0]) * 0.8
     centre = np.array([0.0, 0.0, 0.7])
@@ -126,7 +126,7 @@ def test_an_object_turned_out_of_the_image_is_left_out_and_counted(caplog, monke
     edge = rotate_in_plane(_splat([corner * [0.6, 0.6, 1.0]], [eye]), 90.0)[0]  # 50 px across
     assert 0 < edge["visib_fract"][0] < 0.8  # part of it turned out of the image
     aug = dict(DEFAULT_AUGMENT, rotate=180.0)
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.pipeline"):
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.resize"):
         for seed in range(40):  # some angles turn the corner object out
             make_example(rec, image_size=HW, max_objects=4, rng=np.random.default_rng(seed),
                          augment=aug)  # fmt: skip

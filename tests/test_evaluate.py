@@ -11,7 +11,7 @@ import pytest
 
 from transpose_jax import evaluate, metrics, run_files
 from transpose_jax.config import ConfigError, load_config
-from transpose_jax.data import pipeline
+from transpose_jax.data import pipeline, resize
 from transpose_jax.data.ycbv import YCBVideo
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -388,8 +388,6 @@ def test_depth_is_scored_against_the_records_own_ground_truth(mode):
     """The quarter-resolution output of a resized input goes back to the camera's pixels: a
     prediction that is the ground truth's own (linear) field scores ~0 there, whatever the
     padding holds; the intrinsics swapped, it does not. A crop covers part of the image."""
-    from transpose_jax.data import pipeline
-
     hw, K = (100, 180), np.array([[150.0, 0, 89.5], [0, 150.0, 49.5], [0, 0, 1]])
     v, u = np.mgrid[0 : hw[0], 0 : hw[1]].astype(float)
 
@@ -399,8 +397,8 @@ def test_depth_is_scored_against_the_records_own_ground_truth(mode):
     record = dict(id="r", image=np.zeros((*hw, 3), np.uint8), depth=field(u, v).astype("f4"),
                   K=K, labels=np.zeros(0, int), R=np.zeros((0, 3, 3)), t=np.zeros((0, 3)),
                   boxes=np.zeros((0, 4)), visib_fract=np.zeros(0))  # fmt: skip
-    out, (rh, rw) = pipeline.resize(record, (64, 96), mode)
-    K_out = pipeline.scale_intrinsics(out["K"], 0.25, 0.25)  # the depth network's stride 4
+    out, (rh, rw) = resize.resize(record, (64, 96), mode)
+    K_out = resize.scale_intrinsics(out["K"], 0.25, 0.25)  # the depth network's stride 4
     yq, xq = np.mgrid[0:16, 0:24].astype(float)
     # each output cell's centre, back through K_out to the record's pixel it shows
     uq = (xq - K_out[0, 2]) / K_out[0, 0] * K[0, 0] + K[0, 2]
@@ -674,7 +672,7 @@ def test_depth_under_the_virtual_camera_scores_its_window_only():
                   labels=np.zeros(0, int), R=np.zeros((0, 3, 3)), t=np.zeros((0, 3)),
                   boxes=np.zeros((0, 4)), visib_fract=np.zeros(0))  # fmt: skip
     window = tuple(int(v) for v in windows[0])
-    out, _ = pipeline.resize(record, (120, 160), camera=Ks[0], window=window)
+    out, _ = resize.resize(record, (120, 160), camera=Ks[0], window=window)
     pred = np.full((30, 40), 5.0, np.float32)  # the quarter-resolution depth map
     pred[:, :30] = 1.0  # exact over the window's 30 columns, anything over the padding
     cfg = load_config(REPO / "configs" / "tiny.py")

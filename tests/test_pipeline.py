@@ -12,10 +12,18 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
+from small_records import K0, small_record
 
 from transpose_jax.data import pipeline
 from transpose_jax.data.io import DatasetError, read_rgb
-from transpose_jax.data.pipeline import Loader, build_dataset, make_example, model_arrays, resize
+from transpose_jax.data.pipeline import Loader, build_dataset, make_example, model_arrays
+from transpose_jax.data.resize import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    network_intrinsics,
+    resize,
+    scale_intrinsics,
+)
 
 BATCH_KEYS = {
     "image",
@@ -30,28 +38,6 @@ BATCH_KEYS = {
     "mask",
     "id",
 }
-K0 = np.array([[200.0, 0.0, 79.5], [0.0, 210.0, 59.5], [0.0, 0.0, 1.0]])
-
-
-def _record(i: int, n: int = 2, hw: tuple[int, int] = (120, 160)) -> dict:
-    """A small record with n objects whose boxes are the projections of their centres ± 5 px."""
-    rng = np.random.default_rng(i)
-    t = np.stack(
-        [rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n), rng.uniform(0.8, 1.2, n)], 1
-    )
-    uv = (t @ K0.T)[:, :2] / t[:, 2:]
-    return dict(
-        id=f"rec{i:03d}",
-        image=rng.integers(0, 256, (*hw, 3), dtype=np.uint8),
-        depth=rng.uniform(0.5, 2.0, hw).astype(np.float32),
-        K=K0.copy(),
-        labels=np.arange(n) % 3,
-        R=np.tile(np.eye(3), (n, 1, 1)),
-        t=t,
-        boxes=np.concatenate([uv - 5, uv + 5], 1),
-        masks=np.zeros((n, *hw), bool),
-        visib_fract=np.linspace(0.9, 0.3, n),
-    )
 
 
 class ListDataset(list):
@@ -67,7 +53,7 @@ class ListDataset(list):
 
 @pytest.fixture(scope="module")
 def records() -> ListDataset:
-    return ListDataset(_record(i, n=1 + i % 4) for i in range(11))
+    return ListDataset(small_record(i, n=1 + i % 4) for i in range(11))
 
 
 def _flat(lists) -> list:
@@ -80,116 +66,10 @@ def _loader(ds, **kw) -> Loader:
     return Loader(ds, **args)
 
 
-@pytest.mark.parametrize("mode", ["fit", "crop"])
-@pytest.mark.parametrize("hw", [(120, 160), (100, 180)])
-def test_resize_updates_K_and_boxes(mode, hw):
-    rec = _record(0, n=3, hw=hw)
-    rec["boxes"] = np.clip(rec["boxes"], 0, [hw[1] - 1, hw[0] - 1] * 2)
-    out, (rh, rw) = resize(rec, (60, 80), mode)
-    assert out["image"].shape == (60, 80, 3) and out["depth"].shape == (60, 80)
-    assert out["mask"].sum() == rh * rw and out["mask"][:rh, :rw].all()
-    # A 3D point projects, with the new K, to where the pixel (u, v) went: (u + ½) s − ½ − o.
-    s = (rw / hw[1], rh / hw[0]) if mode == "fit" else None
-    point = np.array([0.03, -0.02, 1.0])
-    uv0 = (K0 @ point)[:2] / point[2]
-    uv1 = (out["K"] @ point)[:2] / point[2]
-    if mode == "fit":
-        np.testing.assert_allclose(uv1, (uv0 + 0.5) * np.array(s) - 0.5, atol=1e-9)
-    else:
-        scale = max(60 / hw[0], 80 / hw[1])
-        nh, nw = round(hw[0] * scale), round(hw[1] * scale)
-        offset = np.array([(nw - 80) // 2, (nh - 60) // 2])
-        np.testing.assert_allclose(
-            uv1, (uv0 + 0.5) * [nw / hw[1], nh / hw[0]] - 0.5 - offset, atol=1e-9
-        )
-    # Boxes follow the same map (then clipped to the window).
-    centres = (out["t"] @ out["K"].T)[:, :2] / out["t"][:, 2:]
-    box_centres = (out["boxes"][:, :2] + out["boxes"][:, 2:]) / 2
-    inside = (box_centres > 3).all(1) & (box_centres < [rw - 4, rh - 4]).all(1)
-    np.testing.assert_allclose(box_centres[inside], centres[inside], atol=1e-6)
-
-
-@pytest.mark.parametrize("mode", ["fit", "crop"])
-@pytest.mark.parametrize("hw", [(120, 160), (100, 180), (90, 60)])
-def test_unresize_depth_returns_a_prediction_to_the_camera_image(mode, hw):
-    """A depth field known at every input pixel comes back to the record's pixels through the
-    two intrinsics alone: exact (bilinear of a linear field) inside, nothing from the padding,
-    and a crop's overhang not covered."""
-    rec = _record(0, n=1, hw=hw)
-    out, (rh, rw) = resize(rec, (60, 80), mode)
-    scale = min(60 / hw[0], 80 / hw[1]) if mode == "fit" else max(60 / hw[0], 80 / hw[1])
-    nh, nw = round(hw[0] * scale), round(hw[1] * scale)
-    (sy, sx), (oy, ox) = (nh / hw[0], nw / hw[1]), (0, 0)
-    if mode == "crop":
-        oy, ox = (nh - 60) // 2, (nw - 80) // 2
-
-    def field(u, v):
-        return 1.0 + 0.01 * u + 0.005 * v
-
-    y, x = np.mgrid[0:60, 0:80].astype(float)
-    pred = field((x + 0.5 + ox) / sx - 0.5, (y + 0.5 + oy) / sy - 0.5).astype(np.float32)
-    pred[~out["mask"]] = 99.0  # the network's output over the padding
-    back, covered = pipeline.unresize_depth(pred, out["K"], rec["K"], hw)
-    assert back.shape == covered.shape == hw
-    v, u = np.mgrid[0 : hw[0], 0 : hw[1]].astype(float)
-    xi, yi = (u + 0.5) * sx - 0.5 - ox, (v + 0.5) * sy - 0.5 - oy  # where each pixel went
-    want_covered = (xi >= -0.5) & (xi <= rw - 0.5) & (yi >= -0.5) & (yi <= rh - 0.5)
-    np.testing.assert_array_equal(covered, want_covered)
-    assert covered.all() == (mode == "fit" or hw[0] * 80 == hw[1] * 60)
-    inside = (xi >= 0) & (xi <= rw - 1) & (yi >= 0) & (yi <= rh - 1)
-    np.testing.assert_allclose(back[inside], field(u, v)[inside], atol=1e-4)
-    # At the border an edge pixel extends (half an input pixel): never the padding's 99.
-    edge = covered & ~inside
-    assert np.abs(back[edge] - field(u, v)[edge]).max(initial=0) < 0.02
-    assert not back[~covered].any()
-
-
-def test_objects_outside_the_crop_window_are_left_out_with_a_warning(caplog, monkeypatch):
-    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "next": 1})
-    rec = _record(0, n=3, hw=(60, 240))  # cropped to its middle third: columns 80-159
-    # left edge (out); centre (in); across the window's left border (clipped to it)
-    rec["boxes"] = np.array([[2.0, 10, 30, 40], [110, 10, 130, 40], [70, 5, 100, 50]])
-    with caplog.at_level(logging.DEBUG, logger="transpose_jax.data.pipeline"):
-        out, _ = resize(rec, (60, 80), "crop")
-        for _ in range(4):
-            resize(rec, (60, 80), "crop")
-    assert len(out["boxes"]) == len(out["labels"]) == 2
-    np.testing.assert_allclose(out["boxes"], [[30, 10, 50, 40], [0, 5, 20, 50]])
-    np.testing.assert_array_equal(out["labels"], rec["labels"][1:])
-    levels = [r.levelno for r in caplog.records if "outside the crop window" in r.message]
-    # loud whenever the running count reaches a power of two (1, 2, 4), quiet in between: the
-    # total stays in the log (it was warned once, the rest at debug level)
-    assert levels == [
-        logging.WARNING,
-        logging.WARNING,
-        logging.DEBUG,
-        logging.WARNING,
-        logging.DEBUG,
-    ]
-    assert "4 so far in this process, warned again at 8" in caplog.records[3].message
-
-
-def test_fit_keeps_objects_at_the_image_border(caplog, monkeypatch):
-    """Downscaled 640 -> 80, a box whose pixels lie in the image's last (or first) columns
-    was dropped as "outside the crop window" under data.resize_mode='fit': its pixel centres
-    map past the last cell's centre, though its pixels' area overlaps the last cell."""
-    monkeypatch.setattr(pipeline, "_CROPPED", {"objects": 0, "next": 1})
-    rec = _record(0, n=3, hw=(480, 640))
-    rec["boxes"] = np.array([[636.0, 100, 639, 300], [0, 100, 2, 300], [300, 100, 400, 300]])
-    with caplog.at_level(logging.DEBUG, logger="transpose_jax.data.pipeline"):
-        out, (rh, rw) = resize(rec, (60, 80), "fit")
-    assert not [r for r in caplog.records if "left out" in r.message]
-    np.testing.assert_array_equal(out["labels"], rec["labels"])
-    assert np.all(out["boxes"] >= 0) and np.all(out["boxes"] <= [rw - 1, rh - 1] * 2)
-    np.testing.assert_allclose(out["boxes"][:2, [0, 2]], [[rw - 1, rw - 1], [0, 0]], atol=0.3)
-    ex = make_example(rec, image_size=(60, 80), max_objects=4)
-    assert ex["valid"].sum() == 3
-
-
 def test_loader_worker_error_names_the_record_and_keeps_the_position():
     """An error in a worker thread reached the caller as a bare KeyError('visib_fract'), and the
     failed batch was skipped: state() said batch 2 while the next call handed out batch 3."""
-    ds = ListDataset(_record(i) for i in range(5))
+    ds = ListDataset(small_record(i) for i in range(5))
     broken = ds[2]
     ds[2] = {k: v for k, v in broken.items() if k != "visib_fract"}
     with _loader(ds, batch_size=1, prefetch=1, num_threads=1) as loader:
@@ -202,47 +82,11 @@ def test_loader_worker_error_names_the_record_and_keeps_the_position():
         assert [next(loader)["id"] for _ in range(3)] == [["rec002"], ["rec003"], ["rec004"]]
 
 
-def test_resize_image_content_and_depth():
-    rec = _record(1, n=1)
-    rec["image"][:] = 0
-    rec["image"][40:80, 60:100] = 255  # a white square
-    # Distinct depths with a hole of no depth (0): nearest-neighbour resizing neither blends
-    # depths into values that were never measured nor spreads the hole.
-    rng = np.random.default_rng(4)
-    rec["depth"] = rng.uniform(0.5, 2.0, rec["depth"].shape).astype(np.float32)
-    rec["depth"][40:80, 60:100] = 0
-    out, _ = resize(rec, (60, 80), "fit")
-    white = np.nonzero(out["image"][..., 0] > 127)
-    assert (white[0].min(), white[0].max(), white[1].min(), white[1].max()) == (20, 39, 30, 49)
-    assert np.isin(out["depth"], rec["depth"]).all()
-    hole = np.zeros((60, 80), bool)
-    hole[20:40, 30:50] = True
-    np.testing.assert_array_equal(out["depth"] == 0, hole)
-    padded, (rh, rw) = resize(_record(2, hw=(100, 200)), (60, 80), "fit")
-    assert (
-        (rh, rw) == (40, 80) and not padded["mask"][40:].any() and np.all(padded["depth"][40:] == 0)
-    )
-
-
-def test_resized_depth_and_object_map_sample_the_pixel_centres():
-    """Depth and the object map take the source pixel under each output pixel's centre,
-    u = (u' + ½)/s − ½, the mapping of the image and K: a 12-wide ramp to 4 reads pixels 1, 4, 7
-    and 10 (OpenCV's INTER_NEAREST read 0, 3, 6, 9: half a source pixel off)."""
-    rec = _record(5, n=1, hw=(12, 12))
-    rec["depth"] = np.tile(np.arange(1, 13, dtype=np.float32), (12, 1))
-    rec["masks"] = np.zeros((1, 12, 12), bool)
-    rec["masks"][0, :, 4:] = True
-    rec["boxes"] = np.array([[4.0, 0.0, 12.0, 12.0]])
-    out, _ = resize(rec, (4, 4), "fit", object_map=True)
-    np.testing.assert_array_equal(out["depth"], np.tile([2.0, 5.0, 8.0, 11.0], (4, 1)))
-    np.testing.assert_array_equal(out["obj_map"], np.tile([-1, 0, 0, 0], (4, 1)))
-
-
 def test_example_normalisation_padding_and_boxes(records):
     rec = records[2]  # 3 objects
     ex = make_example(rec, image_size=(60, 80), max_objects=5)
     resized, (rh, rw) = resize(rec, (60, 80))
-    expected = (resized["image"] / 255.0 - pipeline.IMAGENET_MEAN) / pipeline.IMAGENET_STD
+    expected = (resized["image"] / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
     np.testing.assert_allclose(ex["image"], expected, atol=1e-5)
     np.testing.assert_array_equal(ex["valid"], [True, True, True, False, False])
     np.testing.assert_array_equal(ex["labels"][:3], rec["labels"])
@@ -264,7 +108,7 @@ def test_boxes_are_fractions_of_the_real_region_of_a_padded_input():
     those (as ``boxes.to_real_pixels`` and the RoI head multiply back), not by the padded 60."""
     from transpose_jax import boxes
 
-    rec = _record(3, n=2, hw=(100, 200))
+    rec = small_record(3, n=2, hw=(100, 200))
     batch = pipeline.collate([make_example(rec, image_size=(60, 80), max_objects=2)])
     xyxy = batch["boxes_xyxy"][0]
     cy = (xyxy[:, 1] + xyxy[:, 3]) / 2 / 40
@@ -274,12 +118,12 @@ def test_boxes_are_fractions_of_the_real_region_of_a_padded_input():
 
 
 def test_padded_pixels_are_zero_after_normalisation():
-    ex = make_example(_record(3, hw=(100, 200)), image_size=(60, 80), max_objects=2)
+    ex = make_example(small_record(3, hw=(100, 200)), image_size=(60, 80), max_objects=2)
     assert np.all(ex["image"][40:] == 0) and ex["image"][:40].std() > 0.3
 
 
 def test_overflow_keeps_most_visible_with_warning(caplog):
-    rec = _record(4, n=5)
+    rec = small_record(4, n=5)
     rec["visib_fract"] = np.array([0.2, 0.9, 0.5, 0.95, 0.1])
     with caplog.at_level(logging.WARNING, logger="transpose_jax.data.pipeline"):
         ex = make_example(rec, image_size=(60, 80), max_objects=3)
@@ -293,7 +137,7 @@ def test_overflow_keeps_most_visible_with_warning(caplog):
 def test_object_map_follows_the_masks_through_resize_crop_and_overflow(caplog):
     """obj_map: each pixel's object index among the kept, padded targets (−1: none), resized
     with the image; objects a crop or the overflow drops are −1 and the rest renumbered."""
-    rec = _record(5, n=3, hw=(60, 240))
+    rec = small_record(5, n=3, hw=(60, 240))
     rec["masks"][0, 10:20, 10:20] = True  # left edge: outside the crop window below
     rec["masks"][1, 30:40, 100:110] = True
     rec["masks"][2, 30:50, 130:140] = True
@@ -473,7 +317,7 @@ def test_native_depth_carries_each_records_own_ground_truth(records):
 
 
 def test_prefetch_runs_ahead_on_threads():
-    ds = ListDataset(_record(i) for i in range(12))
+    ds = ListDataset(small_record(i) for i in range(12))
     ds.delay = 0.05  # 0.15 s per batch of 3, on a worker thread (sleep releases the GIL)
     seen = set()
     original = pipeline.make_example
@@ -701,10 +545,10 @@ def test_network_intrinsics_are_the_resized_records_and_sampled_evenly(mode):
     """``network_intrinsics`` gives the K that :func:`resize` gives the record, from its size
     alone; ``sample_cameras`` reads records spread over the dataset, each at the network size,
     with the window of the input its image fills (``resize``'s real region)."""
-    rec = _record(0, n=2, hw=(100, 180))
+    rec = small_record(0, n=2, hw=(100, 180))
     out, _ = resize(rec, (60, 80), mode)
     np.testing.assert_allclose(
-        pipeline.network_intrinsics(rec["K"], (100, 180), (60, 80), mode), out["K"], atol=1e-12
+        network_intrinsics(rec["K"], (100, 180), (60, 80), mode), out["K"], atol=1e-12
     )
 
     class Cameras(ListDataset):
@@ -714,14 +558,14 @@ def test_network_intrinsics_are_the_resized_records_and_sampled_evenly(mode):
             self.read.append(i)
             return super().__getitem__(i)
 
-    ds = Cameras(_record(i, n=1, hw=(120, 160) if i % 2 else (60, 80)) for i in range(9))
+    ds = Cameras(small_record(i, n=1, hw=(120, 160) if i % 2 else (60, 80)) for i in range(9))
     Ks, windows = pipeline.sample_cameras(ds, dict(image_size=(60, 80), resize_mode=mode), count=3)
     assert ds.read == [0, 4, 8] and Ks.shape == (3, 3, 3)
     np.testing.assert_allclose(Ks[:, 0, 0], K0[0, 0])  # 60x80 as read: K as it is
     assert windows.tolist() == [[60, 80]] * 3
     every, _ = pipeline.sample_cameras(ds, dict(image_size=(60, 80)), count=50)
     assert len(every) == 9 and np.allclose(every[1, 0, 0], K0[0, 0] / 2)
-    wide = ListDataset([_record(0, n=1, hw=(90, 160))])  # 16:9 into 60x80: rows 45-59 padding
+    wide = ListDataset([small_record(0, n=1, hw=(90, 160))])  # 16:9 into 60x80: rows 45-59 padding
     _, window = pipeline.sample_cameras(wide, dict(image_size=(60, 80), resize_mode=mode))
     assert window.tolist() == [[45, 80] if mode == "fit" else [60, 80]]
     assert window.tolist() == [list(resize(wide[0], (60, 80), mode)[1])]
@@ -755,105 +599,15 @@ def test_a_synthetic_dataset_renders_with_the_configs_camera(tmp_path):
         pipeline.build_dataset({**data, "dataset": "bop", "objects_per_image": None}, "train")
 
 
-def _spot(hw, u, v):
-    """A smooth bright spot (a Gaussian of σ 2 px) centred on pixel (u, v), RGB uint8."""
-    ys, xs = np.mgrid[: hw[0], : hw[1]]
-    spot = 255.0 * np.exp(-((xs - u) ** 2 + (ys - v) ** 2) / 8.0)
-    return np.repeat(np.round(spot).astype(np.uint8)[..., None], 3, axis=-1)
-
-
-def _centroid(image):
-    w = image[..., 0].astype(np.float64)
-    ys, xs = np.mgrid[: w.shape[0], : w.shape[1]]
-    return np.array([(xs * w).sum(), (ys * w).sum()]) / w.sum()
-
-
-@pytest.mark.parametrize("zoom", [0.5, 1.65])
-def test_a_virtual_camera_sees_the_record_through_its_own_intrinsics(zoom):
-    """``resize(camera=K')``: a point seen at pixel p lands at K' K⁻¹ p (shrunk by area
-    averaging, enlarged bilinearly), the depth goes the same way by nearest sampling, K is K',
-    the whole input is real, boxes follow the map, and an object outside the view is left out
-    into ``left_out``; ``camera_coverage`` is the share of the image's pixels in view."""
-    hw = (90, 120)
-    K_src = np.array([[120.0, 0, 60.0], [0, 121.0, 45.0], [0, 0, 1]])
-    K_t = np.array([[120.0 * zoom, 0, 30.0], [0, 121.0 * zoom, 22.0], [0, 0, 1]])
-    t = np.array([[0.05, 0.02, 1.0], [-0.45, 0.0, 1.0]])  # the second one far off to the left
-    uv = (t @ K_src.T)[:, :2] / t[:, 2:]
-    record = dict(
-        id="r", image=_spot(hw, 70, 50), depth=np.full(hw, 1.5, np.float32), K=K_src,
-        labels=np.array([0, 1]), R=np.tile(np.eye(3), (2, 1, 1)), t=t,
-        boxes=np.concatenate([uv - 4, uv + 4], 1), visib_fract=np.ones(2),
-    )  # fmt: skip
-    out, real = resize(record, (48, 64), camera=K_t)
-    A = K_t @ np.linalg.inv(K_src)
-    assert real == (48, 64) and out["mask"].all() and np.array_equal(out["K"], K_t)
-    # the depth: the image's 1.5 m where the camera sees it, 0 (no depth) beyond; the image
-    # there the colour of padding
-    u = (np.arange(120) - 60.0) * zoom + 30.0
-    v = (np.arange(90) - 45.0) * zoom + 22.0
-    cols = (u.min() - 0.5 <= np.arange(64)) & (np.arange(64) <= u.max() + 0.5)
-    rows = (v.min() - 0.5 <= np.arange(48)) & (np.arange(48) <= v.max() + 0.5)
-    inside = rows[:, None] & cols[None]
-    padded = np.pad(inside, 1).astype(np.uint8)  # beyond the canvas: outside
-    core = cv2.erode(padded, np.ones((3, 3), np.uint8))[1:-1, 1:-1] > 0  # no fill mixed in
-    seen = np.where(core[..., None], out["image"], 0)
-    np.testing.assert_allclose(_centroid(seen), (A @ [70.0, 50.0, 1.0])[:2], atol=0.05)
-    assert (out["image"][~inside] == pipeline.MEAN_RGB).all()
-    assert (out["depth"][inside] > 0).mean() > 0.95
-    assert (out["depth"][~inside] == 0).all() and set(np.unique(out["depth"])) <= {0.0, 1.5}
-    kept_centre = (out["boxes"][0, :2] + out["boxes"][0, 2:]) / 2
-    np.testing.assert_allclose(kept_centre, (out["t"][0] @ K_t.T)[:2] / out["t"][0, 2], atol=1e-6)
-    if zoom < 1:  # the whole image in view: both kept
-        assert out["labels"].tolist() == [0, 1] and not len(out["left_out"]["labels"])
-    else:
-        assert out["labels"].tolist() == [0] and out["left_out"]["labels"].tolist() == [1]
-        np.testing.assert_allclose(out["left_out"]["t"], t[1:])
-    share = ((u >= -0.5) & (u <= 63.5)).mean() * ((v >= -0.5) & (v <= 47.5)).mean()
-    assert pipeline.camera_coverage(K_src, hw, K_t, (48, 64)) == pytest.approx(share)
-    with pytest.raises(ValueError, match=r"a virtual camera needs zero-skew cameras"):
-        skewed = K_src.copy()
-        skewed[0, 1] = 1.0
-        resize({**record, "K": skewed}, (48, 64), camera=K_t)
-    with pytest.raises(ValueError, match=r"positive finite focal lengths, got fx, fy 120, 121 "
-                                         r"and the camera's -60, 60.5"):  # fmt: skip
-        resize(record, (48, 64), camera=K_t * [[-0.5 / zoom], [0.5 / zoom], [1]])
-
-
-def test_a_virtual_camera_fills_the_window_a_training_image_filled():
-    """Training images of another aspect ratio, fitted, leave padding (mask False) below their
-    window; the virtual camera's input was all real, content and objects where training never
-    had any. Only the window is real now, the rest padding, objects beyond it left out."""
-    hw = (90, 120)
-    K_src = np.array([[120.0, 0, 59.5], [0, 120.0, 44.5], [0, 0, 1]])
-    K_t = np.array([[64.0, 0, 31.5], [0, 64.0, 17.5], [0, 0, 1]])  # a 36x64 training window
-    t = np.array([[0.0, 0.0, 1.0], [0.0, 0.34, 1.0]])  # the second 41 px below the centre
-    uv = (t @ K_src.T)[:, :2] / t[:, 2:]
-    record = dict(
-        id="r", image=np.full((*hw, 3), 200, np.uint8), depth=np.full(hw, 1.0, np.float32),
-        K=K_src, labels=np.array([0, 1]), R=np.tile(np.eye(3), (2, 1, 1)), t=t,
-        boxes=np.concatenate([uv - 3, uv + 3], 1), visib_fract=np.ones(2),
-        masks=np.ones((2, *hw), bool),
-    )  # fmt: skip
-    out, real = resize(record, (48, 64), camera=K_t, window=(36, 64), object_map=True)
-    assert real == (36, 64) and out["mask"][:36].all() and not out["mask"][36:].any()
-    assert (out["image"][36:] == pipeline.MEAN_RGB).all() and (out["depth"][36:] == 0).all()
-    assert (out["image"][:36] == 200).all() and (out["obj_map"][36:] == -1).all()
-    assert out["labels"].tolist() == [0] and out["left_out"]["labels"].tolist() == [1]
-    seen = pipeline.camera_coverage(K_src, hw, K_t, (48, 64), window=(36, 64))
-    assert seen == pytest.approx(68 / 90)  # all columns; rows 11-78: v' = 0.53 (v - 44.5) + 17.5
-    with pytest.raises(ValueError, match=r"window \(50, 64\) must lie in the \(48, 64\) input"):
-        resize(record, (48, 64), camera=K_t, window=(50, 64))
-
-
 def test_the_loader_hands_objects_out_of_a_virtual_cameras_view_over_apart():
     """Evaluation scores an annotated object the virtual camera cannot see as a miss: the
     loader hands it over in ``outside_view``, neither a target nor one of the readers' hidden
     objects (which a free detection of their class can still match)."""
-    rec = _record(0, n=3)
+    rec = small_record(0, n=3)
     rec["t"][2] = [0.9, 0.0, 1.0]  # 180 px right of a 160 px wide image's centre
     uv = (rec["t"] @ K0.T)[:, :2] / rec["t"][:, 2:]
     rec["boxes"] = np.concatenate([uv - 5, uv + 5], 1)
-    camera = pipeline.scale_intrinsics(K0, 0.5, 0.5)  # the record's camera at 60x80
+    camera = scale_intrinsics(K0, 0.5, 0.5)  # the record's camera at 60x80
     camera[0, 0] *= 2.0  # twice the focal length: half the view
     loader = _loader(ListDataset([rec]), batch_size=1, camera=camera, hidden=True)
     batch = next(iter(loader))

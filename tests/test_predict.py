@@ -166,9 +166,9 @@ def test_resize_note_says_what_a_crop_leaves_unseen():
 
 @pytest.mark.parametrize("mode", ["fit", "crop"])
 def test_boxes_map_back_through_either_resize_mode(mode):
-    """Boxes resized into the network input (pipeline.resize, as training saw them) come back to
+    """Boxes resized into the network input (resize.resize, as training saw them) come back to
     the original image's pixels, the crop window's offset included."""
-    from transpose_jax.data import pipeline
+    from transpose_jax.data import resize
 
     K = np.array([[500.0, 0, 330.5], [0, 510.0, 241.0], [0, 0, 1]])
     boxes = np.array([[250.0, 180.0, 400.0, 300.0], [300.0, 200.0, 340.0, 260.0]])
@@ -177,7 +177,7 @@ def test_boxes_map_back_through_either_resize_mode(mode):
         K=K, boxes=boxes, labels=np.zeros(2, np.int64), R=np.tile(np.eye(3), (2, 1, 1)),
         t=np.zeros((2, 3)), visib_fract=np.ones(2),
     )  # fmt: skip
-    resized, _ = pipeline.resize(record, (120, 120), mode)
+    resized, _ = resize.resize(record, (120, 120), mode)
     back = predict.input_to_image(resized["boxes"], K, resized["K"])
     np.testing.assert_allclose(back, boxes, atol=1e-6)
 
@@ -678,7 +678,7 @@ def test_another_focal_length_is_warned_and_the_virtual_camera_predicts_through_
     with every depth off by the ratio, silently. It is warned about, once per ratio, naming
     the factor; with the virtual camera the networks see the image through the training camera:
     no warning, boxes mapped back through the warp, depth only where that camera sees."""
-    from transpose_jax.data import pipeline
+    from transpose_jax.data import resize
 
     p = _stand_in_predictor()
     K_train = K.astype(np.float64)
@@ -723,7 +723,7 @@ def test_another_focal_length_is_warned_and_the_virtual_camera_predicts_through_
     ys, xs = np.mgrid[:96, :128]
     scene = (120 + 100 * np.sin(xs / 5.0) * np.cos(ys / 7.0)).astype(np.uint8)
     big = np.stack([scene, scene[::-1], scene[:, ::-1]], -1)
-    K_big = pipeline.scale_intrinsics(K_train, 2.0, 2.0)
+    K_big = resize.scale_intrinsics(K_train, 2.0, 2.0)
     virtual = p.prepare(big, K_big)
     p.virtual_camera = False
     resized = p.prepare(big, K_big)

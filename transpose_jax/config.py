@@ -533,7 +533,7 @@ CHOICES: dict[str, tuple[str, str, bool]] = {
     "data.textures": ("transpose_jax.data.scene", "TEXTURES", False),
     "data.poses": ("transpose_jax.data.synthetic", "POSES", False),
     "data.cues": ("transpose_jax.data.meshes", "CUES", False),
-    "data.resize_mode": ("transpose_jax.data.pipeline", "RESIZE_MODES", False),
+    "data.resize_mode": ("transpose_jax.data.resize", "RESIZE_MODES", False),
     "refine.fusion": ("transpose_jax.refine", "FUSIONS", False),
     "data.overflow": ("transpose_jax.data.pipeline", "OVERFLOW_POLICIES", False),
     "data.box": ("transpose_jax.data.io", "BOX_SOURCES", False),

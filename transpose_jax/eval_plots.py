@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from transpose_jax import geometry
-from transpose_jax.data.pipeline import IMAGENET_MEAN, IMAGENET_STD
+from transpose_jax.data.resize import IMAGENET_MEAN, IMAGENET_STD
 from transpose_jax.overlay import colour_depth, draw_overlay
 
 

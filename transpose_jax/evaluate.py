@@ -324,12 +324,12 @@ def native_depth_errors(
       (``metrics.depth_errors`` of the image, the share of its pixels the prediction covers:
       below 1 only where a ``crop`` resize or a virtual camera's narrower view cut the image).
     """
-    from transpose_jax.data import pipeline
+    from transpose_jax.data import resize
 
     sy, sx = depth.shape[0] / input_hw[0], depth.shape[1] / input_hw[1]
-    K_depth = pipeline.scale_intrinsics(K_input, sx, sy)
+    K_depth = resize.scale_intrinsics(K_input, sx, sy)
     cells = None if window is None else (window[0] * sy, window[1] * sx)
-    pred, covered = pipeline.unresize_depth(depth, K_depth, K_image, gt.shape, cells)
+    pred, covered = resize.unresize_depth(depth, K_depth, K_image, gt.shape, cells)
     return _depth_errors(gt, pred, covered, config), float(covered.mean())
 
 
@@ -337,7 +337,7 @@ def _depth_errors(
     gt: np.ndarray, pred: np.ndarray, covered: np.ndarray, config: Any
 ) -> dict[str, Any]:
     """``metrics.depth_errors`` of one image at the camera's resolution ``[h, w]`` (m: the
-    record's own ground truth, the prediction brought there by ``pipeline.unresize_depth``) over
+    record's own ground truth, the prediction brought there by ``resize.unresize_depth``) over
     the pixels the prediction covers and, with ``config.eval.depth_crop``, Garg's or Eigen's
     KITTI crop: fractions of the image the camera took, as the KITTI protocol scores."""
     return metrics.depth_errors(gt, pred, covered, max_depth=float(config.depth.max_depth),

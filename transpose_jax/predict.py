@@ -166,7 +166,7 @@ def make_predict_fn(
 def input_to_image(boxes: np.ndarray, K_image: np.ndarray, K_input: np.ndarray) -> np.ndarray:
     """Pixel boxes ``[..., 4]`` (xyxy) of the resized network input back to the original image.
 
-    The resize (``pipeline.resize``) maps ``u' = (u + ½)·s − ½ − o``; ``s`` and the crop offset
+    The resize (``resize.resize``) maps ``u' = (u + ½)·s − ½ − o``; ``s`` and the crop offset
     ``o`` are read off the two intrinsics (``fx' = s·fx``, ``cx' = (cx + ½)·s − ½ − o``), so it
     serves ``fit`` (o = 0) and ``crop`` alike.
     """
@@ -193,7 +193,7 @@ class Predictor:
       score_threshold: detections below it are dropped from :meth:`__call__`'s list.
       step: the checkpoint to predict with (default: the newest).
       virtual_camera: see each image through the camera the run trained with (``camera.json``'s
-        K, ``pipeline.resize`` with ``camera``) instead of resizing it: the networks then see
+        K, ``resize.resize`` with ``camera``) instead of resizing it: the networks then see
         things at the size and place they learned, whatever the camera, so t2 and the depth
         map are metric for it; what lies beyond the training camera's view is not seen. Without
         it,
@@ -266,12 +266,12 @@ class Predictor:
           adjusted to it, ``mask`` bool ``[h, w]`` (True on the image's pixels), and empty
           ground truth.
         """
-        from transpose_jax.data import pipeline
+        from transpose_jax.data import pipeline, resize
 
         camera = self.camera["K"] if self.virtual_camera else None
         window = self.camera["window"] if self.virtual_camera else None
         if camera is not None:
-            self.seen_fraction = pipeline.camera_coverage(K, image.shape[:2], camera,
+            self.seen_fraction = resize.camera_coverage(K, image.shape[:2], camera,
                                                           self.image_size, window)  # fmt: skip
         record = dict(
             id="input",
@@ -302,7 +302,7 @@ class Predictor:
           (a list of dicts with class, label, score, box (xyxy pixels of ``image``), R,
           quaternion (w, x, y, z), t, t1, t2 (metres; t1 None where t1_valid is False, t is then
           t2), t1_valid; the depth map float32 ``[H, W]`` of ``image`` in metres,
-          ``pipeline.unresize_depth`` of the network's, 0 where the input does not cover it).
+          ``resize.unresize_depth`` of the network's, 0 where the input does not cover it).
           A run of the depth network alone gives no detections, one of the detector alone no
           depth map (None) and t = t2.
         Raises:
@@ -312,7 +312,7 @@ class Predictor:
           NonFinitePredictionError: (:mod:`transpose_jax.evaluate`) a score, the depth map, or
             a kept detection's box, R, quaternion, t, t2 or valid t1 holds NaN or inf.
         """
-        from transpose_jax.data import io, pipeline
+        from transpose_jax.data import io, resize
         from transpose_jax.evaluate import NonFinitePredictionError
 
         image = io.as_rgb(image, what="Predictor")
@@ -370,8 +370,8 @@ class Predictor:
             return dets, None
         depth = np.asarray(out["depth"][0], np.float32)
         sy, sx = depth.shape[0] / self.image_size[0], depth.shape[1] / self.image_size[1]
-        K_depth = pipeline.scale_intrinsics(example["K"], sx, sy)
-        depth, _ = pipeline.unresize_depth(depth, K_depth, K, image.shape[:2])
+        K_depth = resize.scale_intrinsics(example["K"], sx, sy)
+        depth, _ = resize.unresize_depth(depth, K_depth, K, image.shape[:2])
         return dets, depth
 
     def _first_warning(self, what: str, ratio: float) -> bool:
@@ -903,7 +903,7 @@ def _virtual_note(predictor: Predictor) -> str:
 
 
 def _resize_note(hw: tuple[int, int], size: tuple[int, int], mode: str = "fit") -> str:
-    """What the resize of :func:`transpose_jax.data.pipeline.resize` did to an ``hw`` image for
+    """What the resize of :func:`transpose_jax.data.resize.resize` did to an ``hw`` image for
     the network's ``size`` (both (H, W)); under ``crop`` the source rows and columns the network
     saw (objects outside them cannot be detected). Empty for an image of the network's size."""
     if tuple(hw) == tuple(size):

@@ -458,7 +458,7 @@ def virtual_camera_info(
     workdir: str | pathlib.Path, image_size: tuple[int, int], what: str
 ) -> dict[str, Any]:
     """The run's ``camera.json`` (:func:`load_camera_info`) for seeing images through its
-    training camera (``pipeline.resize`` with ``camera``), ``what`` naming the option asking.
+    training camera (``resize.resize`` with ``camera``), ``what`` naming the option asking.
 
     Raises:
       ConfigError: no ``camera.json`` (a run trained before it), one of another input size than

@@ -519,7 +519,7 @@ def _box_rays(
 ) -> jax.Array:
     """``boxes [L, B, Q, 4]`` → ``[L, B, Q, 3]``: the camera ray ``K⁻¹ (u, v, 1)`` through each
     box centre (gradient stopped), ``(u, v) = (cx, cy) · (W, H)`` of the unpadded image (the
-    pipeline's boxes are in K's pixel-centre coordinates, :func:`data.pipeline.resize`)."""
+    pipeline's boxes are in K's pixel-centre coordinates, :func:`data.resize.resize`)."""
     size = unpadded_size(image.shape, mask)
     uv = jax.lax.stop_gradient(boxes[..., :2]) * size[None, :, None, :]
     ones = jnp.ones(uv.shape[:-1], uv.dtype)

@@ -54,7 +54,7 @@ def roi_grid(boxes: jax.Array, image_size: jax.Array, size: int) -> tuple[jax.Ar
       size: grid side S.
     Returns:
       ``(ys, xs)``, each ``[..., B, Q, S]`` in the boxes' pixel coordinates (K's: the centre
-      of pixel ``i`` at ``i``, :func:`transpose_jax.data.pipeline.resize`): sample ``(i, j)``
+      of pixel ``i`` at ``i``, :func:`transpose_jax.data.resize.resize`): sample ``(i, j)``
       of a box sits at ``(ys[..., i], xs[..., j])``.
     """
     scale = jnp.asarray(image_size, boxes.dtype)[:, None, :]  # [B, 1, 2] = (W, H)
