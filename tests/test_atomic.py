@@ -1,5 +1,7 @@
 """Whole-file writes (atomic.write_atomic): the run files and converted weights."""
 
+import pathlib
+
 import pytest
 
 from transpose_jax import atomic
@@ -21,3 +23,18 @@ def test_run_files_are_replaced_whole(tmp_path, monkeypatch):
         atomic.write_atomic(target, '{"w1": [0.1, 0.2, 0.3], "depth_offset": [0.0]}\n')
     assert target.read_text() == '{"w1": 0.5}\n'
     assert [p.name for p in tmp_path.iterdir()] == ["calibration.json"]  # no temporary left
+
+
+def test_a_failed_write_raises_its_own_error_not_the_clean_ups(tmp_path, monkeypatch):
+    """On a read-only disk the rename fails and so does the removal of the temporary file: the
+    error raised is the first, without the clean-up's chained to it."""
+    import errno
+
+    def fail(*args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(atomic.os, "replace", fail)
+    monkeypatch.setattr(pathlib.Path, "unlink", fail)
+    with pytest.raises(OSError, match="Read-only") as e:
+        atomic.write_atomic(tmp_path / "x.json", "{}")
+    assert e.value.__context__ is None

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from tiny_runs import OVERRIDES, REPO, BoxesDataset, boxes_data, stage_run
 
-from transpose_jax import losses
+from transpose_jax import losses, run_folder
 from transpose_jax import train as train_lib
 from transpose_jax.checkpoint import Checkpointer
 from transpose_jax.config import load_config
@@ -330,30 +330,15 @@ def test_a_workdir_takes_one_training_process_at_a_time(tiny, tmp_path):
     orbax's FileNotFoundError, printed as a usage error."""
     config, task = tiny
     (tmp_path / "run").mkdir()
-    held = train_lib._lock_workdir(tmp_path / "run")
+    held = run_folder.lock_workdir(tmp_path / "run")
     message = rf"--workdir {tmp_path / 'run'}: another bin/train \(pid {os.getpid()}\) is training"
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
-        train_lib._lock_workdir(tmp_path / "run")
+        run_folder.lock_workdir(tmp_path / "run")
     with pytest.raises(train_lib.config_lib.ConfigError, match=message):
         train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
     assert not (tmp_path / "run" / "config.json").exists()
     held.close()
-    train_lib._lock_workdir(tmp_path / "run").close()  # free again
-
-
-def test_a_file_system_without_locks_trains_with_a_warning(tmp_path, monkeypatch, caplog):
-    """flock fails with ENOLCK on some NFS mounts: that is no other bin/train, and the run goes
-    on unguarded, saying so."""
-    import errno
-    import fcntl
-
-    def no_locks(*args):
-        raise OSError(errno.ENOLCK, "No locks available")
-
-    monkeypatch.setattr(fcntl, "flock", no_locks)
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
-        train_lib._lock_workdir(tmp_path).close()
-    assert "cannot lock" in caplog.text and "No locks available" in caplog.text
+    run_folder.lock_workdir(tmp_path / "run").close()  # free again
 
 
 def test_a_tensorboard_flag_without_a_writer_is_refused_before_the_run_folder(
@@ -887,44 +872,6 @@ def test_a_split_smaller_than_a_batch_is_refused(tiny, tmp_path, split):
     assert not (tmp_path / "run").exists()
 
 
-def test_an_unwritable_workdir_is_one_error_naming_it(tmp_path, monkeypatch):
-    """A read-only disk failed at the first config.json write with a traceback (twice over: the
-    clean-up of the temporary file failed too); now one ConfigError names --workdir."""
-    import errno
-
-    from transpose_jax import atomic
-
-    blocker = tmp_path / "file"
-    blocker.write_text("")
-    with pytest.raises(train_lib.config_lib.ConfigError, match=r"--workdir .*file/run: cannot"):
-        train_lib._make_workdir(blocker / "run")
-    (tmp_path / "odd").mkdir()
-    (tmp_path / "odd" / "checkpoints").write_text("")  # a 137-line orbax traceback before
-    odd = r"--workdir .*odd: cannot write the run there \(File exists"
-    with pytest.raises(train_lib.config_lib.ConfigError, match=odd):
-        train_lib._make_workdir(tmp_path / "odd")
-
-    def read_only(self, data):
-        raise OSError(errno.EROFS, "Read-only file system", str(self))
-
-    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
-    monkeypatch.setattr(pathlib.Path, "write_bytes", read_only)
-    message = (r"--workdir .*run: cannot write the run there \(Read-only file system: "
-               r".*run/.write-probe-\d+\); give a writable folder")  # fmt: skip
-    with pytest.raises(train_lib.config_lib.ConfigError, match=message):
-        train_lib._make_workdir(tmp_path / "run")
-    monkeypatch.undo()
-
-    def fail(*args, **kwargs):
-        raise OSError(errno.EROFS, "Read-only file system")
-
-    monkeypatch.setattr(atomic.os, "replace", fail)
-    monkeypatch.setattr(pathlib.Path, "unlink", fail)
-    with pytest.raises(OSError, match="Read-only") as e:
-        atomic.write_atomic(tmp_path / "x.json", "{}")
-    assert e.value.__context__ is None  # the first error, not the clean-up's
-
-
 def test_resuming_with_other_data_settings_names_them(tiny, tmp_path):
     """A checkpoint whose loader read 4-image batches, resumed with batch_size 2: one message
     naming the run and the settings, not the loader's internal state. The refused resume leaves
@@ -1178,11 +1125,11 @@ def test_an_unwritable_workdir_of_a_multi_host_run_stops_this_process_alone(
     def unwritable(workdir):
         raise train_lib.config_lib.ConfigError(f"--workdir {workdir}: cannot write the run there")
 
-    monkeypatch.setattr(train_lib, "_make_workdir", unwritable)
+    monkeypatch.setattr(run_folder, "make_workdir", unwritable)
     monkeypatch.setattr(train_lib.jax, "process_count", lambda: 2)
     with pytest.raises(train_lib.config_lib.ConfigError, match="cannot write the run") as e:
         train_lib.train(config, tmp_path / "run", task=task, datasets=boxes_data())
-    assert e.value.__notes__ == [f"process 0 of 2 {train_lib._ALONE}"]
+    assert e.value.__notes__ == [f"process 0 of 2 {run_folder.ALONE}"]
 
 
 def test_the_jitted_step_keeps_the_average_across_a_save_and_resume(tmp_path):

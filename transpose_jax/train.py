@@ -80,7 +80,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from transpose_jax import config as config_lib
-from transpose_jax import host_memory, logs, optim, resume
+from transpose_jax import host_memory, logs, optim, resume, run_folder
 from transpose_jax.atomic import write_atomic
 from transpose_jax.checkpoint import Checkpointer, CheckpointMismatch, CheckpointSaveError
 from transpose_jax.monitor import Monitor, summary_writer_class
@@ -103,9 +103,6 @@ DEVICE_KEYS = ("image", "mask", "K", "depth", "labels", "boxes", "R", "t", "vali
 #: Batch keys the detection loss reads (the last four for the ``coords`` term, where present).
 TARGET_KEYS = ("labels", "boxes", "R", "t", "valid", "obj_map", "depth", "K", "mask")
 EXIT_INTERRUPTED = 130
-
-
-_ALONE = "stopped without the other processes"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -996,15 +993,8 @@ def _train(
     data_cfg = config.data.to_dict()
     if primary and config.train.tensorboard:
         summary_writer_class()  # installed, or a ConfigError before the data are rendered
-    if primary and workdir.exists():  # refused before the data render, nothing made there
-        try:
-            if not workdir.is_dir():
-                raise config_lib.ConfigError(f"--workdir {workdir}: a file, not a folder")
-            if (workdir / "train.lock").is_file():  # a run folder: its lock now
-                lock.append(_lock_workdir(workdir))
-        except config_lib.ConfigError as error:
-            _note_alone(error)
-            raise
+    if primary:  # refused before the data render, nothing made there
+        run_folder.check_existing(workdir, lock)
     datasets = _datasets(config, datasets, networks)
     train_ds = datasets["train"]
     refinement = "detector" in networks and "depth" in networks
@@ -1017,7 +1007,7 @@ def _train(
             complete=steps == 0,
         )  # fmt: skip
     if primary:  # after the checks: a refused config leaves no run folder behind
-        _claim_workdir(workdir, lock)
+        run_folder.claim_workdir(workdir, lock)
     models_np = {}
     if "detector" in networks:
         models_np = pipeline.model_arrays(
@@ -1174,8 +1164,7 @@ def _train(
     except Exception as error:
         if not isinstance(error, NonFiniteLossError):  # that loss is global: all stop at once
             _save_after_failure(error, resolve_and_log, save, state, saved_step, ckpt)
-            if jax.process_count() > 1:  # the others may be in this step's collectives
-                error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
+            run_folder.note_alone(error)  # the others may be in this step's collectives
         raise
     finally:
         loader.close()
@@ -1184,84 +1173,6 @@ def _train(
     if status == "done" and last["train"]:
         log.info("training done at step %d: %s", final_step, _summary(last["train"]))
     return {"status": status, "step": final_step, **last}
-
-
-def _claim_workdir(workdir: pathlib.Path, lock: list[Any]) -> None:
-    """Make (or find) the run folder, prove it writable and take its lock into ``lock``; a
-    refusal on the primary process of a multi-host run is noted as its alone (the others go on
-    to the first collectives).
-
-    Raises:
-      ConfigError: from :func:`_make_workdir` or :func:`_lock_workdir`.
-    """
-    try:
-        _make_workdir(workdir)
-        if not lock:
-            lock.append(_lock_workdir(workdir))
-    except config_lib.ConfigError as error:
-        _note_alone(error)
-        raise
-
-
-def _note_alone(error: BaseException) -> None:
-    """Note on ``error`` that this process of a multi-host run raised it alone (the others go
-    on to the first collectives: ``bin/train`` then exits without waiting for them)."""
-    if jax.process_count() > 1:
-        error.add_note(f"process {jax.process_index()} of {jax.process_count()} {_ALONE}")
-
-
-def _make_workdir(workdir: pathlib.Path) -> None:
-    """Create the run folder (or find it) and prove that it and its ``checkpoints`` folder take
-    files, before any training: a read-only or full disk is one error naming ``--workdir``, not
-    a traceback at the first save.
-
-    Raises:
-      ConfigError: the folder cannot be made or written, with the system's reason.
-    """
-    try:
-        workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / "checkpoints").mkdir(exist_ok=True)  # a file of that name: FileExistsError
-        for folder in (workdir, workdir / "checkpoints"):
-            probe = folder / f".write-probe-{os.getpid()}"
-            try:  # a block of data: an empty file takes no block of a full disk
-                probe.write_bytes(b"\0" * 65536)
-            finally:
-                probe.unlink(missing_ok=True)
-    except OSError as e:
-        raise config_lib.ConfigError(
-            f"--workdir {workdir}: cannot write the run there ({e.strerror or e}"
-            f"{': ' + str(e.filename) if e.filename else ''}); give a writable folder"
-        ) from None
-
-
-def _lock_workdir(workdir: pathlib.Path) -> Any:
-    """Take the run folder's lock (``workdir/train.lock``, an exclusive ``flock``, released when
-    the returned file is closed or the process ends): a second ``bin/train`` on the folder would
-    clean up the first's save in flight and write over its ``metrics.jsonl``.
-
-    Raises:
-      ConfigError: another process holds it, naming the folder and that process's id.
-    """
-    import fcntl
-
-    handle = open(workdir / "train.lock", "a+")  # held past this function: no `with`
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        handle.seek(0)
-        holder = handle.read().strip() or "?"
-        handle.close()
-        raise config_lib.ConfigError(
-            f"--workdir {workdir}: another bin/train (pid {holder}) is training in it; wait "
-            "for it to stop, or give another folder"
-        ) from None
-    except OSError as e:  # a file system without flock (some NFS mounts): train unguarded
-        log.warning("--workdir %s: cannot lock %s (%s); a second bin/train on this folder "
-                    "would not be refused", workdir, handle.name, e.strerror or e)  # fmt: skip
-    handle.truncate(0)
-    handle.write(f"{os.getpid()}\n")
-    handle.flush()
-    return handle
 
 
 def _latest_step(directory: pathlib.Path) -> int | None:
@@ -1397,7 +1308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = train(config, args.workdir)
     except Exception as e:
-        if any(_ALONE in note for note in getattr(e, "__notes__", ())):
+        if any(run_folder.ALONE in note for note in getattr(e, "__notes__", ())):
             _exit_alone(e, parser.prog)
         if isinstance(e, NonFiniteLossError | CheckpointSaveError):
             log.error("%s", e)
