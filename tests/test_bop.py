@@ -19,7 +19,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from transpose_jax.data import consistency, synthetic
-from transpose_jax.data.bop import BOPDataset, _check_amodal_box, read_targets
+from transpose_jax.data.bop import BOPDataset, _check_amodal_box, read_frame_list, read_targets
 from transpose_jax.data.consistency import projected_extent
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.models import diameter, load_mesh, sample_surface
@@ -217,7 +217,7 @@ def _pose(r: dict, k: int, c: int):
 
 @pytest.mark.parametrize(
     "options,count",
-    [({}, 4), ({"min_visib_fract": 0.95}, 3), ({"obj_ids": [2]}, 2), ({"min_visib_fract": 1.1}, 0)],
+    [({}, 4), ({"min_visib_fract": 0.95}, 3), ({"obj_ids": [2]}, 2), ({"min_visib_fract": 1.0}, 3)],
 )
 def test_target_counts_are_the_records_objects_per_class(bop_root, options, count):
     """The counts the training refuses an empty split by and names a class without a target
@@ -543,6 +543,21 @@ def test_non_numeric_fields_name_the_file_and_field(broken):
     _edit(_scene(broken, "camera"), lambda d: d.update(x=d.pop("2")))
     with pytest.raises(DatasetError, match=r"scene_camera\.json: key 'x' is not an image id"):
         BOPDataset(broken, "test")
+    # a digit int() does not read (str.isdigit takes it): a bare ValueError naming no file before
+    _edit(_scene(broken, "camera"), lambda d: d.update({"2²": d.pop("x")}))
+    with pytest.raises(DatasetError, match=r"scene_camera\.json: key '2²' is not an image id"):
+        BOPDataset(broken, "test")
+
+
+def test_json_and_lists_saved_by_windows_editors_read(broken, ds, tmp_path):
+    """A scene_gt.json with a UTF-8 byte-order mark was "malformed JSON"; a UTF-16 frame list a
+    bare UnicodeDecodeError. Both read as their UTF-8 originals."""
+    gt = _scene(broken, "gt")
+    gt.write_bytes(b"\xef\xbb\xbf" + gt.read_bytes())
+    np.testing.assert_array_equal(BOPDataset(broken, "test")[0]["labels"], ds[0]["labels"])
+    listed = tmp_path / "keyframe.txt"
+    listed.write_text("0001/000000\n0001/000002\n", encoding="utf-16")
+    assert list(read_frame_list(listed)) == [(1, 0), (1, 2)]
 
 
 def test_image_missing_from_scene_camera_is_refused(broken):
@@ -579,6 +594,30 @@ def test_translation_in_metres_is_refused(broken):
         r"puts the object 0\.7506 mm from the camera.*cam_t_m2c is in mm in BOP",
     ):
         BOPDataset(broken, "test")[0]
+
+
+@pytest.mark.parametrize("pose", ["inverse", "z flipped"])
+def test_a_pose_behind_the_camera_is_refused(broken, ds, pose):
+    """A camera-to-model pose written as cam_R_m2c / cam_t_m2c (or t with z's sign flipped) put
+    the object behind the camera; nothing behind it projects, so the box and depth checks
+    passed it over and it read as a target."""
+    original = ds[0]
+
+    def behind(d: dict) -> None:
+        R, t = np.reshape(d["0"][1]["cam_R_m2c"], (3, 3)), np.asarray(d["0"][1]["cam_t_m2c"])
+        if pose == "inverse":
+            d["0"][1].update(cam_R_m2c=R.T.ravel().tolist(), cam_t_m2c=(-R.T @ t).tolist())
+        else:
+            d["0"][1]["cam_t_m2c"] = [t[0], t[1], -t[2]]
+
+    _edit(_scene(broken, "gt"), behind)
+    with pytest.raises(
+        DatasetError,
+        match=r"000001/scene_gt\.json: image 0, gt 1 fields 'cam_R_m2c', 'cam_t_m2c' .* put the "
+        r"whole object behind the camera .*a camera-to-model pose needs inverting",
+    ):
+        BOPDataset(broken, "test")[0]
+    assert len(original["labels"]) == 2  # both objects read as they were written
 
 
 @pytest.mark.parametrize(
@@ -991,8 +1030,6 @@ def test_a_ycbv_keyframe_list_selects_the_test_images(bop_root, tmp_path):
 
 def test_the_real_keyframe_list_reads_as_bop_ycbv_pairs(shared_data):
     """PoseCNN's keyframe.txt: 2,949 frames of the test videos 48-59, frame numbers from 1."""
-    from transpose_jax.data.bop import read_frame_list
-
     real = shared_data / "ycbv_lists" / "posecnn_pytorch" / "data" / "YCB_Object" / "keyframe.txt"
     pairs = read_frame_list(real)
     assert len(pairs) == 2949 and (48, 1) in pairs and {s for s, _ in pairs} == set(range(48, 60))
@@ -1039,6 +1076,16 @@ def test_listed_targets_outside_the_classes_read_are_warned_about(broken, tmp_pa
     with caplog.at_level(logging.WARNING, logger="transpose_jax.data.bop"):
         BOPDataset(broken, "test", masks=False, image_ids=targets)
     assert "outside the classes read" not in caplog.text
+
+
+@pytest.mark.parametrize("value", [10, -0.1])
+def test_a_min_visib_fract_outside_zero_to_one_is_refused(bop_root, value):
+    """min_visib_fract=10 (meant as 10 %) read every object as too occluded, the scored hidden
+    ones too; bin/train refuses it in the config, the reader now does too."""
+    hint = r"; 0\.1 for 10 %" if value == 10 else r"$"
+    match = rf"min_visib_fract' is {value:g}, expected a fraction of the object's pixels in "
+    with pytest.raises(DatasetError, match=match + rf"\[0, 1\]{hint}"):
+        BOPDataset(bop_root, "test", min_visib_fract=value)
 
 
 def test_min_visib_fract_keeps_an_object_at_the_threshold(bop_root):

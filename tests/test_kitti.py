@@ -294,6 +294,53 @@ def test_bad_calib_scan_and_image(raw_root):
         KITTIDepth(raw_root / "nowhere", files=split)
 
 
+def test_calibrations_that_are_no_camera_are_refused(raw_root):
+    """P_rect_02 written transposed, a principal point of another resolution, R_rect_00 and the
+    Velodyne rotation in mm: each read silently before (a garbage K, depths 1000 times too
+    far), each one error naming the file and field now."""
+    split = raw_root / "test_files.txt"
+    cam = raw_root / "2011_09_26" / "calib_cam_to_cam.txt"
+    velo = raw_root / "2011_09_26" / "calib_velo_to_cam.txt"
+    cam_text, velo_text = cam.read_text(), velo.read_text()
+    calib = read_calib(cam)
+    P, R = calib["P_rect_02"].reshape(3, 4), calib["R_rect_00"].reshape(3, 3)
+    transposed = np.concatenate([P[:, :3].T, P[:, 3:]], 1)
+    wide = P * [[3.0], [3.0], [1.0]]  # a calibration of three times the image size
+    for P_bad, match in [
+        (transposed, r"field 'P_rect_02' is not a valid camera matrix \(the last column is"),
+        (wide, r"field 'P_rect_02' puts the principal point at \(cx, cy\) = \(1828\.68, "
+               r"5\d\d\.\d+\), outside the 1242x375"),
+    ]:  # fmt: skip
+        cam.write_text(cam_text.replace(_fmt("P_rect_02", P), _fmt("P_rect_02", P_bad)))
+        with pytest.raises(DatasetError, match=r"calib_cam_to_cam\.txt:.*" + match):
+            KITTIDepth(raw_root, files=split)[0]
+    cam.write_text(cam_text.replace(_fmt("R_rect_00", R), _fmt("R_rect_00", R * 1000)))
+    with pytest.raises(DatasetError, match=r"calib_cam_to_cam\.txt: calibration field "
+                                           r"'R_rect_00' is not a rotation matrix"):  # fmt: skip
+        KITTIDepth(raw_root, files=split)[0]
+    cam.write_text(cam_text)
+    R_velo = read_calib(velo)["R"].reshape(3, 3)
+    velo.write_text(velo_text.replace(_fmt("R", R_velo), _fmt("R", R_velo * 1000)))
+    assert (KITTIDepth(raw_root, files=split)[0]["depth"] > 0).any()  # PNG depth: not read
+    with pytest.raises(DatasetError, match=r"calib_velo_to_cam\.txt: calibration field 'R' is "
+                                           r"not a rotation matrix"):  # fmt: skip
+        KITTIDepth(raw_root, files=split, source="velodyne")[0]
+
+
+def test_monodepth2s_jpeg_copy_of_the_raw_data_reads(raw_root):
+    """monodepth2's lines name no extension and its copy of the raw data holds JPEGs: every
+    frame failed on '<frame>.png: image file not found'."""
+    split = raw_root / "test_files.txt"
+    png = raw_root / "2011_09_26" / DRIVE / "image_02" / "data" / f"{FRAME}.png"
+    reference = KITTIDepth(raw_root, files=split)[0]
+    cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)))
+    png.unlink()
+    record = KITTIDepth(raw_root, files=split)[0]
+    assert record["image"].shape == reference["image"].shape
+    assert np.abs(record["image"].astype(int) - reference["image"]).mean() < 8  # JPEG's loss
+    np.testing.assert_array_equal(record["depth"], reference["depth"])
+
+
 def test_object_layout_rejects_png_source(obj_root):
     """A user's source is a DatasetError (one line, exit 2) naming the config key, not a bare
     ValueError's traceback."""

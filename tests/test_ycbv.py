@@ -351,6 +351,24 @@ def test_bad_frame_list(tmp_path):
         read_frame_list(path)
 
 
+def test_text_files_saved_by_windows_editors_read(broken, tmp_path):
+    """A classes.txt with a UTF-8 byte-order mark read its first name as '\ufeff002_master_chef_can'
+    (then "point file not found" for a folder that exists); a UTF-16 frame list raised a bare
+    UnicodeDecodeError naming no file. Both read now; bytes of no text encoding are one error
+    naming the file."""
+    reference = YCBVideo(broken, frames=["0049/000001"])[0]
+    classes = broken / "classes.txt"
+    classes.write_bytes(b"\xef\xbb\xbf" + classes.read_bytes())
+    frames = tmp_path / "keyframe.txt"
+    frames.write_text("0049/000001\n", encoding="utf-16")
+    record = YCBVideo(broken, frames=str(frames))[0]
+    np.testing.assert_array_equal(record["labels"], reference["labels"])
+    frames.write_bytes(b"0049/00000\xb91\n")  # Latin-1, not UTF-8
+    with pytest.raises(DatasetError, match=r"keyframe\.txt: the frame list is not UTF-8 text "
+                                           r"\(byte 10 is 0xb9\); save it as UTF-8"):  # fmt: skip
+        read_frame_list(frames)
+
+
 def test_points_in_millimetres(broken, paths):
     path = broken / "models" / "011_banana" / "points.xyz"
     path.unlink()

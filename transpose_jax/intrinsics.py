@@ -320,8 +320,8 @@ def load_intrinsics(
     if path.suffix.lower() == ".mat":
         return _check_size(_read_mat(path), {}, path, image_hw, strict=strict_size)
     try:
-        text = path.read_text()
-    except UnicodeDecodeError:
+        text = io.decode_text(path.read_bytes(), path, "intrinsics file")
+    except DatasetError:
         raise IntrinsicsError(
             f"{path}: not a text file (an image, or a binary format?); expected one of: {FORMATS}"
         ) from None
@@ -344,7 +344,7 @@ def load_intrinsics(
     K = _from_mapping(data, path)
     if K is not None:
         return _check_size(K, data, path, image_hw, strict=strict_size)
-    if isinstance(data, Mapping) and data and all(str(k).isdigit() for k in data):
+    if isinstance(data, Mapping) and data and all(str(k).isdecimal() for k in data):
         if not any(isinstance(v, Mapping) and "cam_K" in v for v in data.values()):
             raise IntrinsicsError(
                 f"{path}: not a camera file: its numbered entries have no 'cam_K' (expected a "

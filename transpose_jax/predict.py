@@ -611,7 +611,7 @@ def _check_scene_camera(inputs: Sequence[pathlib.Path], intrinsics: pathlib.Path
 
 
 def _image_id(path: pathlib.Path) -> int | None:
-    return int(path.stem) if path.stem.isdigit() else None
+    return int(path.stem) if path.stem.isdecimal() else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -925,7 +925,7 @@ def _resize_note(hw: tuple[int, int], size: tuple[int, int], mode: str = "fit") 
 def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.Path) -> int:
     from transpose_jax.evaluate import NonFinitePredictionError
 
-    source = int(args.video) if args.video.isdigit() else args.video
+    source = int(args.video) if args.video.isdecimal() else args.video
     if not isinstance(source, int) and not pathlib.Path(source).is_file():
         raise FileNotFoundError(f"--video {args.video}: no such file")
     cap = cv2.VideoCapture(source)

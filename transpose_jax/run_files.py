@@ -150,7 +150,7 @@ def inference_arrays(average: bool) -> Callable[[str], bool]:
 def _newest_step(workdir: pathlib.Path) -> int | None:
     """The step of the newest checkpoint folder of a run (``checkpoints/<step>``), or None."""
     folder = workdir / "checkpoints"
-    steps = [int(p.name) for p in folder.iterdir() if p.name.isdigit()] if folder.is_dir() else []
+    steps = [int(p.name) for p in folder.iterdir() if p.name.isdecimal()] if folder.is_dir() else []
     return max(steps, default=None)
 
 

@@ -60,17 +60,14 @@ def read_frame_list(path: PathLike) -> dict[tuple[int, int], None]:
         file and the line.
     """
     path = pathlib.Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as e:
-        raise DatasetError(f"{path}: cannot read the frame list ({e.strerror})") from e
+    lines = io.read_text(path, "frame list").splitlines()
     pairs: dict[tuple[int, int], None] = {}
     for n, line in enumerate(lines, 1):
         text = line.strip()
         if not text:
             continue
         parts = text.split("/")
-        if len(parts) != 2 or not all(p.isdigit() for p in parts):
+        if len(parts) != 2 or not all(p.isdecimal() for p in parts):
             raise DatasetError(
                 f"{path}:{n}: {text!r} is not a YCB-Video frame 'SSSS/NNNNNN' (video/frame)"
             )
@@ -405,6 +402,25 @@ def _check_box_on_mask(
         )
 
 
+def _check_in_front(
+    hull_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, *, file: PathLike, where: str
+) -> None:
+    """An object with visible pixels has a part in front of the camera: some point of its model
+    (``hull_mm``, the convex hull's vertices, mm) posed by ``x = R p + t`` has camera ``z > 0``.
+    Wholly behind it, the pose is most likely the inverse one (camera to model, where BOP's
+    ``cam_R_m2c`` / ``cam_t_m2c`` take model to camera) or ``t`` has its sign flipped; the
+    projection checks that follow cannot tell (nothing behind the camera projects)."""
+    front = float((hull_mm @ np.asarray(R).T + t_mm)[:, 2].max())
+    if front <= 0.0:
+        raise DatasetError(
+            f"{file}: {where} fields 'cam_R_m2c', 'cam_t_m2c' (t = "
+            f"{np.round(t_mm, 3).tolist()} mm) put the whole object behind the camera (its "
+            f"front-most point at camera z = {front:.4g} mm), though it has visible pixels: BOP "
+            "poses take model to camera (x_cam = R x_model + t); a camera-to-model pose needs "
+            "inverting (R -> Rᵀ, t -> −Rᵀt)"
+        )
+
+
 def _check_box_reach(
     bbox: np.ndarray, extent: np.ndarray | None, *, file: PathLike, where: str
 ) -> None:
@@ -619,9 +635,7 @@ class BOPDataset:
             raise DatasetError(f"box={box!r} (config.data.box): expected one of {BOX_SOURCES}")
         self.box = box
         self.read_masks = bool(masks)
-        self.min_visib_fract = io.as_float(
-            min_visib_fract, file="config.data.min_visib_fract", field="min_visib_fract"
-        )
+        self.min_visib_fract = io.min_visible_fraction(min_visib_fract)
         self._models_dir = self.root / models_dir
         self._info_path, self._info = read_models_info(self._models_dir)
         self._diameters_mm: dict[int, float] = {}
@@ -654,8 +668,8 @@ class BOPDataset:
             raise DatasetError(f"{split_dir}: split folder not found")
         if scenes is None:
             folders = [p.name for p in split_dir.iterdir() if p.is_dir()]
-            scene_ids = sorted(int(n) for n in folders if len(n) == 6 and n.isdigit())
-            odd = sorted(n for n in folders if not (len(n) == 6 and n.isdigit()))
+            scene_ids = sorted(int(n) for n in folders if len(n) == 6 and n.isdecimal())
+            odd = sorted(n for n in folders if not (len(n) == 6 and n.isdecimal()))
             if odd:
                 named = (
                     f"{split_dir}: BOP scene folders are named by their 6-digit ids (000000, "
@@ -821,7 +835,7 @@ class BOPDataset:
         folder = next((scene_dir / f for f in IMAGE_FOLDERS if (scene_dir / f).is_dir()), None)
         scene["unlisted"] = sorted(
             p for p in (folder.iterdir() if folder is not None else ())
-            if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem.isdigit()
+            if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem.isdecimal()
             and int(p.stem) not in scene["camera"]
         )  # fmt: skip
         return scene
@@ -1033,6 +1047,7 @@ class BOPDataset:
             _check_translation(t, diameter_mm, file=files["gt"], where=w)
             visib = io.require_array(info, "bbox_visib", (4,), file=files["gt_info"], where=w)
             _check_in_image(visib, hw, file=files["gt_info"], where=w)
+            _check_in_front(self._hull_mm(obj_id), R, t, file=files["gt"], where=w)
             extent = consistency.projected_extent(self._hull_mm(obj_id), R, t, K, near=1.0)
             _check_box_reach(visib, extent, file=files["gt_info"], where=w)
             amodal = None  # BOP writes bbox_obj always; the visible box needs no other

@@ -227,6 +227,46 @@ def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
+#: Byte-order marks of the UTF-16 text Windows editors save ("Unicode" in Notepad).
+_UTF16_BOMS = (b"\xff\xfe", b"\xfe\xff")
+
+
+def decode_text(data: bytes, path: PathLike, what: str) -> str:
+    """A text file's bytes as text: UTF-8 with or without a byte-order mark (which would
+    otherwise start the first name), or UTF-16 with one.
+
+    Raises:
+      DatasetError: other bytes, naming the file, what it is and the first byte that is not
+        UTF-8.
+    """
+    try:
+        if data.startswith(_UTF16_BOMS):
+            return data.decode("utf-16")
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise DatasetError(
+            f"{path}: the {what} is not UTF-8 text (byte {e.start} is {data[e.start]:#04x}); "
+            "save it as UTF-8"
+        ) from None
+
+
+def read_text(path: PathLike, what: str) -> str:
+    """The text of a list or calibration file the readers take (:func:`decode_text`).
+
+    Raises:
+      DatasetError: a missing or unreadable file, or one that is not text, naming the file and
+        ``what`` it is (``"frame list"``).
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: {what} not found")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+    return decode_text(data, path, what)
+
+
 def read_json(path: PathLike) -> Any:
     """Parse a JSON file; a missing or malformed file, or an object that repeats a key (an
     image id written twice in a scene_gt.json, whose first entry would vanish), raises
@@ -234,9 +274,8 @@ def read_json(path: PathLike) -> Any:
     path = pathlib.Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
-    try:
-        with open(path) as f:
-            return json.load(f, object_pairs_hook=_object)
+    try:  # from bytes: UTF-8 with or without a byte-order mark, or UTF-16/32, whatever the locale
+        return json.loads(path.read_bytes(), object_pairs_hook=_object)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: malformed JSON ({e})") from None
     except _RepeatedKey as e:
@@ -340,6 +379,23 @@ def as_float(value: Any, *, file: PathLike, field: str, where: str = "") -> floa
     return number
 
 
+def min_visible_fraction(value: Any) -> float:
+    """A reader's ``min_visib_fract`` (``config.data.min_visib_fract``): a fraction in [0, 1].
+
+    Raises:
+      DatasetError: not a finite number, or outside [0, 1] (10 meant as 10 % would leave out
+        every object, the scored hidden ones too).
+    """
+    fraction = as_float(value, file="config.data.min_visib_fract", field="min_visib_fract")
+    if not 0.0 <= fraction <= 1.0:
+        hint = f"; {fraction / 100:g} for {fraction:g} %" if 1.0 < fraction <= 100.0 else ""
+        raise DatasetError(
+            f"config.data.min_visib_fract: field 'min_visib_fract' is {fraction:g}, expected a "
+            f"fraction of the object's pixels in [0, 1]{hint}"
+        )
+    return fraction
+
+
 def int_keys(mapping: Mapping[str, Any], *, file: PathLike, what: str) -> dict[int, Any]:
     """``mapping`` re-keyed by integer id (BOP's JSON objects are keyed by decimal ids, ``"0"``).
 
@@ -354,7 +410,7 @@ def int_keys(mapping: Mapping[str, Any], *, file: PathLike, what: str) -> dict[i
     out: dict[int, Any] = {}
     for key, value in mapping.items():
         text = str(key).strip()
-        if not text.isdigit():
+        if not text.isdecimal():  # what int() reads (isdigit also takes '²')
             raise DatasetError(
                 f'{file}: key {key!r} is not an {what} (BOP keys are decimal integers such as "1")'
             )

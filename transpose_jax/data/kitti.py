@@ -36,7 +36,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from transpose_jax.data import io
+from transpose_jax.data import consistency, io
+from transpose_jax.data.bop import check_rotation
 from transpose_jax.data.io import DatasetError, PathLike
 from transpose_jax.data.models import make_models
 
@@ -56,10 +57,8 @@ def read_calib(path: PathLike) -> dict[str, np.ndarray]:
     (``io.require_array``) says the field is not numeric rather than missing.
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: calibration file not found")
     out = {}
-    for line in path.read_text().splitlines():
+    for line in io.read_text(path, "calibration file").splitlines():
         if ":" not in line:
             continue
         key, values = line.split(":", 1)
@@ -148,17 +147,15 @@ def read_split(path: PathLike) -> list[tuple[str, str | None]]:
     ``image_02``/``image_03`` PNG paths and their benchmark depth).
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: split list not found")
     entries = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(io.read_text(path, "split list").splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue
         if parts[0].endswith((".png", ".jpg")):
             depth = parts[1] if len(parts) > 1 else benchmark_depth_path(parts[0])
             entries.append((parts[0], None if depth == "None" else depth))
-        elif len(parts) == 3 and parts[2] in ("l", "r") and parts[1].isdigit():
+        elif len(parts) == 3 and parts[2] in ("l", "r") and parts[1].isdecimal():
             cam = "image_02" if parts[2] == "l" else "image_03"
             image = f"{parts[0].rstrip('/')}/{cam}/data/{int(parts[1]):010d}.png"
             entries.append((image, benchmark_depth_path(image)))
@@ -295,10 +292,8 @@ class KITTIDepth:
             if not ids:
                 raise DatasetError(f"{self.root / 'image_2'}: no .png images")
         elif isinstance(files, str | pathlib.Path):
-            path = pathlib.Path(files)
-            if not path.is_file():
-                raise DatasetError(f"{path}: frame-id list not found")
-            ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+            text = io.read_text(files, "frame-id list")
+            ids = [line.strip() for line in text.splitlines() if line.strip()]
         else:
             ids = [str(f) for f in files]
         source = files if isinstance(files, str | pathlib.Path) else where
@@ -326,6 +321,13 @@ class KITTIDepth:
         items, no_depth, missing = [], 0, []
         for image_rel, depth_rel in entries:
             image = self.root / image_rel
+            if (
+                image.suffix == ".png"
+                and not image.is_file()
+                and image.with_suffix(".jpg").is_file()
+            ):
+                image = image.with_suffix(".jpg")  # monodepth2's copy of the raw data (its lines
+                # name no extension: the same frame; the depth PNG keeps its name)
             parts = pathlib.PurePosixPath(image_rel).parts
             if len(parts) < 5 or parts[2] not in ("image_02", "image_03"):
                 raise DatasetError(
@@ -372,27 +374,39 @@ class KITTIDepth:
         """No object classes: names [], points [0, 0, 3], symmetric [0], diameter [0]."""
         return self._models
 
-    def _camera(self, item: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(P [3, 4], R_rect [3, 3], Tr_velo_to_cam [3, 4]) of a record's camera, cached."""
+    def _camera(self, item: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, pathlib.Path, str]:
+        """(P [3, 4], R_rect [3, 3], Tr_velo_to_cam [3, 4], the file and field of P) of a
+        record's camera, checked and cached."""
         key = item["calib"] / item.get("cam", "")
         if key not in self._calib_cache:
             if self.layout == "object":
-                c = read_calib(item["calib"])
-                P = io.require_array(c, "P2", (3, 4), file=item["calib"])
-                R = io.require_array(c, "R0_rect", (3, 3), file=item["calib"])
-                Tr = io.require_array(c, "Tr_velo_to_cam", (3, 4), file=item["calib"])
+                file = velo_file = item["calib"]
+                c = read_calib(file)
+                names = ("P2", "R0_rect", "Tr_velo_to_cam")
+                P = io.require_array(c, names[0], (3, 4), file=file)
+                R = io.require_array(c, names[1], (3, 3), file=file)
+                Tr = io.require_array(c, names[2], (3, 4), file=file)
             else:
-                cam_file = item["calib"] / "calib_cam_to_cam.txt"
-                c = read_calib(cam_file)
-                P = io.require_array(c, f"P_rect_{item['cam']}", (3, 4), file=cam_file)
-                R = io.require_array(c, "R_rect_00", (3, 3), file=cam_file)
+                file = item["calib"] / "calib_cam_to_cam.txt"
+                velo_file = item["calib"] / "calib_velo_to_cam.txt"
+                c = read_calib(file)
+                names = (f"P_rect_{item['cam']}", "R_rect_00", "R")
+                P = io.require_array(c, names[0], (3, 4), file=file)
+                R = io.require_array(c, names[1], (3, 3), file=file)
                 Tr = np.zeros((3, 4))
                 if self.source == "velodyne":
-                    velo_file = item["calib"] / "calib_velo_to_cam.txt"
                     v = read_calib(velo_file)
                     Tr[:, :3] = io.require_array(v, "R", (3, 3), file=velo_file)
                     Tr[:, 3] = io.require_array(v, "T", (3, 1), file=velo_file)[:, 0]
-            self._calib_cache[key] = (P, R, Tr)
+            # P's left 3x3 block is the rectified camera's K, the rest are rotations: a P
+            # written transposed or a transform in mm is refused here
+            io.check_camera_matrix(P[:, :3], file=file, field=names[0])
+            check_rotation(R, file=file, where="calibration", field=names[1])
+            if self.source == "velodyne":
+                layout = "the left 3x3 of 12 numbers" if self.layout == "object" else "9 numbers"
+                check_rotation(Tr[:, :3], file=velo_file, where="calibration", field=names[2],
+                               layout=f"{layout}, row-major")  # fmt: skip
+            self._calib_cache[key] = (P, R, Tr, file, names[0])
         return self._calib_cache[key]
 
     def __getitem__(self, i: int) -> dict:
@@ -401,7 +415,8 @@ class KITTIDepth:
         item = self._items[i]
         image = io.read_rgb(item["image"])
         hw = image.shape[:2]
-        P, R_rect, Tr = self._camera(item)
+        P, R_rect, Tr, calib_file, field = self._camera(item)
+        consistency.check_principal_point(P, hw, file=calib_file, field=field)
         if self.source == "png":
             depth = io.read_uint16_png(item["depth"], scale=DEPTH_SCALE, shape=hw)
         else:

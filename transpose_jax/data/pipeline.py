@@ -878,7 +878,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
             present = sorted(
                 p.name
                 for p in root.iterdir()
-                if p.is_dir() and any(c.is_dir() and c.name.isdigit() for c in p.iterdir())
+                if p.is_dir() and any(c.is_dir() and c.name.isdecimal() for c in p.iterdir())
             )  # scene folders: a split
             raise ConfigError(_missing_split(split, root / folder, present))
         test_split = len(splits) < 3 or split == splits[2]

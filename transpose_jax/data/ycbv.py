@@ -53,10 +53,8 @@ MIN_MODEL_POINTS = 100
 def read_frame_list(path: PathLike) -> list[str]:
     """Frames of an ``image_sets/*.txt`` list (``"0048/000001"`` per line; blank lines skipped)."""
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: frame list not found")
     frames = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(io.read_text(path, "frame list").splitlines(), start=1):
         line = line.strip()
         if not line:
             continue
@@ -75,9 +73,7 @@ def read_classes(path: PathLike) -> list[str]:
         would shift by one), a name on two lines; naming the file and the lines.
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: classes file not found")
-    lines = [line.strip() for line in path.read_text().splitlines()]
+    lines = [line.strip() for line in io.read_text(path, "classes file").splitlines()]
     while lines and not lines[-1]:
         lines.pop()
     if not lines:
@@ -322,9 +318,7 @@ class YCBVideo:
         model_seed: int = 0,
     ) -> None:
         self.root = pathlib.Path(root)
-        self.min_visib_fract = io.as_float(
-            min_visib_fract, file="config.data.min_visib_fract", field="min_visib_fract"
-        )
+        self.min_visib_fract = io.min_visible_fraction(min_visib_fract)
         if symmetric not in SYMMETRIC_SETS:
             raise DatasetError(
                 f"symmetric={symmetric!r} (config.data.symmetric): expected one of "

@@ -32,7 +32,7 @@ from transpose_jax.models.resnet import BN_EPS, Conv
 
 def _bn_name(conv_name: str) -> str | None:
     """The batch norm that torchvision pairs with a convolution (``conv2`` → ``bn2``)."""
-    if conv_name.startswith("conv") and conv_name[4:].isdigit():
+    if conv_name.startswith("conv") and conv_name[4:].isdecimal():
         return "bn" + conv_name[4:]
     if conv_name == "downsample_0":
         return "downsample_1"
