@@ -1,5 +1,6 @@
 """The overlay lands on the projected object; the depth colour map keeps invalid pixels black."""
 
+import cv2
 import numpy as np
 
 from transpose_jax import overlay
@@ -59,3 +60,24 @@ def test_the_x_axis_is_drawn_along_the_rotated_model_x():
     red = np.argwhere((out[..., 0] > 150) & (out[..., 1] < 80) & (out[..., 2] < 80))
     assert len(red) > 3
     assert red[:, 0].mean() > 23.5 + 3 and red[:, 1].mean() > 31.5 + 1  # below right of centre
+
+
+def test_a_class_name_in_another_script_is_drawn_not_question_marks():
+    """OpenCV's Hershey font draws each non-ASCII character as '?': 'Äbel' read '??bel'. The
+    label is drawn through Pillow now, in the label's place above the box."""
+    info = dict(bbox_min=[[-0.02] * 3], bbox_max=[[0.02] * 3])
+    det = dict(label=0, score=0.9, box=[8, 30, 40, 46], R=np.eye(3), t=[0.0, 0.0, -0.5])
+
+    def label(name):
+        out = overlay.draw_overlay(np.zeros((48, 64, 3), np.uint8), [{**det, "class": name}], K,
+                                   info)  # fmt: skip
+        return out[:29].any(-1)  # above the 2D box (its top at row 30): the text alone
+
+    umlaut, ascii_name = label("Äbel"), label("Abel")  # no descenders
+    assert 20 < umlaut.sum() and 20 < ascii_name.sum()
+    rows, cols = np.nonzero(umlaut)
+    assert rows.max() <= 28 and cols.min() >= 6  # on the baseline at row 27, from column 8
+    assert rows.min() < np.nonzero(ascii_name)[0].min()  # the dots above the Ä
+    question = np.zeros((48, 64, 3), np.uint8)
+    cv2.putText(question, "??bel 0.90", (8, 27), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (230, 25, 75))
+    assert (umlaut != question[:29].any(-1)).mean() > 0.05

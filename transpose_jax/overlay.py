@@ -6,6 +6,7 @@ evaluation's overlay plots draw.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -78,17 +79,40 @@ def draw_overlay(
         else:
             x2, y2 = int(det["box"][2]), int(det["box"][3])
             cv2.rectangle(out, (x1, y1), (x2, y2), colour, 1, cv2.LINE_AA)
-        cv2.putText(
-            out,
-            f"{det['class']} {det['score']:.2f}",
-            (x1, max(10, y1 - 3)),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.35,
-            colour,
-            1,
-            cv2.LINE_AA,
-        )
+        _put_label(out, f"{det['class']} {det['score']:.2f}", (x1, max(10, y1 - 3)), colour)
     return out
+
+
+def _put_label(out: np.ndarray, text: str, origin: tuple[int, int], colour: Any) -> None:
+    """Write ``text`` on ``out`` (uint8 RGB, in place) with its baseline's left end at
+    ``origin``: OpenCV's Hershey font for ASCII; other text (a class name in another script,
+    which that font draws as '?') through Pillow with matplotlib's DejaVu Sans, both
+    dependencies of the plots already."""
+    if text.isascii():
+        cv2.putText(out, text, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour, 1, cv2.LINE_AA)
+        return
+    from PIL import Image, ImageDraw
+
+    font = _label_font()
+    x0, y0, x1, y1 = font.getbbox(text, anchor="ls")
+    h, w = out.shape[:2]
+    left, top = max(0, origin[0] + x0), max(0, origin[1] + y0)
+    right, bottom = min(w, origin[0] + x1 + 1), min(h, origin[1] + y1 + 1)
+    if right <= left or bottom <= top:
+        return
+    patch = Image.fromarray(out[top:bottom, left:right])
+    ImageDraw.Draw(patch).text((origin[0] - left, origin[1] - top), text, font=font,
+                               fill=tuple(int(c) for c in colour), anchor="ls")  # fmt: skip
+    out[top:bottom, left:right] = np.asarray(patch)
+
+
+@functools.cache
+def _label_font() -> Any:
+    """DejaVu Sans at the pixel height of the ASCII labels' Hershey font (scale 0.35)."""
+    from matplotlib import font_manager
+    from PIL import ImageFont
+
+    return ImageFont.truetype(font_manager.findfont("DejaVu Sans"), 11)
 
 
 def colour_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarray:
