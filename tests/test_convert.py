@@ -371,3 +371,42 @@ def test_damaged_or_misdirected_inputs_are_named(tmp_path, capsys):
     line = _cli_error(capsys, tmp_path / "r18.pth", out, "--num-classes", "7", "--seed", "3")
     assert "--num-classes, --seed: options of a DETR conversion; this is a torchvision" in line
     assert not out.exists()
+
+
+def test_wrapped_and_prefixed_checkpoints_convert(tmp_path, capsys):
+    """A DistributedDataParallel model's 'module.' keys and a state dict under 'state_dict' or
+    'ema' (Lightning, timm, mmcv) failed as an unknown layout or a non-tensor entry; they convert
+    to the same weights as the plain file. A Hugging Face DETR is named as such."""
+    state = make_torch_resnet(18, 8, seed=2).state_dict()
+    torch.save(state, tmp_path / "plain.pth")
+    assert convert.main([str(tmp_path / "plain.pth"), str(tmp_path / "plain")]) == 0
+    reference, _ = convert.load_variables(tmp_path / "plain")
+    prefixed = {f"module.{k}": v for k, v in state.items()}
+    for name, saved in [
+        ("ddp", prefixed),
+        ("lightning", {"state_dict": state, "epoch": 3}),
+        ("ema", {"ema": prefixed, "optimizer": {"lr": 0.1}}),
+    ]:
+        torch.save(saved, tmp_path / f"{name}.pth")
+        assert convert.main([str(tmp_path / f"{name}.pth"), str(tmp_path / name)]) == 0
+        variables, _ = convert.load_variables(tmp_path / name)
+        jax.tree.map(np.testing.assert_array_equal, variables, reference)
+    hf = {"model.backbone.conv_encoder.model.conv1.weight": torch.zeros(8, 3, 7, 7),
+          "class_labels_classifier.weight": torch.zeros(92, 256)}  # fmt: skip
+    torch.save(hf, tmp_path / "hf.bin")
+    line = _cli_error(capsys, tmp_path / "hf.bin", tmp_path / "hf")
+    assert "a Hugging Face transformers DetrForObjectDetection checkpoint" in line
+
+
+def test_an_output_that_is_a_file_is_refused_before_converting(tmp_path, capsys):
+    """An existing file as the output folder failed with '[Errno 17] File exists' after the
+    whole conversion; a DC5 checkpoint converted without --dilation is warned about."""
+    state = make_torch_resnet(18, 8, seed=2).state_dict()
+    torch.save(state, tmp_path / "detr-r50-dc5.pth")
+    (tmp_path / "notes.txt").write_text("")
+    for out in (tmp_path / "notes.txt", tmp_path / "notes.txt" / "sub"):
+        line = _cli_error(capsys, tmp_path / "detr-r50-dc5.pth", out)
+        assert f"{out}: {tmp_path / 'notes.txt'} is a file; the output is a folder" in line
+    assert convert.main([str(tmp_path / "detr-r50-dc5.pth"), str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err  # bin/convert-weights' own log handler
+    assert "the name says DC5" in err and "--dilation is not given" in err

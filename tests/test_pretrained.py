@@ -128,6 +128,17 @@ def test_load_pretrained_backbone_and_errors(tiny, tmp_path):
     convert.save_variables(tmp_path / "r18_dc5", good,
                            {"model": "ResNet", "kwargs": {"dilation": dilated}})  # fmt: skip
     load_pretrained(state, {"detector": str(tmp_path / "r18_dc5")}, task, mesh)
+    # a folder of neither kind ('converted weights ... not found', naming no option), or a run's
+    # checkpoints/ folder given for the run: named as such, the run folder suggested
+    (tmp_path / "empty").mkdir()
+    neither = r"init_detector=.*empty': neither a training run's --workdir .* nor a bin/convert"
+    with pytest.raises(ConfigError, match=neither):
+        load_pretrained(state, {"detector": str(tmp_path / "empty")}, task, mesh)
+    (tmp_path / "run" / "checkpoints" / "5").mkdir(parents=True)
+    (tmp_path / "run" / "config.json").write_text("{}")
+    inside = rf"; {tmp_path / 'run'} is the run folder it lies in$"
+    with pytest.raises(ConfigError, match=inside):
+        load_pretrained(state, {"detector": str(tmp_path / "run" / "checkpoints")}, task, mesh)
 
 
 def test_detr_weights_into_encoder_queries_name_the_setting(tmp_path):

@@ -89,7 +89,10 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     try:
         import torch
     except ImportError as e:  # pragma: no cover - depends on the install
-        raise ConversionError("convert needs torch: pip install 'transpose_jax[convert]'") from e
+        raise ConversionError(
+            "convert needs torch (CPU build: pip install torch --index-url "
+            "https://download.pytorch.org/whl/cpu; or pip install -e '.[convert]' in the clone)"
+        ) from e
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
@@ -106,10 +109,7 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
         raise ConversionError(
             f"{path}: torch.load(weights_only=True) failed ({type(e).__name__}: {first}). {hint}"
         ) from e
-    if isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping):
-        obj = obj["model"]
-    if not isinstance(obj, Mapping):
-        raise ConversionError(f"{path}: expected a state dict, got {type(obj).__name__}")
+    obj = _unwrap(obj, path)
     out = {}
     for key, value in obj.items():
         if not isinstance(value, torch.Tensor):
@@ -119,15 +119,51 @@ def load_torch_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     return out
 
 
+#: Entries a training checkpoint keeps its state dict under (DETR's ``model``; Lightning,
+#: timm and mmcv's ``state_dict``; an exponential moving average's ``model_ema`` / ``ema``),
+#: in the order taken when several hold one.
+STATE_DICT_ENTRIES = ("model", "state_dict", "model_ema", "ema")
+#: The prefix ``torch.nn.parallel.DistributedDataParallel`` (and ``DataParallel``) puts on every
+#: key of the model it wraps.
+DDP_PREFIX = "module."
+
+#: Key prefixes of a Hugging Face ``DetrForObjectDetection`` state dict.
+HF_DETR_KEYS = ("model.backbone.conv_encoder.", "class_labels_classifier.", "bbox_predictor.")
+
+
+def _unwrap(obj: Any, path: pathlib.Path) -> dict[str, Any]:
+    """The state dict inside a loaded checkpoint: ``obj`` itself, or the first mapping of
+    :data:`STATE_DICT_ENTRIES` when ``obj`` holds no tensors at its top level; a
+    :data:`DDP_PREFIX` on every key is dropped (said in the log)."""
+    if not isinstance(obj, Mapping):
+        raise ConversionError(f"{path}: expected a state dict, got {type(obj).__name__}")
+    nested = [k for k in STATE_DICT_ENTRIES if isinstance(obj.get(k), Mapping)]
+    if nested and not any(hasattr(v, "shape") for v in obj.values()):
+        log.info("%s: the state dict under its entry %r", path, nested[0])
+        obj = obj[nested[0]]
+    if obj and all(isinstance(k, str) and k.startswith(DDP_PREFIX) for k in obj):
+        log.info("%s: every key starts with %r (a DistributedDataParallel model): dropped",
+                 path, DDP_PREFIX)  # fmt: skip
+        obj = {k[len(DDP_PREFIX) :]: v for k, v in obj.items()}
+    return dict(obj)
+
+
 def detect_layout(state_dict: Mapping[str, Any]) -> str:
     """``"detr"`` (keys under ``backbone.0.body.`` and ``transformer.``) or ``"torchvision"``."""
     if any(k.startswith(DETR_BACKBONE) for k in state_dict):
         return "detr"
     if "conv1.weight" in state_dict:
         return "torchvision"
+    hugging_face = any(k.startswith(HF_DETR_KEYS) for k in state_dict)
+    hint = (
+        "; this is a Hugging Face transformers DetrForObjectDetection checkpoint, whose names "
+        "are not read: take the original facebookresearch/detr .pth of the same model"
+        if hugging_face
+        else ""
+    )
     raise ConversionError(
         "cannot tell the checkpoint layout: no 'conv1.weight' (torchvision ResNet) and no "
-        f"'{DETR_BACKBONE}*' keys (DETR); first keys: {sorted(state_dict)[:5]}"
+        f"'{DETR_BACKBONE}*' keys (DETR); first keys: {sorted(state_dict)[:5]}{hint}"
     )
 
 
@@ -521,8 +557,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbosity)
+    blocker = next((p for p in (args.output, *args.output.parents) if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        parser.error(f"{args.output}: {blocker} is a file; the output is a folder (it gets "
+                     f"{VARIABLES_FILE} and {META_FILE})")  # fmt: skip
     if not args.overwrite and (args.output / VARIABLES_FILE).exists():
         parser.error(f"{args.output / VARIABLES_FILE} exists; pass --overwrite to replace it")
+    if "dc5" in args.input.name.lower() and not args.dilation:
+        log.warning("%s: the name says DC5 (a dilated last stage), and --dilation is not "
+                    "given: its backbone would run undilated", args.input)  # fmt: skip
     detr_only = [f"--{k.replace('_', '-')}" for k in DETR_FLAGS
                  if getattr(args, k) != parser.get_default(k)]  # fmt: skip
     try:

@@ -315,9 +315,19 @@ def load_pretrained(
                                                  class_names)  # fmt: skip
             meta = {"model": f"the run's step {run_step}"}
         else:
+            folder = pathlib.Path(path)
+            if not (folder / convert.VARIABLES_FILE).is_file():
+                inside = next((p for p in folder.parents if (p / "config.json").is_file()), None)
+                hint = (f"; {inside} is the run folder it lies in" if inside is not None
+                        else "")  # fmt: skip
+                raise config_lib.ConfigError(
+                    f"{where}: neither a training run's --workdir (no checkpoints/ or "
+                    f"config.json) nor a bin/convert-weights output (no {convert.VARIABLES_FILE})"
+                    f"{hint}"
+                )
             try:
                 variables, meta = convert.load_variables(path)
-            except convert.ConversionError as e:
+            except (convert.ConversionError, FileNotFoundError) as e:
                 raise config_lib.ConfigError(f"{where}: {e}") from None
             _check_conversion_settings(path, meta, task.modules[name], name)
             _check_converted_values(variables, where)
