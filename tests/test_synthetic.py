@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -17,6 +18,7 @@ from scipy.spatial.distance import cdist
 
 from transpose_jax.data import bop, meshes, render, synthetic
 from transpose_jax.data import scene as scene_lib
+from transpose_jax.data.models import diameter
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PARAMS = dict(preset="fruit", num_images=6, seed=3, image_size=(96, 128), objects_per_image=(2, 5))
@@ -226,7 +228,7 @@ def test_declared_symmetries_hold_for_geometry_and_texture():
     for name in sorted(declared):
         m = models[name]
         rotations = [*m.discrete] + [r for a in m.continuous_axes for r in _turns_about(a, count=5)]
-        d = meshes.diameter(m.mesh.vertices)
+        d = diameter(m.mesh.vertices)
         deviation = meshes.symmetry_deviation(m.mesh, rotations, samples=30_000)
         assert deviation < meshes.SYMMETRY_TOLERANCE * d, (name, deviation / d)
         points, _ = trimesh.sample.sample_surface(m.mesh, 2000, seed=1)
@@ -793,6 +795,52 @@ def test_a_partial_folder_is_removed_only_when_this_generator_left_it(tmp_path, 
     (root / synthetic.MANIFEST).write_text('{"generator": ')
     with pytest.raises(ValueError, match=r"corrupt synthetic-dataset manifest .*Delete .*ds and"):
         synthetic.ensure(root, **params)
+
+
+def test_an_interrupted_replace_never_leaves_a_part_of_a_dataset_to_reuse(tmp_path, monkeypatch):
+    """--force deleted the old dataset in place: a Ctrl-C during that rmtree left a part of it
+    (its manifest among what remained) that the next run reused as complete. The old one is
+    moved aside first now; whatever the interrupt, the next run finds a whole dataset or none,
+    and a dataset missing a split is refused, not reused."""
+    params = dict(num_images=3, image_size=(16, 16), objects_per_image=(1, 1), progress=False)
+    root = synthetic.generate(tmp_path / "ds", **params, seed=1)
+    rename = pathlib.Path.rename
+
+    def cut_after_moving_aside(self, target):  # the interrupt between the two renames
+        if self.name == "ds.partial":
+            raise KeyboardInterrupt
+        return rename(self, target)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(pathlib.Path, "rename", cut_after_moving_aside)
+        with pytest.raises(KeyboardInterrupt):
+            synthetic.ensure(root, **params, seed=2, replace=True)
+    assert not root.exists() and (tmp_path / "ds.replaced" / synthetic.MANIFEST).is_file()
+    synthetic.ensure(root, **params, seed=2)  # renders it again, the old one deleted
+    assert json.loads((root / synthetic.MANIFEST).read_text())["params"]["seed"] == 2
+    assert not (tmp_path / "ds.replaced").exists() and not (tmp_path / "ds.partial").exists()
+    (root / synthetic._PARTIAL_MARK).write_text("")  # cut just after the move into place
+    assert synthetic.ensure(root, **params, seed=2) == root
+    assert not (root / synthetic._PARTIAL_MARK).exists()
+    shutil.rmtree(root / "test")
+    with pytest.raises(FileExistsError, match=r"ds: a synthetic dataset without its test "):
+        synthetic.ensure(root, **params, seed=2)
+    synthetic.ensure(root, **params, seed=2, replace=True)
+    assert (root / "test").is_dir()
+
+
+def test_depths_past_the_png_range_are_written_in_coarser_units(tmp_path):
+    """The depth PNG's 0.1 mm units end at 6.55 m: a table 7-8 m away (a large distance, or
+    large models at their default one) was written as 0, no depth, without a word. Such images
+    take the finest unit that holds them, BOP's per-image depth_scale."""
+    assert synthetic.fitting_depth_scale(6.5) == 0.1 and synthetic.fitting_depth_scale(7.0) == 1.0
+    assert synthetic.fitting_depth_scale(70.0) == 10.0
+    far = dict(num_images=3, image_size=(16, 16), objects_per_image=(1, 1), distance=(7.0, 8.0))
+    root = synthetic.generate(tmp_path / "far", **far, progress=False)
+    record = bop.BOPDataset(root, "train")[0]
+    assert (record["depth"] > 0).all() and 7.0 < record["depth"].max() < 12.0  # no holes
+    camera = json.loads((root / "train" / "000000" / "scene_camera.json").read_text())["0"]
+    assert camera["depth_scale"] == 1.0
 
 
 def test_a_camera_of_ones_own_renders_its_images(tmp_path):

@@ -346,6 +346,54 @@ def test_models_folder_errors_are_dataset_errors(tmp_path):
     (tmp_path / "empty" / "models_info.json").write_text("{}")
     with pytest.raises(DatasetError, match="lists no object"):
         user_models.load_models(tmp_path / "empty")
+    # through the generator: named, not "--objects: ... got (1, 0)" from the default count
+    with pytest.raises(ValueError, match=r"models: .*empty.*models_info\.json: lists no object"):
+        synthetic.generate(tmp_path / "out", models=tmp_path / "empty", **SMALL)
+
+
+def test_broken_user_models_are_named_not_rendered(models_dir, tmp_path):
+    """NaN texture coordinates or colours rendered black objects behind a numpy warning; a face
+    naming a vertex past the end was a bare IndexError; a flat model crashed in Qhull; a
+    distance nearer than a model is wide, a RuntimeError naming no parameter."""
+    out = tmp_path / "out"
+    broken = tmp_path / "broken"
+    shutil.copytree(models_dir, broken)
+    ply = broken / "obj_000003.ply"
+    box = trimesh.load(ply, process=False)
+    header = ["ply", "format ascii 1.0", f"element vertex {len(box.vertices)}", "property float x",
+              "property float y", "property float z", "property float red",
+              "property float green", "property float blue", f"element face {len(box.faces)}",
+              "property list uchar int vertex_indices", "end_header"]  # fmt: skip
+
+    def write(colours, faces):  # an ASCII PLY of the box with float colours in [0, 1], or none
+        values = box.vertices if colours is None else np.hstack([box.vertices, colours])
+        rows = [" ".join(f"{x:g}" for x in row) for row in values]
+        head = [
+            h for h in header if colours is not None or not h.endswith(("red", "green", "blue"))
+        ]
+        ply.write_text("\n".join([*head, *rows, *(f"3 {a} {b} {c}" for a, b, c in faces)]))
+
+    grey = np.full((len(box.vertices), 3), 0.5)
+    write(np.where(np.arange(len(grey))[:, None] == 2, np.nan, grey), box.faces)
+    with pytest.raises(ValueError, match=r"obj_000003\.ply: 1 of its vertex colours are NaN"):
+        synthetic.generate(out, models=broken, **SMALL)
+    write(None, np.where(np.arange(len(box.faces))[:, None] == 0, [0, 1, 99], box.faces))
+    with pytest.raises(ValueError, match=r"obj_000003\.ply: a face names vertex 99, but the "
+                                         r"model has 8 vertices \(0 to 7\)"):  # fmt: skip
+        synthetic.generate(out, models=broken, **SMALL)
+    plate = trimesh.Trimesh(
+        [[0, 0, 0], [60, 0, 0], [60, 40, 0], [0, 40, 0]], [[0, 1, 2], [0, 2, 3]]
+    )
+    ply.write_bytes(plate.export(file_type="ply", encoding="ascii"))
+    with pytest.raises(
+        ValueError,
+        match=r"poses: .*obj_000003\.ply: its convex hull has no volume \(a flat model\)",
+    ):
+        synthetic.generate(out, models=broken, **SMALL)
+    synthetic.generate(out, models=broken, poses="uniform", **SMALL)  # it renders, unrested
+    with pytest.raises(ValueError, match=r"distance: min 0\.05 m is not farther than can is "
+                                         r"across \(0\.086 m\)"):  # fmt: skip
+        synthetic.generate(tmp_path / "near", models=models_dir, distance=(0.05, 0.06), **SMALL)
 
 
 def test_the_fruit_presets_own_models_folder_renders_the_preset(tmp_path):

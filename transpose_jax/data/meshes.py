@@ -47,8 +47,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull, cKDTree
-from scipy.spatial.distance import cdist
+from scipy.spatial import cKDTree
+
+from transpose_jax.data.models import diameter
 
 if TYPE_CHECKING:
     from transpose_jax.data.user_models import MeshTexture
@@ -688,13 +689,6 @@ def _table_frame(normal: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- geometry checks
-def diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices [N, 3] (attained on the convex hull), same unit."""
-    vertices = np.asarray(vertices, np.float64)
-    hull = vertices[ConvexHull(vertices).vertices]
-    return float(max(cdist(hull[i : i + 1024], hull).max() for i in range(0, len(hull), 1024)))
-
-
 def symmetry_deviation(
     mesh: trimesh.Trimesh, rotations: Sequence[np.ndarray], *, samples: int = 100_000, seed: int = 0
 ) -> float:

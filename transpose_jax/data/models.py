@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial.distance import cdist
 
 from transpose_jax.data.io import DatasetError, PathLike
 
@@ -58,6 +59,12 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise DatasetError(f"{path}: model has no triangle faces")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        named = int(faces.max() if faces.max() >= len(vertices) else faces.min())
+        raise DatasetError(
+            f"{path}: a face names vertex {named}, but the model has {len(vertices)} vertices "
+            f"(0 to {len(vertices) - 1})"
+        )
     _check_finite(vertices, path, "model vertices")
     tri = vertices[faces]
     if not np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1).any():
@@ -131,10 +138,12 @@ def hull_points(points: np.ndarray) -> np.ndarray:
 
 
 def diameter(points: np.ndarray) -> float:
-    """Largest distance between two of ``points [N, 3]`` (exact, over the convex hull vertices)."""
-    points = hull_points(points)
-    d = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
-    return float(d.max()) if d.size else 0.0
+    """Largest distance between two of ``points [N, 3]`` (exact, over the convex hull vertices;
+    in blocks of 1,024 rows, so a hull of many vertices stays within memory), same unit."""
+    hull = hull_points(points)
+    if not len(hull):
+        return 0.0
+    return float(max(cdist(hull[i : i + 1024], hull).max() for i in range(0, len(hull), 1024)))
 
 
 def make_models(

@@ -20,8 +20,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull
 from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+from transpose_jax.data.models import hull_points
 
 
 def _corner_normals(mesh: trimesh.Trimesh, crease_degrees: float) -> np.ndarray:
@@ -66,7 +67,7 @@ class RayCaster:
         self._triangles = np.asarray(mesh.triangles, np.float64)
         self._face_normals = np.asarray(mesh.face_normals, np.float64)
         self._corner_normals = _corner_normals(mesh, crease_degrees)
-        self.hull_vertices = np.asarray(mesh.vertices)[ConvexHull(mesh.vertices).vertices]
+        self.hull_vertices = hull_points(mesh.vertices)  # all of a flat model's vertices
 
     def cast(self, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First hits of rays ``origin + s · directions`` (model frame, directions not normalised).

@@ -158,7 +158,11 @@ def sample_scene(
                 if (hull[:, 2] + t[2]).min() > 0.05:
                     break
         else:
-            raise RuntimeError(f"could not place {models[k].name} in front of the camera")
+            raise ValueError(
+                f"distance: could not place {models[k].name} ({2 * radius:.3g} m across) on a "
+                f"table {point[2]:.3g} m from the camera with all of it in front of the camera; "
+                "give a larger distance"
+            )
         spots.append((q, radius))
         look = meshes.InstanceLook.sample(rng)
         placed.append(

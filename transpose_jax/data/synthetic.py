@@ -11,7 +11,8 @@
     <out>/models/models_info.json         diameter (from the vertices), min_*, size_*, symmetries_*
     <out>/backgrounds/                    with ``backgrounds``: the table photos, copied
     <out>/{train,val,test}/000000/        scenes of up to `images_per_scene` images
-        scene_camera.json                 cam_K (row-major), depth_scale (depth PNG × 0.1 = mm)
+        scene_camera.json                 cam_K (row-major), depth_scale (depth PNG × it = mm:
+                                          0.1, coarser where an image sees past 6.55 m)
         scene_gt.json                     obj_id, cam_R_m2c (row-major), cam_t_m2c (mm)
         scene_gt_info.json                bbox_obj, bbox_visib (x, y, w, h), visib_fract,
                                           px_count_all, px_count_valid, px_count_visib
@@ -64,6 +65,7 @@ import tqdm
 from transpose_jax.data import backgrounds as table_photos
 from transpose_jax.data import bop, meshes, render, user_models
 from transpose_jax.data.io import DatasetError
+from transpose_jax.data.models import diameter
 from transpose_jax.data.scene import TEXTURES, sample_scene, shade
 
 log = logging.getLogger(__name__)
@@ -224,11 +226,24 @@ def _resting_poses(
     key = _resting_key(preset, models, digest)
     if key not in _RESTING:
         objects, _ = _preset_state(preset, "none", models, digest)
-        _RESTING[key] = tuple(
-            meshes.stable_poses(m.mesh if m.mesh.is_watertight else m.mesh.convex_hull)
-            for m in objects
-        )
+        _RESTING[key] = tuple(_rest(m) for m in objects)
     return _RESTING[key]
+
+
+def _rest(model: Any) -> tuple[np.ndarray, np.ndarray]:
+    """meshes.stable_poses of one preset or user model, an error naming its file where it has
+    none (a flat model: its hull has no volume)."""
+    with np.errstate(divide="ignore", invalid="ignore"):  # trimesh's normals of a flat hull
+        solid = model.mesh if model.mesh.is_watertight else model.mesh.convex_hull
+    try:
+        if not abs(float(solid.volume)) > 0.0:  # flat: no centre of mass to rest by
+            raise ValueError("its convex hull has no volume (a flat model)")
+        return meshes.stable_poses(solid)
+    except ValueError as e:
+        raise ValueError(
+            f"poses: {model.source}: {e}; such a model cannot rest on the table by this rule: "
+            "poses='uniform' draws its rotations instead"
+        ) from None
 
 
 @functools.cache
@@ -297,7 +312,8 @@ def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
     depth = frame.depth
     if job.depth_noise > 0:
         depth = depth + rng.normal(0.0, 1.0, depth.shape) * job.depth_noise * depth**2
-    depth_units = np.round(depth * 1000.0 / DEPTH_SCALE)
+    depth_scale = fitting_depth_scale(float(depth.max(initial=0.0)))
+    depth_units = np.round(depth * 1000.0 / depth_scale)
     depth_png = np.where((depth_units > 0) & (depth_units < 65536), depth_units, 0).astype(
         np.uint16
     )
@@ -335,8 +351,20 @@ def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
                 "visib_fract": count_visib / count_all if count_all else 0.0,
             }
         )
-    camera = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": DEPTH_SCALE}
+    camera = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": depth_scale}
     return camera, gt, info
+
+
+def fitting_depth_scale(max_depth: float) -> float:
+    """The depth PNG's unit (mm per value, BOP's per-image ``depth_scale``) for an image whose
+    farthest depth is ``max_depth`` (m): :data:`DEPTH_SCALE` (0.1 mm, depths to 6.55 m) where
+    that holds it, else the finest of 1, 10, 100 mm that does, so that a far table (a large
+    ``distance``, large user models) is written, not cut to 0 (no depth) past the uint16's
+    65,535 units."""
+    for scale in (DEPTH_SCALE, 1.0, 10.0, 100.0):
+        if max_depth * 1000.0 / scale < 65535.0:
+            return scale
+    raise ValueError(f"distance: a depth of {max_depth:.4g} m does not fit a depth PNG")
 
 
 # ----------------------------------------------------------------------------- the dataset
@@ -481,6 +509,21 @@ def _integers(name: str, values: Any) -> tuple[int, ...]:
 def _partial(root: pathlib.Path) -> pathlib.Path:
     """``<out>.partial``, where :func:`generate` renders before renaming it ``<out>``."""
     return root.with_name(root.name + ".partial")
+
+
+def _replaced(root: pathlib.Path) -> pathlib.Path:
+    """``<out>.replaced``, where :func:`generate` moves the dataset it replaces before deleting
+    it."""
+    return root.with_name(root.name + ".replaced")
+
+
+def _remove_replaced(root: pathlib.Path) -> None:
+    """Delete ``<out>.replaced``, a dataset replaced by a run that was interrupted before it
+    had deleted it (the name is this generator's alone, like ``<out>.partial``)."""
+    old = _replaced(root)
+    if old.is_dir():
+        log.info("removing %s, the dataset replaced by a run interrupted before deleting it", old)
+        shutil.rmtree(old)
 
 
 def _read_manifest(root: pathlib.Path) -> dict | None:
@@ -649,10 +692,22 @@ def generate(
         raise ValueError(f"backgrounds: {e}") from None
     if params["distance"] is not None:
         distance = tuple(params["distance"])
+        default = (
+            "{:g} to {:g} m".format(*PRESET_DISTANCE[preset]) if folder is None else
+            "{:g} to {:g} × the models' median diameter".format(*MODELS_DISTANCE)
+        )  # fmt: skip
+        widest = max(objects, key=lambda m: diameter(m.mesh.vertices))
+        across = diameter(widest.mesh.vertices)
+        if distance[0] <= across:  # the table nearer than the object is wide: no room for it
+            raise ValueError(
+                f"distance: min {distance[0]:g} m is not farther than {widest.name} is across "
+                f"({across:.3g} m): an object on a table that near does not fit in front of the "
+                f"camera; give a min above {across:.3g} m (the default: {default})"
+            )
     elif folder is None:
         distance = PRESET_DISTANCE[preset]
     else:
-        size = float(np.median([meshes.diameter(m.mesh.vertices) for m in objects]))
+        size = float(np.median([diameter(m.mesh.vertices) for m in objects]))
         distance = (MODELS_DISTANCE[0] * size, MODELS_DISTANCE[1] * size)
     root = pathlib.Path(out_dir)
     if root.exists():
@@ -772,10 +827,16 @@ def generate(
         "depth_scale": DEPTH_SCALE,
     }
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    (tmp / _PARTIAL_MARK).unlink()
+    # Renames only, each atomic, so an interrupt leaves either dataset whole at <out>: the one
+    # replaced is moved aside before it is deleted (deleted in place, a cut-short rmtree left a
+    # part of it that the next run reused as complete).
+    old = _replaced(root)
     if root.exists():
-        shutil.rmtree(root)
+        _remove_replaced(root)
+        root.rename(old)
     tmp.rename(root)
+    (root / _PARTIAL_MARK).unlink()
+    _remove_replaced(root)
     log.info("wrote %s: %s images %s", root, label, sizes)
     return root
 
@@ -852,6 +913,21 @@ def ensure(out_dir: str | pathlib.Path, *, replace: bool = False, **params) -> p
         return generate(root, **params)
     if differences:
         raise DatasetMismatch(root, differences)
+    missing = [split for split in SPLITS if not (root / split).is_dir()]
+    missing += [f for f in ("camera.json", "classes.json", "models/models_info.json")
+                if not (root / f).is_file()]  # fmt: skip
+    if missing and replace:
+        log.warning("replacing the synthetic dataset %s (without its %s)", root, ", ".join(missing))
+        return generate(root, **params)
+    if missing:
+        raise FileExistsError(
+            f"{root}: a synthetic dataset without its {', '.join(missing)} (deleted since it "
+            "was made?); not reused: remove the folder, or --force (replace=True) to render it "
+            "again"
+        )
+    if (root / _PARTIAL_MARK).is_file():  # interrupted right after the move into place
+        (root / _PARTIAL_MARK).unlink()
+    _remove_replaced(root)
     log.info("reusing synthetic dataset %s", root)
     if (_partial(root) / _PARTIAL_MARK).is_file():
         log.warning("%s is left unfinished by an interrupted run beside the dataset; remove it",
@@ -874,9 +950,11 @@ def _read_png(path: pathlib.Path, flags: int) -> np.ndarray:
 
 
 def _preview_row(
-    scene_dir: pathlib.Path, im_id: str, gts: list, infos: list, classes: dict
-) -> np.ndarray:
-    """RGB | depth colour map | class-coloured visible masks of one image, at least 320 px wide."""
+    scene_dir: pathlib.Path, im_id: str, gts: list, infos: list, classes: dict,
+    depth_scale: float,
+) -> np.ndarray:  # fmt: skip
+    """RGB | depth colour map (its PNG's values × ``depth_scale`` = mm) | class-coloured visible
+    masks of one image, at least 320 px wide."""
     name = f"{int(im_id):06d}"
     rgb = _read_png(scene_dir / "rgb" / f"{name}.png", cv2.IMREAD_COLOR)
     depth = _read_png(scene_dir / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED)
@@ -892,7 +970,7 @@ def _preview_row(
     depth_vis = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     depth_vis[~valid] = 0
     depth_vis = big(depth_vis)
-    mm = f"{lo * DEPTH_SCALE:.0f}-{hi * DEPTH_SCALE:.0f} mm"
+    mm = f"{lo * depth_scale:.0f}-{hi * depth_scale:.0f} mm"
     cv2.putText(depth_vis, mm, (4, 14), font, 0.45, white, 1)
     gray = cv2.cvtColor(cv2.cvtColor(rgb, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
     overlay = big((gray * 0.4).astype(np.uint8))
@@ -944,8 +1022,10 @@ def preview(
     for scene_dir in sorted(p for p in (root / split).iterdir() if p.is_dir()):
         gts = json.loads((scene_dir / "scene_gt.json").read_text())
         infos = json.loads((scene_dir / "scene_gt_info.json").read_text())
+        cams = json.loads((scene_dir / "scene_camera.json").read_text())
         for im_id in sorted(gts, key=int)[: count - len(rows)]:
-            rows.append(_preview_row(scene_dir, im_id, gts[im_id], infos[im_id], classes))
+            scale = float(cams[im_id].get("depth_scale", DEPTH_SCALE))
+            rows.append(_preview_row(scene_dir, im_id, gts[im_id], infos[im_id], classes, scale))
     if not rows:
         raise ValueError(f"{root / split}: no images to preview")
     out_png = pathlib.Path(out_png)
@@ -961,7 +1041,7 @@ _FLAGS = {"objects_per_image": "--objects", "image_size": "--image-size",
           "num_images": "--num-images", "rgb_noise": "--rgb-noise",
           "depth_noise": "--depth-noise", "workers": "--workers", "seed": "--seed",
           "intrinsics": "--intrinsics", "preset": "--preset", "models": "--models",
-          "distance": "--distance", "cues": "--cues",
+          "distance": "--distance", "cues": "--cues", "poses": "--poses", "textures": "--textures",
           "backgrounds": "--backgrounds"}  # fmt: skip
 
 
@@ -1139,6 +1219,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"{e}; --force replaces it, or choose another --out")
     except (ValueError, FileExistsError) as e:  # a parameter out of range, --out not a dataset
         parser.error(_flag_names(str(e)))
+    except OSError as e:  # a file that cannot be read or a folder that cannot be written
+        parser.error(f"{e.filename or args.out}: {e.strerror or e}")
     if args.preview:
         if not any((root / args.preview_split).glob("*/scene_gt.json")):
             parser.error(f"--preview-split: {args.preview_split} of {root} holds no images")

@@ -132,6 +132,11 @@ def _texture(path: pathlib.Path, faces: np.ndarray, triangles: np.ndarray) -> Me
     uv = getattr(raw.get("visual"), "uv", None)
     vertex_colours, face_colours = raw.get("vertex_colors"), raw.get("face_colors")
     names, missing = texture_files(path), None
+    for what, values in (("texture coordinates", uv), ("vertex colours", vertex_colours),
+                         ("face colours", face_colours)):  # fmt: skip
+        if values is not None and not np.isfinite(np.asarray(values, np.float64)).all():
+            bad = int((~np.isfinite(np.asarray(values, np.float64))).any(-1).sum())
+            raise DatasetError(f"{path}: {bad} of its {what} are NaN or infinite")
     if names and uv is not None and len(uv) == count:
         image_path = path.parent / names[0]
         image = cv2.imread(str(image_path), cv2.IMREAD_COLOR) if image_path.is_file() else None
@@ -177,6 +182,8 @@ def model_files(models_dir: PathLike) -> list[pathlib.Path]:
     exist (relative to the PLY, which may be in a subfolder), in a fixed order."""
     models_dir = pathlib.Path(models_dir)
     info_path, info = bop.read_models_info(models_dir)
+    if not info:
+        raise DatasetError(f"{info_path}: lists no object")
     files = [info_path]
     if (models_dir / "classes.json").is_file():
         files.append(models_dir / "classes.json")
