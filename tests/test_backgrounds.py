@@ -87,6 +87,10 @@ def test_background_errors_name_the_folder_or_file(tmp_path):
     cv2.imwrite(str(deep / "camera.tif"), np.full((8, 8, 3), 40000, np.uint16))  # 16 bits
     (photo,) = backgrounds.load_photos(deep)
     assert photo.dtype == np.uint8 and (photo == 40000 >> 8).all()
+    # a 12-bit sensor's values, and 8-bit ones stored in 16 bits (>> 8 made those black)
+    cv2.imwrite(str(deep / "camera.tif"), np.full((8, 8, 3), 3000, np.uint16))
+    cv2.imwrite(str(deep / "scan.png"), np.full((8, 8, 3), 200, np.uint16))
+    assert [int(p[0, 0, 0]) for p in backgrounds.load_photos(deep)] == [3000 >> 4, 200]
     large = tmp_path / "large"
     large.mkdir()
     cv2.imwrite(str(large / "big.png"), np.zeros((1500, 3000, 3), np.uint8))

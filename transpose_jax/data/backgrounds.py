@@ -55,7 +55,8 @@ def digest(folder: PathLike) -> str:
 
 def load_photos(folder: PathLike) -> list[np.ndarray]:
     """The photos of ``folder`` as uint8 sRGB ``[h, w, 3]``, longer side at most MAX_SIDE (grey
-    ones repeated over the channels, alpha dropped, 16-bit ones scaled to 8 bits).
+    ones repeated over the channels, alpha dropped, 16-bit ones scaled to 8 bits from the bit
+    depth their values use).
 
     Raises:
       DatasetError: naming a photo that cannot be decoded (and the folder cases of
@@ -70,8 +71,9 @@ def load_photos(folder: PathLike) -> list[np.ndarray]:
             raise DatasetError(f"{path}: cannot decode the photo (OpenCV: {e.err})") from None
         if image is None:
             raise DatasetError(f"{path}: cannot decode the photo (corrupt or not an image)")
-        if image.dtype == np.uint16:  # a camera's 16-bit TIFF or PNG
-            image = (image >> 8).astype(np.uint8)
+        if image.dtype == np.uint16:  # a camera's 16-bit TIFF or PNG: its bits that are used
+            # (12 of a 12-bit sensor's, 8 of 8-bit values stored in 16), whose >> 8 was black
+            image = (image >> max(0, int(image.max()).bit_length() - 8)).astype(np.uint8)
         if image.ndim == 3 and image.shape[2] in (3, 4):  # cv2's BGR(A)
             image = image[..., [2, 1, 0, 3][: image.shape[2]]]
         image = as_rgb(image, what=str(path))
