@@ -37,7 +37,7 @@ from transpose_jax import geometry, losses, metrics
 from transpose_jax.data.bop import BOPDataset
 from transpose_jax.data.io import DatasetError
 from transpose_jax.data.pipeline import model_arrays
-from transpose_jax.evaluate import strict_json
+from transpose_jax.eval_outputs import strict_json
 
 LOSSES = ("shape_match", "matrix")
 NUM_POINTS = 200

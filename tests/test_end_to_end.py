@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from transpose_jax import config as config_lib
-from transpose_jax import evaluate, predict, train
+from transpose_jax import evaluate, metrics, predict, train
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
 
@@ -85,7 +85,7 @@ def test_evaluation_writes_tables_plots_and_results(run, caplog):
         for metric in evaluate.INTERVAL_METRICS:
             low, high = saved[key]["class_mean_interval"][metric]
             assert 0.0 <= low <= high <= 100.0
-    assert set(saved["depth"]) == set(evaluate.DEPTH_METRICS)
+    assert set(saved["depth"]) == set(metrics.DEPTH_METRICS)
     assert saved["counts"]["images"] == 4 and saved["counts"]["objects"] > 0
     assert saved["counts"]["depth_images"] == 4
     # ADD / ADD-S over the BOP reader's 2,048 surface points, not the losses' data.num_points=64
@@ -191,7 +191,7 @@ def test_a_run_of_one_network_evaluates(run, tmp_path, stage):
     else:
         assert set(results) == {"depth", "counts", "checkpoint"}
         assert results["counts"]["depth_images"] == 2
-        assert set(results["depth"]) == set(evaluate.DEPTH_METRICS)
+        assert set(results["depth"]) == set(metrics.DEPTH_METRICS)
         assert "Table I:" in tables and "Table II" not in tables
         assert (out / "table_depth.csv").is_file() and (out / "depth.png").is_file()
         assert not (out / "bop_results.csv").exists() and not (out / "overlays.png").exists()

@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from transpose_jax import evaluate, metrics, run_files
+from transpose_jax import eval_outputs, evaluate, metrics, run_files
 from transpose_jax.config import ConfigError, load_config
 from transpose_jax.data import pipeline, resize
 from transpose_jax.data.ycbv import YCBVideo
@@ -164,7 +164,7 @@ def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_pat
     class Reader:
         obj_ids = None
 
-    evaluate._write_all(tmp_path / "bop", results, rows, models, [], Reader())
+    eval_outputs.write_all(tmp_path / "bop", results, rows, models, [], Reader())
     (tmp_path / "ycbv").mkdir()
     out = tmp_path / "bop"
 
@@ -182,7 +182,7 @@ def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_pat
         bop_model_frame = False  # as YCBVideo: poses in points.xyz's frame, not BOP's
 
     assert YCBVideo.bop_model_frame is False
-    evaluate._write_all(tmp_path / "ycbv", results, rows, models, [], OriginalLayout())
+    eval_outputs.write_all(tmp_path / "ycbv", results, rows, models, [], OriginalLayout())
     assert (tmp_path / "ycbv" / "results.json").is_file()
     assert not (tmp_path / "ycbv" / "bop_results.csv").exists()
     # written again over an earlier evaluation: its outputs this one does not write are
@@ -192,7 +192,7 @@ def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_pat
     (out / "my_scores.txt").write_text("the BOP toolkit's")
     (out / "checkpoints").mkdir()  # --out a run folder: nothing of it is touched
     models["names"] = ["apple/red", "b"]  # a class name with a path separator
-    evaluate._write_all(out, results, rows, models, [], Reader())
+    eval_outputs.write_all(out, results, rows, models, [], Reader())
     assert not (out / "table_depth.csv").exists() and not (out / "traces" / "gone.png").exists()
     assert [p.name for p in (out / "traces").iterdir()] == ["apple_red.png"]
     assert (out / "my_scores.txt").read_text() == "the BOP toolkit's"
@@ -200,8 +200,8 @@ def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_pat
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]  # whole files only
     # a file is refused before the evaluation runs
     with pytest.raises(ConfigError, match=r"--out .*my_scores\.txt: a file, not a folder"):
-        evaluate._check_out_dir(out / "my_scores.txt", "--out")
-    evaluate._check_out_dir(out, "--out")
+        eval_outputs.check_out_dir(out / "my_scores.txt", "--out")
+    eval_outputs.check_out_dir(out, "--out")
 
 
 @pytest.fixture(scope="module")
@@ -328,7 +328,7 @@ def test_rotation_spread_tells_a_half_turn_from_chance():
     assert (b["rot_below_30deg"], b["rot_above_150deg"]) == (0, 0)
     assert summary["pooled"]["rot_above_150deg"] == pytest.approx(200 / 6)
     results = {"refined": summary, "unrefined": summary}
-    headers, body = evaluate.error_table(results)
+    headers, body = eval_outputs.error_table(results)
     assert [row[0] for row in body] == ["a", "b", "all objects (pooled)"]
     assert body[0][headers.index("> 150° (%)")] == 50
     # A class with every object missed has no rotation figures: a dash in the table, not nan.
@@ -336,7 +336,7 @@ def test_rotation_spread_tells_a_half_turn_from_chance():
         evaluate.pose_errors(R, t, R_pred, t, labels, labels == 0, points), labels, models
     )
     assert np.isnan(missed["classes"]["b"]["median_rot_deg"])
-    text = evaluate._table(*evaluate.error_table({"refined": missed, "unrefined": missed}))
+    text = eval_outputs._table(*eval_outputs.error_table({"refined": missed, "unrefined": missed}))
     assert "nan" not in text and "| b | – | – |" in text
 
 
@@ -353,7 +353,7 @@ def test_a_subset_of_the_images_writes_the_readers_bop_object_ids(tmp_path):
         score=np.array([0.9]), R=np.eye(3)[None], t=np.array([[0.1, 0.0, 0.5]]),
         time=np.array([0.02]),
     )  # fmt: skip
-    line = evaluate._bop_csv(rows, evaluate._Subset(Reader(), 2)).splitlines()[1].split(",")
+    line = eval_outputs._bop_csv(rows, evaluate._Subset(Reader(), 2)).splitlines()[1].split(",")
     assert line[:3] == ["2", "48", "8"] and line[5] == "100.000 0.000 500.000"
 
 
@@ -494,10 +494,10 @@ def test_counts_name_what_the_tables_leave_out(tmp_path, monkeypatch, caplog):
     evaluate.evaluate(raw, tmp_path / "run", split="test", step=7)
     saved = json.loads((tmp_path / "run" / "eval_test_step7_raw" / "results.json").read_text())
     assert saved["checkpoint"] == {"step": 7, "parameters": "own"}
-    depth_only = dict(depth={k: 0.1 for k in evaluate.DEPTH_METRICS},
+    depth_only = dict(depth={k: 0.1 for k in metrics.DEPTH_METRICS},
                       counts=dict(images=2, frames_per_second=3.0),
                       checkpoint=saved["checkpoint"])  # fmt: skip
-    assert evaluate.format_tables(depth_only).endswith(
+    assert eval_outputs.format_tables(depth_only).endswith(
         "Checkpoint step 7, parameters: the step's own"
     )
     counts = results["counts"]
@@ -599,7 +599,7 @@ def test_bop_results_write_R_row_major_and_t_in_millimetres(tmp_path):
     rows = dict(hit=np.array([True]), id=np.array(["000002/000048"]), label=np.array([0]),
                 score=np.array([0.9]), R=R[None], t=np.array([[0.1, 0.0, 0.5]]),
                 time=np.array([0.02]))  # fmt: skip
-    line = evaluate._bop_csv(rows, object()).splitlines()[1].split(",")
+    line = eval_outputs._bop_csv(rows, object()).splitlines()[1].split(",")
     assert line[:3] == ["2", "48", "1"]
     np.testing.assert_allclose(np.array(line[4].split(), float).reshape(3, 3), R, atol=1e-6)
     np.testing.assert_allclose(np.array(line[5].split(), float), [100.0, 0.0, 500.0])

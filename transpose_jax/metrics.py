@@ -341,6 +341,29 @@ def _host_errors(errors: ArrayLike, name: str) -> np.ndarray:
     return e
 
 
+#: Rotation-error shares :func:`rotation_spread` reports (percent of the detected objects): near
+#: (below 15° and 30°) and turned over (above 150°, a half turn the image did not resolve).
+ROTATION_SHARES = {
+    "rot_below_15deg": (0, 15),
+    "rot_below_30deg": (0, 30),
+    "rot_above_150deg": (150, 180),
+}
+
+
+def rotation_spread(rot_deg: ArrayLike) -> dict[str, float]:
+    """The median rotation error (degrees) and the :data:`ROTATION_SHARES` of the detected objects
+    (misses, whose error is ``inf``, left out; NaN when none is detected): a mean error of 90° is
+    a chance-level rotation or, with half of them near 0° and half near 180°, a half-turn
+    ambiguity, which the mean alone does not tell apart."""
+    x = np.asarray(rot_deg, np.float64).reshape(-1)
+    x = x[np.isfinite(x)]
+    out = {"median_rot_deg": float(np.median(x)) if x.size else float("nan")}
+    for name, (low, high) in ROTATION_SHARES.items():
+        share = ((x >= low) & (x <= high)).mean() * 100 if x.size else float("nan")
+        out[name] = float(share)
+    return out
+
+
 def accuracy_below(errors: ArrayLike, threshold: ArrayLike) -> float:
     """Percentage of ``errors [N]`` (m) strictly below ``threshold`` (m, scalar or ``[N]``), e.g.
     ``0.1 · d``.
@@ -466,6 +489,10 @@ def _crop_mask(shape: tuple[int, int], crop: str) -> np.ndarray:
     m = np.zeros((h, w), dtype=bool)
     m[rows, cols] = True
     return m
+
+
+#: The depth errors :func:`depth_errors` returns, in the order of the paper's Table I.
+DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
 def depth_errors(
