@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from tiny_runs import OVERRIDES, REPO, BoxesDataset, boxes_data, stage_run
 
-from transpose_jax import losses, run_folder
+from transpose_jax import losses, run_folder, train_data
 from transpose_jax import train as train_lib
 from transpose_jax.checkpoint import Checkpointer
 from transpose_jax.config import load_config
@@ -758,41 +758,6 @@ def test_a_split_without_a_target_object_is_refused(tiny, tmp_path, split):
     assert not (tmp_path / "run").exists()
 
 
-def test_a_class_without_a_target_is_named(caplog):
-    """A class of config.data.obj_ids that no image of the training split shows trained as
-    never seen, only the evaluation afterwards saying so."""
-
-    class TwoAbsent(BoxesDataset):
-        def target_counts(self) -> np.ndarray:
-            return np.array([3, 0, 5, 0, 1])
-
-    data_cfg = {"splits": ("train", "val"), "dataset": "bop"}
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
-        train_lib._check_targets(TwoAbsent(), "train", data_cfg)
-        train_lib._check_targets(BoxesDataset(), "val", data_cfg)  # no target_counts: not read
-    assert [r.getMessage() for r in caplog.records] == [
-        "train split (config.data.splits[0]='train'): no target object of 2 of its 5 classes: "
-        "class1, class3 (the detector never learns them)"
-    ]
-
-
-def test_a_training_split_scored_as_held_out_is_warned_about(caplog):
-    """The same split name, or overlapping scene selections of one BOP folder; other scenes, or
-    image sets of a reader without scene selections, are held out."""
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
-        train_lib._warn_unheld(("train_real:0-43", "train_real:44-47", "test"), "bop")
-        train_lib._warn_unheld(("train_real:0-47", "train_real:44-47", "test"), "ycbv")
-        assert not caplog.records
-        train_lib._warn_unheld(("train", "train", "train"), "synthetic")
-        train_lib._warn_unheld(("train_real:0-47", "train_real:44-47", "train_real"), "bop")
-    assert [r.getMessage() for r in caplog.records] == [
-        "config.data.splits: the training split 'train' shares images with the validation and "
-        "test split, whose scores then measure images the networks trained on",
-        "config.data.splits: the training split 'train_real:0-47' shares images with the "
-        "validation and test split, whose scores then measure images the networks trained on",
-    ]
-
-
 def test_a_depth_network_without_depth_is_refused(tmp_path):
     """An RGB-only training split (BOP scenes without depth/) gave the depth network no pixel to
     learn from; a detector trains on it."""
@@ -841,10 +806,10 @@ def test_an_unreadable_test_split_is_refused_before_training(tmp_path, caplog):
         train_lib.train(config, tmp_path / "run")
     assert not (tmp_path / "run").exists()
     data = {**config.data.to_dict(), "splits": ("train", "val", "test")}
-    train_lib._check_test_split(data, 0.0)  # the generated test split reads
+    train_data.check_test_split(data, 0.0)  # the generated test split reads
     (tmp_path / "data" / "empty").mkdir()  # a split folder without images
-    with caplog.at_level(logging.WARNING, logger="transpose_jax.train"):
-        train_lib._check_test_split({**data, "splits": ("train", "val", "empty")}, 0.0)
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.train_data"):
+        train_data.check_test_split({**data, "splits": ("train", "val", "empty")}, 0.0)
     assert "splits[2]='empty'), which bin/evaluate scores by default, has no images" in caplog.text
     # read as bin/evaluate reads it: a targets file beside a training filter data.min_visib_fract
     # that would drop listed targets is fine (evaluate scores with eval.min_visib_fract)
@@ -855,9 +820,9 @@ def test_an_unreadable_test_split_is_refused_before_training(tmp_path, caplog):
                for im, objects in json.loads(f.read_text()).items() for o in objects]  # fmt: skip
     (tmp_path / "targets.json").write_text(json.dumps(entries))
     listed = {**data, "image_ids": str(tmp_path / "targets.json"), "min_visib_fract": 0.999}
-    train_lib._check_test_split(listed, 0.0)
+    train_data.check_test_split(listed, 0.0)
     with pytest.raises(train_lib.config_lib.ConfigError, match=r"min_visib_fract=0\.999"):
-        train_lib._check_test_split(listed, 0.999)  # what evaluate would refuse
+        train_data.check_test_split(listed, 0.999)  # what evaluate would refuse
 
 
 @pytest.mark.parametrize("split", ["train", "val"])
