@@ -316,7 +316,7 @@ def test_in_plane_rotation_reads_the_training_masks_and_keeps_the_labels(run):
 def test_a_hidden_object_is_scored_as_the_ycbv_toolbox_scores_it(run, tmp_path):
     """An annotated test object without a visible pixel is no target, yet the YCB-Video toolbox
     scores it against its class's detection (a miss when there is none): the evaluation counts
-    the same objects as before it was hidden, and says how many were hidden."""
+    every annotated object, as many as before one was hidden, and says how many were hidden."""
     import shutil
 
     from transpose_jax.data import pipeline
@@ -336,8 +336,9 @@ def test_a_hidden_object_is_scored_as_the_ycbv_toolbox_scores_it(run, tmp_path):
     visible = sum(len(test[i]["labels"]) for i in range(len(test)))
     hidden = sum(len(test[i]["hidden"]["labels"]) for i in range(len(test)))
     assert hidden >= 1
+    plain = pipeline.build_dataset(config.data.to_dict(), "test")
+    records = [plain[i] for i in range(len(plain))]
+    annotated = sum(len(r["labels"]) + len(r["hidden"]["labels"]) for r in records)
     results = evaluate.evaluate(c, workdir, split="test", out_dir=tmp_path / "eval")
     assert results["counts"]["hidden_objects"] == hidden
-    assert results["counts"]["objects"] == visible + hidden
-    before = evaluate.evaluate(config, workdir, split="test", out_dir=tmp_path / "plain")
-    assert before["counts"]["objects"] == results["counts"]["objects"]
+    assert results["counts"]["objects"] == visible + hidden == annotated

@@ -1062,11 +1062,11 @@ def test_each_micro_batch_draws_its_own_dropout_key(monkeypatch, k):
 
     monkeypatch.setattr(train_lib, "forward_losses", forward_losses)
     tx = optax.sgd(1.0)
+    params = {"w": jnp.zeros(3)}
     task = train_lib.Task(modules={}, tx=tx, labels={"w": "default"},
                           schedule=optax.constant_schedule(1.0), matcher={}, loss={},
                           depth_loss={}, image_size=(1, 1), seed=0, refine_window=1,
-                          accumulate=k)  # fmt: skip
-    params = {"w": jnp.zeros(3)}
+                          abstract_variables=(params, {}), accumulate=k)  # fmt: skip
     raw = jax.random.key_data(jax.random.key(7))
     state = train_lib.TrainState(params=params, batch_stats={}, opt_state=tx.init(params),
                                  step=jnp.int32(5), rng=raw)  # fmt: skip

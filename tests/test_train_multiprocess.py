@@ -122,7 +122,9 @@ def test_an_unreadable_image_on_one_process_stops_both_at_once(tmp_path):
     """One process meets a corrupt image in its shard of a batch and exits at once (status 2,
     naming the file); the other, blocked in that step's collectives, then fails and exits (1).
     Before, the first waited at JAX's at-exit shutdown barrier for the other, and the other in
-    its collectives for it, for 5 minutes: the communicate timeout of 150 s fails that."""
+    its collectives for it, for 5 minutes: the communicate timeout of 150 s fails that. The
+    depth network alone trains: the data path is the same, and its step compiles in a third of
+    the time of both networks' (75 s of the suite's wall time became 35 s)."""
     from transpose_jax.config import load_config
     from transpose_jax.data.pipeline import build_dataset
 
@@ -132,7 +134,7 @@ def test_an_unreadable_image_on_one_process_stops_both_at_once(tmp_path):
     images = sorted((data_root / "train").glob("*/rgb/*.png"))
     bad = images[len(images) // 2]  # read in the first epoch, not in the first batch
     bad.write_bytes(b"not a png")
-    procs = _start(workdir, data_root, "--config.train.steps=400")
+    procs = _start(workdir, data_root, "--config.train.steps=400", "--config.train.stage=depth")
     logs = [""] * 2
     try:
         logs = [proc.communicate(timeout=150)[1] for proc in procs]

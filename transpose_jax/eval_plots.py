@@ -128,21 +128,25 @@ def pose_traces(
         x = np.arange(idx.size)
         for j, comp in enumerate("xyz"):
             ax = axes[0, j]
-            ax.plot(x, rows["t_gt"][idx, j], "o-", label="ground truth")
-            ax.plot(x, rows["t"][idx, j], "s--", label="refined t")
-            ax.plot(x, rows["t2"][idx, j], "^:", label="t2", alpha=0.6)
+            ax.plot(x, rows["t_gt"][idx, j], "o-")
+            ax.plot(x, rows["t"][idx, j], "s--")
+            ax.plot(x, rows["t2"][idx, j], "^:", alpha=0.6)
             ax.set(title=f"t{comp} (m)", xlabel="frame")
         axes[0, 3].axis("off")
-        axes[0, 0].legend(fontsize=7)
         for j, comp in enumerate(("x", "y", "z", "w")):
             k = (j + 1) % 4  # quaternions are (w, x, y, z)
             ax = axes[1, j]
-            ax.plot(x, q_gt[:, k], "o-", label="ground truth")
-            ax.plot(x, q_pr[:, k], "s--", label="prediction")
+            ax.plot(x, q_gt[:, k], "o-")
+            ax.plot(x, q_pr[:, k], "s--")
             ax.set(title=f"q{comp}", xlabel="frame", ylim=(-1.05, 1.05))
-        axes[1, 0].legend(fontsize=7)
+        # one legend in the empty panel, over no data (and no search for a free corner); the
+        # rows share their styles
+        entries = ("ground truth", "prediction: refined t, q", "regressed t2")
+        axes[0, 3].legend(axes[0, 0].get_lines(), entries, loc="center")
         fig.suptitle(f"{names[c]}: {idx.size} sampled objects")
-        fig.tight_layout()
+        # fixed margins: tight_layout measured every label of the 8 axes, 40 % of the figure's
+        # time (one figure per class, 21 for YCB-Video)
+        fig.subplots_adjust(left=0.05, right=0.99, bottom=0.09, top=0.89, wspace=0.28, hspace=0.45)
         # a class name is the user's ("apple/red", "..."): one file name of safe characters
         safe = re.sub(r"[^\w.-]+", "_", names[c]).strip(".") or f"class_{c}"
         if (folder / f"{safe}.png") in out:  # "apple/red" and "apple_red": both kept

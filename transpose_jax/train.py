@@ -149,6 +149,9 @@ class Task:
     image_size: tuple[int, int]
     seed: int
     refine_window: int
+    #: ``(params, batch_stats)`` of the fresh networks as ``jax.ShapeDtypeStruct`` trees, traced
+    #: once here: restoring a checkpoint (:func:`abstract_state`) then traces no network again.
+    abstract_variables: tuple[Any, Any]
     #: ``config.eval.score_threshold``: validation's detections below it are misses, as in
     #: ``bin/evaluate``.
     score_threshold: float = 0.0
@@ -258,11 +261,11 @@ def build_task(
     modules = dict(modules) if modules is not None else build_modules(config)
     image_size = tuple(int(s) for s in config.data.image_size)
     seed = int(config.train.seed)
-    abstract_params, _ = jax.eval_shape(
+    abstract_variables = jax.eval_shape(
         lambda: _init_variables(modules, image_size, jax.random.key(seed, impl="rbg"))
     )
     tx, labels, schedule = optim.make_optimizer(
-        config.optimizer.to_dict(), abstract_params, int(config.train.steps)
+        config.optimizer.to_dict(), abstract_variables[0], int(config.train.steps)
     )
     return Task(
         modules=modules,
@@ -275,6 +278,7 @@ def build_task(
         image_size=image_size,
         seed=seed,
         refine_window=int(config.refine.window),
+        abstract_variables=abstract_variables,
         score_threshold=float(config.eval.score_threshold),
         terms=terms,
         accumulate=int(config.train.accumulate),
@@ -290,7 +294,11 @@ def _fresh_state(task: Task) -> TrainState:
     # Initialisers draw from an "rbg" key: XLA's RngBitGenerator compiles several times faster
     # on CPU than threefry over the hundreds of parameter tensors (deterministic per platform).
     init_key = jax.random.key(task.seed, impl="rbg")
-    params, batch_stats = _init_variables(task.modules, task.image_size, init_key)
+    return _state_of(task, *_init_variables(task.modules, task.image_size, init_key))
+
+
+def _state_of(task: Task, params: Any, batch_stats: Any) -> TrainState:
+    """Step 0 of ``params`` and ``batch_stats``: the optimiser's initial state, the run's key."""
     return TrainState(
         params=params,
         batch_stats=batch_stats,
@@ -310,11 +318,13 @@ def init_state(task: Task, mesh: Mesh) -> TrainState:
 
 
 def abstract_state(task: Task, mesh: Mesh) -> TrainState:
-    """Shapes, dtypes and (replicated) shardings of :func:`init_state`, for restoring."""
+    """Shapes, dtypes and (replicated) shardings of :func:`init_state`, for restoring; of the
+    task's traced variables, so only the optimiser's init is traced (the paper's networks took
+    3.2 s to trace again on the 2-core CPU)."""
     sharding = NamedSharding(mesh, P())
     return jax.tree.map(
         lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding),
-        jax.eval_shape(lambda: _fresh_state(task)),
+        jax.eval_shape(lambda v: _state_of(task, *v), task.abstract_variables),
     )
 
 
