@@ -220,12 +220,13 @@ def test_bin_script_documents_every_flag():
 
 
 def _cli_error(capsys, *argv) -> str:
-    """Run ``convert.main``; it must exit 2 with one ``convert-weights: error:`` line (stderr)."""
+    """Run ``convert.main``: exit 2 with one ``bin/convert-weights: error:`` line on stderr."""
     with pytest.raises(SystemExit) as info:
         convert.main([str(a) for a in argv])
     assert info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("convert-weights: error: ") and "Traceback" not in "".join(err), err
+    assert err[-1].startswith("bin/convert-weights: error: "), err
+    assert "Traceback" not in "".join(err), err
     return err[-1]
 
 
@@ -242,7 +243,7 @@ def test_cli_reports_bad_checkpoints_in_one_line(tmp_path, capsys):
     short = {k: v for k, v in state.items() if k != "layer2.0.bn1.running_var"}
     torch.save(short, tmp_path / "short.pth")
     line = _cli_error(capsys, tmp_path / "short.pth", out)
-    assert line.startswith(f"convert-weights: error: {tmp_path / 'short.pth'}: ")
+    assert line.startswith(f"bin/convert-weights: error: {tmp_path / 'short.pth'}: ")
     assert "missing 1 key(s): 'layer2.0.bn1.running_var'" in line
     nan = dict(state)
     nan["layer1.0.conv1.weight"] = nan["layer1.0.conv1.weight"].clone()

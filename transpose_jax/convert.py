@@ -495,7 +495,7 @@ def _seed(text: str) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The ``bin/convert-weights`` command line."""
     p = argparse.ArgumentParser(
-        prog="convert-weights",
+        prog="bin/convert-weights",
         description=(
             "Convert a torchvision ResNet state dict or an official DETR checkpoint (.pth) into "
             f"Flax variables: OUTPUT/{VARIABLES_FILE} (flax msgpack of params + batch_stats) and "

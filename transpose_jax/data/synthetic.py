@@ -1059,7 +1059,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       0 (the process exit status).
     """
     parser = argparse.ArgumentParser(
-        prog="make-dataset",
+        prog="bin/make-dataset",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description=(
             "Render a synthetic BOP dataset (train/val/test) of the TransPose fruit classes or the "
@@ -1073,7 +1073,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--preset",
         choices=meshes.PRESETS,
-        help="object set: fruit (5 classes; the default) or ycbv (21 classes)",
+        help="object set: fruit (5 classes) or ycbv (21 classes); neither this nor --models: fruit",
     )
     parser.add_argument(
         "--models",
