@@ -620,6 +620,27 @@ def test_a_pose_behind_the_camera_is_refused(broken, ds, pose):
     assert len(original["labels"]) == 2  # both objects read as they were written
 
 
+def test_a_transposed_rotation_is_refused(broken, ds):
+    """The cracker box's cam_R_m2c written transposed (column by column) is still a rotation and
+    its image's extent still holds bbox_visib and matches bbox_obj to the boxes' slack, but part
+    of its mask falls outside that image: one error naming the mask, the file and the entry."""
+
+    def transposed(d: dict) -> None:
+        R = np.reshape(d["0"][1]["cam_R_m2c"], (3, 3))
+        d["0"][1]["cam_R_m2c"] = R.T.ravel().tolist()
+
+    _edit(_scene(broken, "gt"), transposed)
+    with pytest.raises(
+        DatasetError,
+        match=r"000001/mask_visib/000000_000001\.png: \d+% of the mask_visib PNG's pixels lie "
+        r"over \d+ px outside the model's image at its pose \(.*000001/scene_gt\.json image 0, "
+        r"gt 1 fields 'cam_R_m2c', 'cam_t_m2c' .*cam_R_m2c written transposed",
+    ):
+        BOPDataset(broken, "test")[0]
+    light = BOPDataset(broken, "test", masks=False)[0]  # without masks: not seen
+    np.testing.assert_allclose(light["R"][1], ds[0]["R"][1].T)
+
+
 @pytest.mark.parametrize(
     "R, match",
     [

@@ -384,6 +384,33 @@ def test_object_benchmark_parent_folder_is_named(obj_root, shared_data, tmp_path
         KITTIDepth(tmp_path)
 
 
+def test_an_inverted_velodyne_transform_is_refused(obj_root, tmp_path):
+    """Tr_velo_to_cam written as the camera-to-Velodyne transform is a rotation as well, so it
+    read and projected the points beside the car into the image; refused now, naming the file,
+    the field and where the Velodyne's axes went."""
+    for d in ("image_2", "velodyne"):
+        (tmp_path / d).symlink_to(obj_root / d)
+    shutil.copytree(obj_root / "calib", tmp_path / "calib")
+    calib_file = tmp_path / "calib" / "000000.txt"
+    Tr = read_calib(calib_file)["Tr_velo_to_cam"].reshape(3, 4)
+    R, T = Tr[:, :3], Tr[:, 3]
+    inverse = np.concatenate([R.T, (-R.T @ T)[:, None]], 1)
+    lines = calib_file.read_text().splitlines()
+    lines = [
+        "Tr_velo_to_cam: " + " ".join(f"{v:.12e}" for v in inverse.ravel())
+        if line.startswith("Tr_velo_to_cam:") else line
+        for line in lines
+    ]  # fmt: skip
+    calib_file.write_text("\n".join(lines) + "\n")
+    ds = KITTIDepth(tmp_path)
+    assert (ds[1]["depth"] > 0).sum() > 15000  # the other frames' calibrations read as before
+    with pytest.raises(DatasetError, match=r"calib/000000\.txt: calibration field "
+                       r"'Tr_velo_to_cam' takes the Velodyne's forward axis \(x\) to camera "
+                       r"direction \[-?0\.0\d*, -1\.0, -?0\.0\d*\] .*a camera-to-Velodyne "
+                       r"transform \(invert it"):  # fmt: skip
+        ds[0]
+
+
 def test_pipeline_finds_the_split_list_beside_the_data_or_names_where_it_goes(raw_root):
     from transpose_jax.config import ConfigError
     from transpose_jax.data import pipeline

@@ -258,10 +258,15 @@ def test_keyframe_list(paths):
 @pytest.fixture
 def broken(tmp_path, paths) -> pathlib.Path:
     """A one-frame copy of the sample (tmp_path only) that tests break in place."""
+    return _copy_frame(tmp_path, paths, "0049")
+
+
+def _copy_frame(tmp_path: pathlib.Path, paths: dict, video: str) -> pathlib.Path:
+    """Frame 000001 of ``video`` and the models (linked) under ``tmp_path``."""
     src = paths["root"]
-    (tmp_path / "data" / "0049").mkdir(parents=True)
+    (tmp_path / "data" / video).mkdir(parents=True)
     for suffix in ("color.png", "depth.png", "label.png", "meta.mat"):
-        shutil.copy(src / "data" / "0049" / f"000001-{suffix}", tmp_path / "data" / "0049")
+        shutil.copy(src / "data" / video / f"000001-{suffix}", tmp_path / "data" / video)
     shutil.copy(paths["classes"], tmp_path / "classes.txt")
     for name in read_frame_list_classes(paths["classes"]):
         (tmp_path / "models" / name).mkdir(parents=True)
@@ -630,3 +635,23 @@ def test_default_frames_leave_out_odd_names(broken, caplog):
     with caplog.at_level("WARNING", logger="transpose_jax.data.ycbv"):
         assert YCBVideo(broken).frames == ["0049/000001"]
     assert "2 -meta.mat files are not named VVVV/FFFFFF-meta.mat and are left out" in caplog.text
+
+
+def test_a_transposed_rotation_is_refused(tmp_path, paths):
+    """The cracker box's rotation written transposed (frame 0001/000001) keeps its image's
+    extent around its label pixels, so the box check passed it, but a quarter of those pixels
+    fall outside the image of the model so turned: one error naming the label, the meta file
+    and the entry."""
+    root = _copy_frame(tmp_path, paths, "0001")
+    meta_path = root / "data" / "0001" / "000001-meta.mat"
+    meta = scipy.io.loadmat(meta_path)
+    good = {k: v for k, v in meta.items() if not k.startswith("__")}
+    assert good["cls_indexes"].ravel()[1] == 2  # entry 1 is 003_cracker_box
+    poses = good["poses"].copy()
+    poses[:, :3, 1] = poses[:, :3, 1].T
+    scipy.io.savemat(meta_path, {**good, "poses": poses})
+    with pytest.raises(DatasetError, match=r"0001/000001-label\.png: 2\d% of the pixels of "
+                       r"class 2 \(003_cracker_box\) lie over \d+ px outside its model's image "
+                       r"at its pose \(.*000001-meta\.mat field 'poses' entry 1.*the rotation "
+                       r"written transposed"):  # fmt: skip
+        YCBVideo(root)[0]

@@ -402,6 +402,26 @@ def _check_box_on_mask(
         )
 
 
+def _check_mask_in_model(
+    mask: np.ndarray, hull_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray,
+    mask_path: pathlib.Path, *, file: PathLike, where: str,
+) -> None:  # fmt: skip
+    """``mask_visib`` lies inside the model's image at its pose (bop_toolkit renders it from that
+    pose): no more than :data:`consistency.MASK_OUTSIDE` of its pixels outside
+    (:func:`consistency.mask_outside`). It catches what the box checks let through: a
+    ``cam_R_m2c`` written transposed (column-major, or the camera-to-model rotation) turns the
+    object's image about its centre within much the same extent."""
+    outside = consistency.mask_outside(mask, hull_mm, R, t_mm, K, near=1.0)
+    if outside is not None and outside[0] > consistency.MASK_OUTSIDE:
+        raise DatasetError(
+            f"{mask_path}: {outside[0]:.0%} of the mask_visib PNG's pixels lie over "
+            f"{outside[1]:.0f} px outside the model's image at its pose ({file} {where} fields "
+            "'cam_R_m2c', 'cam_t_m2c' through cam_K), though its box lies within the model's "
+            "extent: cam_R_m2c written transposed (column by column, or the camera-to-model "
+            "rotation), or the mask or the pose is another object's"
+        )
+
+
 def _check_in_front(
     hull_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, *, file: PathLike, where: str
 ) -> None:
@@ -565,7 +585,10 @@ class BOPDataset:
     to :data:`consistency.BOX_SLACK`), and ``bbox_obj`` (where given) is that image (both
     catch boxes written as ``[x1, y1, x2, y2]``; the second a ``cam_t_m2c`` in centimetres or
     a ``cam_K`` of another image); the principal point lies inside the image; a target's
-    mask_visib PNG is not blank, and ``bbox_visib`` is its extent; and the depth PNG times
+    mask_visib PNG is not blank, ``bbox_visib`` is its extent, and the mask lies inside the
+    model's image at its pose (:func:`consistency.mask_outside`: a ``cam_R_m2c`` written
+    transposed; read with ``masks`` only, and blind to objects that look alike in both poses);
+    and the depth PNG times
     ``depth_scale`` agrees with the poses for at least one object (:func:`_check_depth_scale`:
     a ``depth_scale`` of 1 for 0.1 puts every object 10 times off). A model need not be
     centred on its origin.
@@ -608,7 +631,8 @@ class BOPDataset:
         models_info.json, ``visib_fract`` outside [0, 1] or disagreeing with ``bbox_visib``,
         malformed ``symmetries_*`` (when :attr:`models` loads), a box outside the image or the
         model's image at its pose, a ``bbox_obj`` that is not that image, a blank mask_visib
-        PNG of a target or a ``bbox_visib`` that is not its extent, a ``depth_scale`` that puts
+        PNG of a target, a ``bbox_visib`` that is not its extent or a mask outside the model's
+        image at its pose, a ``depth_scale`` that puts
         every object's depth a factor of 3 or more off its pose.
     """
 
@@ -1068,6 +1092,8 @@ class BOPDataset:
                         + ": a blank mask (BOP's are 255 on the object's visible pixels)"
                     )
                 _check_box_on_mask(visib, mask, mask_path, file=files["gt_info"], where=w)
+                _check_mask_in_model(mask, self._hull_mm(obj_id), R, t, K, mask_path,
+                                     file=files["gt"], where=w)  # fmt: skip
                 masks.append(mask)
                 region = depth[mask]
             else:  # the visible box: the object's pixels and some background or occluders

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 from transpose_jax.data.io import DatasetError, PathLike
@@ -21,6 +22,11 @@ BOX_MARGIN = 2.0
 #: Fraction of the model's projected size a box may pass its projection by, beyond BOX_MARGIN:
 #: real annotations' poses are fitted (YCB-Video's to a few mm) and masks drawn.
 BOX_SLACK = 0.1
+#: Fraction of the model's projected size a visible mask's pixel may lie outside the model's
+#: image, beyond BOX_MARGIN (a mask drawn by hand around a fitted pose), and the share of the
+#: mask's pixels that may lie farther out before the mask and pose count as disagreeing.
+MASK_SLACK = 0.05
+MASK_OUTSIDE = 0.05
 #: Factor by which the depth inside an object's visible region may miss the object's depth range
 #: ``[t_z − diameter, t_z + diameter]`` before it counts as disagreeing (a wrong depth scale is
 #: off by a power of ten: 10 or 1000).
@@ -55,6 +61,45 @@ def beyond(box: np.ndarray, extent: np.ndarray) -> bool:
     :func:`box_slack` on any side: a box of visible pixels lies inside the model's image."""
     m = box_slack(extent)
     return bool((box[:2] < extent[:2] - m).any() or (box[2:] > extent[2:] + m).any())
+
+
+_TURNS = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+#: The 16-gon around the unit disc (its corners at 1 / cos(π/16)).
+_AROUND_DISC = np.stack([np.cos(_TURNS), np.sin(_TURNS)], -1) / np.cos(np.pi / 16)
+
+
+def mask_outside(
+    mask: np.ndarray, points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, *,
+    near: float,
+) -> tuple[float, float] | None:  # fmt: skip
+    """Share of a visible ``mask [H, W]``'s pixels that lie outside the model's image at its pose
+    by more than ``BOX_MARGIN + MASK_SLACK × (the image's larger side)`` pixels, and that margin.
+
+    The model's image is bounded by the convex hull of ``points [N, 3]`` (the 3D hull's vertices)
+    posed by ``x = R p + t`` and projected through ``K``; a visible region lies inside it whatever
+    occludes it. This is what the box checks cannot see: a rotation written transposed (or the
+    camera-to-model one) turns an object's image about its centre, so its extent hardly changes
+    while a sixth to a third of an elongated object's mask falls outside (the YCB-Video sample
+    frames: 15–34 % per frame, 0 for their true poses). It cannot see it for an object that
+    looks alike in both poses (a ball, a can seen along its axis). None where a point lies less
+    than ``near`` (the points' unit) in front of the camera's plane, or the mask is empty.
+    """
+    cols, rows = np.flatnonzero(mask.any(0)), np.flatnonzero(mask.any(1))
+    cam = points @ np.asarray(R).T + t
+    if cam[:, 2].min() < near or not len(cols):
+        return None
+    uv = cam @ np.asarray(K, float).T
+    uv = uv[:, :2] / uv[:, 2:]
+    margin = BOX_MARGIN + MASK_SLACK * float((uv.max(0) - uv.min(0)).max())
+    # the hull grown by the margin: its Minkowski sum with the 16-gon around a disc of that
+    # radius (convex, within 2 % of the margin), drawn on the mask's box
+    hull = cv2.convexHull(uv.astype(np.float32))[:, 0]
+    grown = (hull[:, None] + margin * _AROUND_DISC).reshape(-1, 2) - [cols[0], rows[0]]
+    region = mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+    inside = np.zeros(region.shape, np.uint8)
+    local = np.clip(np.round(grown), -(2**20), 2**20).astype(np.int32)
+    cv2.fillConvexPoly(inside, cv2.convexHull(local), 1)
+    return float(np.count_nonzero(region & (inside == 0)) / np.count_nonzero(region)), margin
 
 
 def depth_agrees(z: np.ndarray, t_z: float, diameter: float, min_fraction: float) -> bool | None:

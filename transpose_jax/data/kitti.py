@@ -49,6 +49,34 @@ ALL = "all"  # files=ALL: every frame of an object-layout folder (a split read w
 OBJECT_DIRS = ("image_2", "velodyne", "calib")
 
 
+#: Least cosine between the Velodyne's forward (x) and up (z) axes, taken into the camera frame,
+#: and the camera's forward (z) and up (−y) axes: KITTI's cameras face the way the car drives.
+MIN_AXIS_COSINE = 0.5
+
+
+def _check_velodyne_axes(Tr: np.ndarray, *, file: PathLike, field: str) -> None:
+    """``Tr [3, 4]`` takes Velodyne coordinates (x forward, y left, z up) to the camera's (x
+    right, y down, z forward): its rotation sends the Velodyne's x near the camera's z and its z
+    near the camera's −y, within 60° (:data:`MIN_AXIS_COSINE`; KITTI's are within 1°). The
+    camera-to-Velodyne transform (the inverse, a rotation as well, so :func:`check_rotation`
+    passes it) sends the Velodyne's forward axis to the camera's up and projects points beside
+    the car into the image: refused, as is a transform with its axes in another order.
+
+    Raises:
+      DatasetError: naming ``file`` and ``field``, with the axes it found.
+    """
+    R = Tr[:, :3]
+    forward, up = R[:, 0], R[:, 2]  # where the Velodyne's x and z go, camera coordinates
+    if forward[2] < MIN_AXIS_COSINE or -up[1] < MIN_AXIS_COSINE:
+        raise DatasetError(
+            f"{file}: calibration field {field!r} takes the Velodyne's forward axis (x) to camera "
+            f"direction {np.round(forward, 3).tolist()} and its up axis (z) to "
+            f"{np.round(up, 3).tolist()}, where KITTI's cameras look forward (z, [0, 0, 1]) "
+            "with up at -y ([0, -1, 0]): a camera-to-Velodyne transform (invert it: R -> Rᵀ, "
+            "T -> -Rᵀ T) or one with its axes in another order"
+        )
+
+
 def read_calib(path: PathLike) -> dict[str, np.ndarray]:
     """Parse a KITTI calibration file (``KEY: v1 v2 …`` lines) into float64 vectors.
 
@@ -406,6 +434,7 @@ class KITTIDepth:
                 layout = "the left 3x3 of 12 numbers" if self.layout == "object" else "9 numbers"
                 check_rotation(Tr[:, :3], file=velo_file, where="calibration", field=names[2],
                                layout=f"{layout}, row-major")  # fmt: skip
+                _check_velodyne_axes(Tr, file=velo_file, field=names[2])
             self._calib_cache[key] = (P, R, Tr, file, names[0])
         return self._calib_cache[key]
 

@@ -294,7 +294,8 @@ class YCBVideo:
         :mod:`transpose_jax.data.io` (a label that is a JPEG), a ``cls_indexes`` entry outside
         classes.txt or listed twice, label pixels of a class ``cls_indexes`` does not list, a
         pose nearer than a quarter of the object's diameter or whose model's image does not
-        hold its label pixels (poses in mm, classes.txt in another order), a principal point
+        hold its label pixels (poses in mm, classes.txt in another order; a rotation written
+        transposed, :func:`consistency.mask_outside`), a principal point
         outside the image, a ``factor_depth`` that puts every object's depth a factor of 3 or
         more off its pose, points.xyz not in metres or of fewer than
         :data:`MIN_MODEL_POINTS` points.
@@ -462,7 +463,9 @@ class YCBVideo:
         """A class's pixels in ``-label.png`` lie inside its model's image at its pose (the
         posed points.xyz hull through ``intrinsic_matrix``, to
         :func:`consistency.box_slack`): a pose in millimetres reads the object 1000 times too
-        far (its image a dot), a ``classes.txt`` in another order poses another model there.
+        far (its image a dot), a ``classes.txt`` in another order poses another model there;
+        and no more than :data:`consistency.MASK_OUTSIDE` of them lie outside the model's image
+        itself (:func:`consistency.mask_outside`): a rotation written transposed.
 
         Raises:
           DatasetError: naming the label and meta files, the class and the ``poses`` entry.
@@ -485,6 +488,16 @@ class YCBVideo:
                 "poses are in metres in YCB-Video (millimetres read 1000 times too far), or "
                 "classes.txt is not in the dataset's order (line i = class index i), or the "
                 "intrinsic_matrix is of another image size"
+            )
+        outside = consistency.mask_outside(mask, self._hulls[c], R, t, meta["K"], near=1e-3)
+        if outside is not None and outside[0] > consistency.MASK_OUTSIDE:
+            raise DatasetError(
+                f"{_label_path(meta_path)}: {outside[0]:.0%} of the pixels of class "
+                f"{meta['cls_indexes'][j]} ({self.class_names[c]}) lie over {outside[1]:.0f} px "
+                f"outside its model's image at its pose ({meta_path} field 'poses' entry {j}, "
+                "its rotation through intrinsic_matrix), though their box lies within the "
+                "model's extent: the rotation written transposed (column by column, or the "
+                "camera-to-model one), or the pose is another object's"
             )
 
     def target_counts(self) -> np.ndarray:
