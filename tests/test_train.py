@@ -491,12 +491,14 @@ def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):
     assert not (tmp_path / "typo").exists()
 
 
-def test_sigterm_requests_a_save_like_ctrl_c():
+def test_sigterm_requests_a_save_like_ctrl_c(caplog):
     previous = signal.getsignal(signal.SIGTERM)
-    with train_lib._Interrupt() as interrupt:
+    with train_lib._Interrupt(train_lib.make_mesh(), 6) as interrupt:
+        assert not interrupt.agreed(7)
         os.kill(os.getpid(), signal.SIGTERM)
-        assert interrupt.requested
+        assert interrupt.requested and interrupt.agreed(8)
     assert signal.getsignal(signal.SIGTERM) is previous
+    assert "SIGTERM during step 8: saving a checkpoint and stopping" in caplog.text
 
 
 def test_a_hangup_saves_unless_nohup_ignores_it():
@@ -504,12 +506,12 @@ def test_a_hangup_saves_unless_nohup_ignores_it():
     saves like SIGTERM; under nohup (SIGHUP ignored) it goes on, as nohup promises."""
     previous = signal.signal(signal.SIGHUP, signal.SIG_DFL)
     try:
-        with train_lib._Interrupt() as interrupt:
+        with train_lib._Interrupt(train_lib.make_mesh(), 0) as interrupt:
             os.kill(os.getpid(), signal.SIGHUP)
             assert interrupt.requested
         assert signal.getsignal(signal.SIGHUP) == signal.SIG_DFL  # restored on leaving
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
-        with train_lib._Interrupt() as interrupt:
+        with train_lib._Interrupt(train_lib.make_mesh(), 0) as interrupt:
             assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN  # left to nohup
             os.kill(os.getpid(), signal.SIGHUP)
             assert not interrupt.requested

@@ -80,8 +80,8 @@ def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_pa
     Before the fixes, each process's loader refused process 0's saved position ("loader state
     process_index=0 does not match this loader's 1"), and process 1 re-saving step 10 hit orbax's
     StepAlreadyExistsError, not having seen process 0 set the damaged folder aside; in both cases
-    the other process hung. Past step 15 a SIGINT to one process stops both at the same log step,
-    saved (one run, one compile, for both halves)."""
+    the other process hung. Past step 15 a SIGINT to one process stops both after the same step,
+    one or two steps later, saved (one run, one compile, for both halves)."""
     workdir, data_root = tmp_path / "run", tmp_path / "fruit_tiny"
     constant = "--config.optimizer.schedule=constant"
     logs = _finish(_start(workdir, data_root, constant))
@@ -112,9 +112,12 @@ def test_two_processes_train_resume_past_a_damaged_step_and_stop_together(tmp_pa
     stops = [re.findall(r"interrupted at step (\d+)", log) for log in logs]
     assert stops[0] == stops[1] and len(stops[0]) == 1, stops
     stop = int(stops[0][0])
-    assert 15 <= stop < 400 and stop % 5 == 0  # the processes agree at the log steps
+    # one or two steps after the signal (the processes used to agree at the log steps only)
+    signalled = int(re.search(r"SIGINT during step (\d+): saving a checkpoint", logs[1])[1])
+    assert 15 <= signalled < stop <= signalled + 2 < 400, (signalled, stop)
     saved = {p.name for p in (workdir / "checkpoints").iterdir()}
-    assert saved == {"5", "10.damaged", *(str(s) for s in range(10, stop + 1, 5))}, saved
+    every_5 = {str(s) for s in range(10, stop + 1, 5)}
+    assert saved == {"5", "10.damaged", *every_5, str(stop)}, saved
 
 
 @pytest.mark.slow

@@ -75,7 +75,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -537,13 +536,19 @@ class _Interrupt:
     """Ctrl-C (SIGINT) or SIGTERM (what Slurm and Kubernetes send before a kill) sets a flag the
     loop checks after each step (:meth:`agreed`); a second one aborts. So does SIGHUP (the
     terminal or ssh session of a run in its foreground closing, which would kill it unsaved),
-    unless it is ignored (``nohup``: the run goes on)."""
+    unless it is ignored (``nohup``: the run goes on). ``mesh``: the training mesh, over which
+    the processes of a multi-host run compare their flags; ``start``: the step the loop resumes
+    after."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self) -> None:
+    def __init__(self, mesh: Mesh, start: int) -> None:
         self.requested = False
+        self._done = start  # the last step the loop has checked the flag after
         self._previous: dict[int, Any] = {}
+        self._mesh = mesh
+        self._vote: jax.Array | None = None  # the last step's flags, reduced, in flight
+        self._reduce: Callable[[jax.Array], jax.Array] | None = None
 
     def __enter__(self) -> _Interrupt:
         if threading.current_thread() is threading.main_thread():
@@ -556,22 +561,27 @@ class _Interrupt:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        log.warning("%s: saving a checkpoint after this step (again to abort)",
-                    signal.Signals(signum).name)  # fmt: skip
+        log.warning("%s during step %d: saving a checkpoint and stopping (again to abort)",
+                    signal.Signals(signum).name, self._done + 1)  # fmt: skip
 
-    def agreed(self, step: int, log_every: int) -> bool:
-        """Whether to stop after ``step``: one process was asked to, after any step.
+    def agreed(self, step: int) -> bool:
+        """Whether to stop after ``step``: a process was asked to, by the step before.
 
         A signal reaches the processes of a multi-host run at different steps, and one that
         stopped alone would wait in the checkpoint's collective save while the others wait in
-        the next step's. So they compare flags (a one-integer all-gather) at the log steps
-        (``train.log_every``), where the loop waits for the step's metrics anyway, and stop
-        together there; an all-gather after every step would stall each step's dispatch."""
+        the next step's. So each step every process sends its flag into a max over the mesh
+        (one integer a device, dispatched like a step and read one step later, when the step
+        before it has finished anyway: no stall), and all stop after the same step, one or two
+        steps after the signal."""
+        self._done = step
         if jax.process_count() == 1:
             return self.requested
-        if step % log_every:
-            return False
-        return bool(multihost_utils.process_allgather(np.int32(self.requested)).any())
+        if self._reduce is None:
+            self._reduce = jax.jit(jnp.max, out_shardings=NamedSharding(self._mesh, P()))
+        flags = np.full(len(self._mesh.local_devices), self.requested, np.int32)
+        local = jax.make_array_from_process_local_data(NamedSharding(self._mesh, P("data")), flags)
+        previous, self._vote = self._vote, self._reduce(local)
+        return previous is not None and bool(np.asarray(previous.addressable_data(0)))
 
     def __exit__(self, *exc: object) -> None:
         for s, previous in self._previous.items():
@@ -969,7 +979,7 @@ def _train(
 
     status = "done"
     try:
-        with _Interrupt() as interrupt, _redirect_logging():
+        with _Interrupt(mesh, start) as interrupt, _redirect_logging():
             it = iter(loader)
             for step in range(start + 1, steps + 1):
                 t0 = time.perf_counter()
@@ -996,7 +1006,7 @@ def _train(
                     t1 = time.perf_counter()
                     monitor.plot()
                     monitor.exclude(time.perf_counter() - t1)
-                if step != steps and interrupt.agreed(step, every["log_every"]):
+                if step != steps and interrupt.agreed(step):
                     resolve_and_log()
                     if saved_step != step:
                         save(step)
