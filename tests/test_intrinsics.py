@@ -63,6 +63,21 @@ def test_a_scene_camera_of_one_fixed_camera_serves_images_without_an_id(tmp_path
         ({"cam_K": "abc"}, "field 'cam_K' is not numeric"),
         ({"K": [[0, 0, 0], [0, 1, 0], [0, 0, 1]]}, "not a valid camera matrix"),
         ({"focal": 3}, "no camera matrix found"),
+        # fx = 1e-300 read as 0 in float32 and divided by zero in bin/predict's focal check
+        (
+            {"fx": 1e-300, "fy": 1e-300, "cx": 30.8, "cy": 31.7},
+            r"fx = 1e-300, fy = 1e-300 and every entry must lie within 0\.001 to 1e\+08 pixels",
+        ),
+        ({"K": [[1e300, 0, 30], [0, 1e300, 30], [0, 0, 1]]}, r"must lie within 0\.001 to 1e\+08"),
+        (
+            {"fx": True, "fy": True, "cx": 30.8, "cy": 31.7},
+            r"field 'fx' holds true / false where numbers belong",
+        ),
+        ({"fx": 100.0, "cx": 30.8, "cy": 31.7}, r"fields fx, cx, cy without fy: give all"),
+        (
+            {"K": K.tolist(), "fx": 300.0, "fy": 300.0, "cx": 30, "cy": 30},
+            r"fields fx, fy, cx, cy \(300\.0, 300\.0, 30, 30\) disagree with field K",
+        ),
         # a dataset's classes.json passed by mistake: numbered, but no camera entries
         ({"1": "apple", "2": "avocado"}, "not a camera file: its numbered entries have no 'cam_K'"),
     ],
@@ -73,6 +88,31 @@ def test_load_intrinsics_errors_name_the_field(tmp_path, content, match):
     with pytest.raises(intrinsics.IntrinsicsError, match=match) as e:
         intrinsics.load_intrinsics(path)
     assert str(path) in str(e.value)
+
+
+def test_fields_written_twice_or_alone_are_refused(tmp_path):
+    """A key repeated in a JSON object or a YAML mapping kept its last value silently, and a
+    width without its height skipped the size check: each is refused, naming the field."""
+    path = tmp_path / "cam.json"
+    path.write_text('{"fx": 106.68, "fx": 300.0, "fy": 106.75, "cx": 30.85, "cy": 31.74}')
+    with pytest.raises(intrinsics.IntrinsicsError, match=r"cam\.json: key 'fx' appears twice"):
+        intrinsics.load_intrinsics(path)
+    path = tmp_path / "cam.yaml"
+    path.write_text("fx: 106.68\nfy: 106.75\ncx: 30.85\ncy: 31.74\nfx: 300.0\n")
+    with pytest.raises(
+        intrinsics.IntrinsicsError,
+        match=r"cam\.yaml: key 'fx' appears twice in one mapping \(line 5\)",
+    ):
+        intrinsics.load_intrinsics(path)
+    path.write_text("fx: 106.68\nfy: 106.75\ncx: 30.85\ncy: 31.74\n")
+    np.testing.assert_allclose(intrinsics.load_intrinsics(path)[0, 0], 106.68)
+    agreeing = {"K": K.tolist(), "fx": 100.0, "fy": 100.0, "cx": 31.5, "cy": 23.5}
+    np.testing.assert_allclose(intrinsics.load_intrinsics(_intrinsics(tmp_path, agreeing)), K)
+    lone = _intrinsics(tmp_path, {"K": K.tolist(), "width": 128})
+    with pytest.raises(
+        intrinsics.IntrinsicsError, match=r"cam\.json: field width without height: give both"
+    ):
+        intrinsics.load_intrinsics(lone, image_hw=(64, 64))
 
 
 def test_load_intrinsics_missing_and_unparsable(tmp_path):

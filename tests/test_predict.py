@@ -117,6 +117,25 @@ def test_list_inputs(tmp_path):
         predict.list_inputs(str(tmp_path / "clip.MP4"))
 
 
+def test_lists_with_a_byte_order_mark_comments_or_folders_and_recursive_patterns(tmp_path):
+    """A list saved with a byte-order mark read it into the first path, a ``#`` line was taken
+    as a path, a folder line was "not found", and ``**`` matched one level only (the images
+    deeper were dropped silently)."""
+    for name in ("a/x.png", "a/b/y.png", "a/b/c/z.png"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"")
+    listing = tmp_path / "list.txt"
+    listing.write_bytes(b"\xef\xbb\xbf# images of the first shelf\na/x.png\n\na/b/y.png\n")
+    assert [p.name for p in predict.list_inputs(str(listing))] == ["x.png", "y.png"]
+    listing.write_bytes("a/x.png\na/b/y.png\n".encode("utf-16"))  # Notepad's "Unicode"
+    assert [p.name for p in predict.list_inputs(str(listing))] == ["x.png", "y.png"]
+    listing.write_text("a/x.png\na/b\n")
+    with pytest.raises(FileNotFoundError, match=r"list\.txt: lists folders, not images: .*a/b"):
+        predict.list_inputs(str(listing))
+    found = predict.list_inputs(str(tmp_path / "a" / "**" / "*.png"))
+    assert sorted(p.name for p in found) == ["x.png", "y.png", "z.png"]
+
+
 def test_a_ycbv_video_folder_gives_its_colour_images(tmp_path, caplog):
     """A YCB-Video video folder holds each frame's -color, -depth and -label PNGs: the depth PNG
     (uint16) stopped the run after the first image, and the label PNGs were predicted as grey
@@ -418,6 +437,14 @@ def test_a_missing_intrinsics_file_names_the_flag_before_the_run_loads(tmp_path,
         predict.main(argv)
     assert e.value.code == 2
     assert f"--intrinsics {tmp_path / 'cam.json'}: no such file" in capsys.readouterr().err
+    # --video: the camera file's fields too (they were read at the first frame, after the run)
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5}')
+    (tmp_path / "clip.mp4").write_bytes(b"")
+    video = [*argv[:4], "--video", str(tmp_path / "clip.mp4"), *argv[6:]]
+    with pytest.raises(SystemExit):
+        predict.main(video)
+    assert "cam.json: fields fx, fy, cx without cy" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_the_predictor_refuses_a_threshold_outside_0_1(tmp_path):
@@ -591,12 +618,13 @@ def test_a_run_of_one_network_predicts_what_it_has(stage, tmp_path, capsys):
     run, _ = stage_run(tmp_path / "run", stage, 0.0)
     cv2.imwrite(str(tmp_path / "im.png"), np.full((64, 64, 3), 90, np.uint8))
     (tmp_path / "cam.json").write_text(json.dumps(dict(fx=80.0, fy=80.0, cx=32.0, cy=32.0)))
-    out = tmp_path / "out"
+    out = tmp_path / "out" / "new"
     argv = ["--workdir", str(run), "--input", str(tmp_path / "im.png"), "--intrinsics",
             str(tmp_path / "cam.json"), "--out", str(out), "--score-threshold", "0"]  # fmt: skip
     with pytest.raises(SystemExit):  # --step: that checkpoint, or an error naming those present
         predict.main([*argv, "--step", "7"])
     assert "no checkpoint at step 7 in " in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # the refused run leaves no empty folders behind
     assert predict.main([*argv, "--step", "40"]) == 0
     record = json.loads((out / "im.json").read_text())
     assert record["networks"] == [stage]
@@ -689,9 +717,12 @@ def test_another_focal_length_is_warned_and_the_virtual_camera_predicts_through_
     assert not caplog.records
     K_wide = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
     with caplog.at_level(logging.WARNING, logger="transpose_jax.predict"):
-        p(rgb, K_wide)
-        p(rgb, K_wide)
+        p(rgb, K_wide, "a.png, camera wide.json")
+        p(rgb, K_wide, "b.png, camera wide.json")
     assert len(caplog.records) == 1
+    assert caplog.records[0].getMessage().startswith(  # the first image, and its camera file
+        "a.png, camera wide.json (and any other image of this camera): the camera's focal length"
+    )
     assert re.search(r"focal length at the network's 64x48 input is 60.0 px, 0.60 times the "
                      r"100.0 px .*camera.json.* about 1.67 times the true ones; predict with "
                      r"--virtual-camera", caplog.records[0].getMessage())  # fmt: skip

@@ -69,8 +69,10 @@ def test_damaged_model_info_names_the_file(tmp_path):
                        r"--config\.train\.steps=7 .*models\.json is written again"):  # fmt: skip
         run_files.load_model_info(tmp_path)
     path.write_text(text)
-    with pytest.raises(DatasetError, match=r"field 'names' is \(2,\), expected shape \(3,\) "
-                       r"\(3 classes, config\.model\.num_classes\)"):  # fmt: skip
+    # a --config.model.num_classes override is the fault, not the file
+    with pytest.raises(DatasetError, match=r"config\.model\.num_classes is 3, but the run trained "
+                       r"2 classes \(.*models\.json field 'names': a, b\): drop the "
+                       r"--config\.model\.num_classes override"):  # fmt: skip
         run_files.load_model_info(tmp_path, 3)
     info = json.loads(text)
     info["bbox_max"] = info["bbox_max"][:1]

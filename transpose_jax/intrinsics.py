@@ -49,6 +49,14 @@ DISTORTION_FIELDS = ("distortion_coefficients", "dist_coeffs", "dist_coeff", "di
 MATRIX_FIELDS = ("K", "cam_K", "intrinsic_matrix", "camera_matrix", "k")
 
 
+def _holds_bool(value: Any) -> bool:
+    """Whether ``value`` (a number, or nested lists of them) holds a JSON / YAML boolean, which
+    numpy would read as 1 or 0."""
+    if isinstance(value, bool | np.bool_):
+        return True
+    return isinstance(value, list | tuple) and any(_holds_bool(v) for v in value)
+
+
 def _matrix(value: Any, path: pathlib.Path, field: str) -> np.ndarray:
     """``value`` as a ``[3, 3]`` camera matrix (9 numbers row-major, or 3x3), in pixels.
 
@@ -57,6 +65,10 @@ def _matrix(value: Any, path: pathlib.Path, field: str) -> np.ndarray:
         (:func:`transpose_jax.data.io.check_camera_matrix`: finite, bottom row [0, 0, 1] (else
         a hint that it is transposed), fx, fy > 0).
     """
+    if _holds_bool(value):
+        raise IntrinsicsError(
+            f"{path}: field {field!r} holds true / false where numbers belong: {value!r}"
+        )
     try:
         K = np.asarray(value, np.float64)
     except (TypeError, ValueError):
@@ -106,7 +118,7 @@ def _check_distortion(d: Mapping[str, Any], path: pathlib.Path, where: str) -> N
 def _from_mapping(d: Any, path: pathlib.Path, where: str = "") -> np.ndarray | None:
     if not isinstance(d, Mapping):
         return None
-    K = None
+    K, field = None, ""
     for key in MATRIX_FIELDS:
         if key in d:
             value = d[key]
@@ -114,14 +126,33 @@ def _from_mapping(d: Any, path: pathlib.Path, where: str = "") -> np.ndarray | N
                 if "data" not in value:
                     raise IntrinsicsError(f"{path}: field {where}{key} has no 'data'")
                 value = value["data"]
-            K = _matrix(value, path, where + key)
+            K, field = _matrix(value, path, where + key), key
             break
-    if K is None and all(k in d for k in ("fx", "fy", "cx", "cy")):
-        K = _matrix([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]], path, where + "fx")
+    terms = [k for k in FOCAL_FIELDS if k in d]
+    if terms and len(terms) < len(FOCAL_FIELDS) and K is None:
+        missing = [k for k in FOCAL_FIELDS if k not in d]
+        raise IntrinsicsError(
+            f"{path}: fields {', '.join(where + k for k in terms)} without "
+            f"{', '.join(where + k for k in missing)}: give all of fx, fy, cx, cy, or K"
+        )
+    if len(terms) == len(FOCAL_FIELDS):
+        fx, fy, cx, cy = (d[k] for k in FOCAL_FIELDS)
+        K_terms = _matrix([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], path, where + "fx")
+        if K is None:
+            K = K_terms
+        elif not np.allclose(K_terms[[0, 1, 0, 1], [0, 1, 2, 2]], K[[0, 1, 0, 1], [0, 1, 2, 2]],
+                             rtol=1e-6, atol=1e-6):  # fmt: skip
+            raise IntrinsicsError(
+                f"{path}: fields {where}fx, fy, cx, cy ({fx}, {fy}, {cx}, {cy}) disagree with "
+                f"field {where}{field} {np.round(K, 6).tolist()}: keep the one of this camera"
+            )
     if K is not None:
         _check_distortion(d, path, where)
     return K
 
+
+#: The single-term fields of a camera matrix.
+FOCAL_FIELDS = ("fx", "fy", "cx", "cy")
 
 #: Fields that give the image size a camera matrix belongs to: (width, height) names.
 SIZE_FIELDS = (("width", "height"), ("image_width", "image_height"))
@@ -149,6 +180,14 @@ def _check_size(
     if image_hw is None:
         return K
     h, w = (int(x) for x in image_hw)
+    for pair in SIZE_FIELDS:
+        given = [f for f in pair if isinstance(d, Mapping) and f in d]
+        if len(given) == 1:
+            other = next(f for f in pair if f not in given)
+            raise IntrinsicsError(
+                f"{path}: field {where}{given[0]} without {where}{other}: give both (the image "
+                "size the camera matrix is for) or neither"
+            )
     declared = any(isinstance(d, Mapping) and fw in d and fh in d for fw, fh in SIZE_FIELDS)
     off = abs(K[0, 2] - (w - 1) / 2) > w / 10 or abs(K[1, 2] - (h - 1) / 2) > h / 10
     if strict and not declared and off:
@@ -218,7 +257,23 @@ def _read_yaml(text: str, path: pathlib.Path) -> Any:
     """
     import yaml
 
-    docs = [doc for doc in yaml.safe_load_all(text) if doc is not None]
+    class UniqueKeys(yaml.SafeLoader):
+        """PyYAML's safe loader, refusing a mapping that writes a key twice (it keeps the last)."""
+
+        def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+            seen = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=deep)
+                if key in seen:
+                    raise IntrinsicsError(
+                        f"{path}: key {key!r} appears twice in one mapping (line "
+                        f"{key_node.start_mark.line + 1}); YAML keeps only the last, silently: "
+                        "keep the one of this camera"
+                    )
+                seen.add(key)
+            return super().construct_mapping(node, deep)
+
+    docs = [doc for doc in yaml.load_all(text, Loader=UniqueKeys) if doc is not None]
     if not docs:
         return None
 
@@ -334,9 +389,14 @@ def load_intrinsics(
         elif path.suffix.lower() in (".yaml", ".yml"):
             data = _read_yaml(text, path)
         else:
-            data = json.loads(text)
+            data = json.loads(text, object_pairs_hook=io.unique_keys)
     except IntrinsicsError:
         raise
+    except io.RepeatedKey as e:
+        raise IntrinsicsError(
+            f"{path}: key {str(e)!r} appears twice in one object; JSON keeps only the last, "
+            "silently: keep the one of this camera"
+        ) from None
     except Exception as e:  # cv2 raises SystemError with the cv2.error as its cause
         raise IntrinsicsError(
             f"{path}: cannot parse ({e.__cause__ or e}); expected one of: {FORMATS}"

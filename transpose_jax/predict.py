@@ -291,13 +291,18 @@ class Predictor:
         example.pop("left_out", None)  # no objects: nothing left out of the view
         return example
 
-    def __call__(self, image: np.ndarray, K: np.ndarray) -> tuple[list[dict[str, Any]], np.ndarray]:
+    def __call__(
+        self, image: np.ndarray, K: np.ndarray, source: str = ""
+    ) -> tuple[list[dict[str, Any]], np.ndarray]:
         """Detections (above the threshold, best first) and the depth map of one RGB image.
 
         Args:
           image: uint8 ``[H, W, 3]`` RGB, any size (resized to the config's, K adjusted); grey
             ``[H, W]`` or RGBA is taken as :func:`transpose_jax.data.io.read_rgb` takes it.
           K: ``[3, 3]`` intrinsics of ``image`` (pixels).
+          source: where the image and K come from (``"a.png, camera cam.json"``), named by the
+            warnings about the camera (its focal length or pixel aspect unlike the training
+            images': each warned once, at the first image that shows it).
         Returns:
           (a list of dicts with class, label, score, box (xyxy pixels of ``image``), R,
           quaternion (w, x, y, z), t, t1, t2 (metres; t1 None where t1_valid is False, t is then
@@ -319,7 +324,7 @@ class Predictor:
         K = io.check_camera_matrix(K, file="Predictor", field="K")
         example = self.prepare(image, K)
         if not self.virtual_camera:
-            self._check_focal(example["K"])
+            self._check_focal(example["K"], source)
         out = self.fn(
             self.variables, example["image"][None], example["K"][None], example["mask"][None]
         )
@@ -381,20 +386,22 @@ class Predictor:
         self._focal_warned.add(key)
         return first
 
-    def _check_focal(self, K_input: np.ndarray) -> None:
-        """Warn (once per ratio) when the focal length of ``K_input``, the network input's, lies
-        more than :data:`FOCAL_TOLERANCE` outside the training cameras' (``focal_ratio``), or its
-        pixel aspect ``fx / fy`` differs from theirs by more (``pixel_aspect_ratio``)."""
+    def _check_focal(self, K_input: np.ndarray, source: str = "") -> None:
+        """Warn (once per ratio, naming ``source``: the first image showing it) when the focal
+        length of ``K_input``, the network input's, lies more than :data:`FOCAL_TOLERANCE`
+        outside the training cameras' (``focal_ratio``), or its pixel aspect ``fx / fy`` differs
+        from theirs by more (``pixel_aspect_ratio``)."""
         if self.camera is None:
             return
+        where = f"{source} (and any other image of this camera): " if source else ""
         aspect = pixel_aspect_ratio(self.camera, K_input)
         if abs(aspect - 1.0) > FOCAL_TOLERANCE and self._first_warning("aspect", aspect):
             log.warning(
-                "the camera's pixel aspect fx/fy at the network input is %.3f, %.2f times the "
+                "%sthe camera's pixel aspect fx/fy at the network input is %.3f, %.2f times the "
                 "images the run trained on (%s): the networks see things stretched %s by that "
                 "factor, unlike anything they trained on; predict with --virtual-camera (which "
                 "scales the axes apart), or train on images of this camera",
-                K_input[0, 0] / K_input[1, 1], aspect, CAMERA_FILE,
+                where, K_input[0, 0] / K_input[1, 1], aspect, CAMERA_FILE,
                 "sideways" if aspect > 1 else "upwards",
             )  # fmt: skip
         ratio, lo, hi = focal_ratio(self.camera, K_input)
@@ -402,13 +409,13 @@ class Predictor:
             return
         H, W = self.image_size
         log.warning(
-            "the camera's focal length at the network's %dx%d input is %.1f px, %.2f times the "
+            "%sthe camera's focal length at the network's %dx%d input is %.1f px, %.2f times the "
             "%s px of the images the run trained on (%s): its depths (t2, the depth map, t1) "
             "are learned from apparent sizes at that focal length and come out about %.2f times "
             "the true ones; predict with --virtual-camera (Predictor(virtual_camera=True): each "
             "image warped to the training camera), or train on images of this camera "
             "(bin/make-dataset --intrinsics)",
-            W, H, ratio * (lo if ratio < 1 else hi), ratio, focal_range(lo, hi), CAMERA_FILE,
+            where, W, H, ratio * (lo if ratio < 1 else hi), ratio, focal_range(lo, hi), CAMERA_FILE,
             1.0 / ratio,
         )  # fmt: skip
 
@@ -422,10 +429,12 @@ def focal_range(low: float, high: float) -> str:
 
 
 def list_inputs(spec: str) -> list[pathlib.Path]:
-    """An image, a folder of images, a glob pattern (``'data/0049/*-color.png'``), or a text
-    file listing one image path per line. A folder's images ending in :data:`COMPANION_ENDINGS`
-    (a YCB-Video frame's ``-depth.png`` and ``-label.png``) or :data:`OUTPUT_ENDINGS` (this
-    command's own pictures) are skipped, and so are its files of other suffixes, each kind with
+    """An image, a folder of images, a glob pattern (``'data/0049/*-color.png'``; ``**`` matches
+    folders at any depth), or a text file listing one image path per line (relative to the
+    list's folder; blank lines and lines starting with ``#`` skipped). A folder's images ending
+    in :data:`COMPANION_ENDINGS` (a YCB-Video frame's ``-depth.png`` and ``-label.png``) or
+    :data:`OUTPUT_ENDINGS` (this command's own pictures) are skipped, and so are its files of
+    other suffixes, each kind with
     a log line; a pattern's matches are filtered as a folder's.
 
     Raises:
@@ -437,7 +446,8 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
     path = pathlib.Path(spec)
     pattern = not path.exists() and any(c in spec for c in "*?[")
     if pattern or path.is_dir():
-        found = [pathlib.Path(p) for p in (glob.glob(spec) if pattern else path.iterdir())]
+        matches = glob.glob(spec, recursive=True) if pattern else path.iterdir()
+        found = [pathlib.Path(p) for p in matches]
         hidden = [p for p in found if p.name.startswith(".")]
         folders = [p for p in found if p.is_dir() and p not in hidden]
         if hidden or folders:
@@ -470,18 +480,28 @@ def list_inputs(spec: str) -> list[pathlib.Path]:
     if path.suffix.lower() in VIDEO_SUFFIXES:
         raise ValueError(f"--input {spec}: a video; give it as --video {spec}")
     if path.suffix.lower() == ".txt":
-        try:
-            text = path.read_text()
-        except UnicodeDecodeError:
-            raise ValueError(f"--input {spec}: not a text list of image paths (not UTF-8 "
-                             "text); an image must have an image suffix") from None  # fmt: skip
-        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+        from transpose_jax.data import io
+        from transpose_jax.data.io import DatasetError
+
+        try:  # UTF-8 with or without a byte-order mark, or UTF-16 (Notepad's "Unicode")
+            text = io.decode_text(path.read_bytes(), path, "list of image paths")
+        except DatasetError:
+            raise ValueError(
+                f"--input {spec}: not a text list of image paths (not UTF-8 or UTF-16 text); "
+                "an image must have an image suffix"
+            ) from None
+        lines = [ln.strip() for ln in text.splitlines()]
+        lines = [ln for ln in lines if ln and not ln.startswith("#")]
         if not lines:
             raise FileNotFoundError(f"--input {spec}: the list names no image (one path a line)")
         files = [
             (path.parent / ln) if not pathlib.Path(ln).is_absolute() else pathlib.Path(ln)
             for ln in lines
         ]
+        folders = [str(f) for f in files if f.is_dir()]
+        if folders:
+            raise FileNotFoundError(f"--input {spec}: lists folders, not images: {folders[:5]} "
+                                    "(give a folder as --input itself)")  # fmt: skip
         missing = [str(f) for f in files if not f.is_file()]
         if missing:
             raise FileNotFoundError(f"--input {spec}: listed images not found: {missing[:5]}")
@@ -767,6 +787,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--intrinsics {args.intrinsics}: no such file or folder")
     if args.video and intrinsics.is_dir():
         parser.error(f"--intrinsics {args.intrinsics}: a folder; --video needs one camera file")
+    created: list[pathlib.Path] = []  # the output folders this command makes, deepest first
     try:
         inputs = list_inputs(args.input) if args.input else []
         names = output_names(inputs)
@@ -776,7 +797,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             _check_scene_camera([path], camera)
             # the camera file's fields now, before the run loads (its size needs the image)
             load_intrinsics(camera, _image_id(path))
-        try:  # after the inputs are checked: a refused command leaves no folder behind
+        if args.video:  # its size is checked against the first frame
+            load_intrinsics(intrinsics)
+        # after the inputs are checked; removed again (where still empty) if the run is refused
+        created = [p for p in (out_dir, *out_dir.parents) if not p.exists()]
+        try:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise OSError(f"--out {args.out}: cannot create the output folder ({e})") from None
@@ -792,11 +817,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         return _run_video(args, predictor, out_dir)
     except (OSError, IntrinsicsError, ValueError) as e:  # FileNotFoundError is an OSError
+        _remove_if_empty(created)
         parser.error(str(e))
     except NonFinitePredictionError as e:
         log.error("%s", e)
         return 1
     return 2
+
+
+def _remove_if_empty(folders: Sequence[pathlib.Path]) -> None:
+    """Remove ``folders`` (this command's new output folder and the parents it created,
+    deepest first) where they are still empty, so that a refused command leaves none behind."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:  # not empty (an output was written), or already gone
+            return
 
 
 def _predict_images(
@@ -856,7 +892,7 @@ def _predict_images(
                 )  # fmt: skip
             note = _resize_note(image.shape[:2], predictor.image_size, predictor.resize_mode)
             try:
-                dets, depth = predictor(image, K)
+                dets, depth = predictor(image, K, f"{path}, camera {camera}")
             except NonFinitePredictionError as e:
                 raise NonFinitePredictionError(f"{path}: {e}") from None
             except ValueError as e:  # a skewed camera under --virtual-camera: this image only
@@ -944,7 +980,7 @@ def _run_video(args: argparse.Namespace, predictor: Predictor, out_dir: pathlib.
             if K is None:  # the frames' size is known from the first one
                 K = load_intrinsics(args.intrinsics, image_hw=image.shape[:2])
             try:
-                dets, _ = predictor(image, K)
+                dets, _ = predictor(image, K, f"--video {args.video}, camera {args.intrinsics}")
             except NonFinitePredictionError as e:
                 raise NonFinitePredictionError(
                     f"--video {args.video} frame {frames}: {e}"

@@ -341,6 +341,13 @@ def load_model_info(workdir: str | pathlib.Path, num_classes: int | None = None)
     if not isinstance(info, Mapping) or not isinstance(info.get("names"), list):
         raise DatasetError(f"{path}: expected an object with a list 'names'; {hint}")
     n = len(info["names"]) if num_classes is None else int(num_classes)
+    if n != len(info["names"]):
+        raise DatasetError(
+            f"config.model.num_classes is {n}, but the run trained {len(info['names'])} classes "
+            f"({path} field 'names': {', '.join(map(str, info['names'][:5]))}"
+            f"{', …' if len(info['names']) > 5 else ''}): drop the --config.model.num_classes "
+            "override (a run predicts and evaluates with the classes it trained)"
+        )
     for key, shape in (("names", (n,)), ("diameter", (n,)), ("symmetric", (n,)),
                        ("bbox_min", (n, 3)), ("bbox_max", (n, 3))):  # fmt: skip
         value = info.get(key)

@@ -213,16 +213,20 @@ def check_shape(
         )
 
 
-class _RepeatedKey(ValueError):
-    pass
+class RepeatedKey(ValueError):
+    """A JSON object that writes a key twice (the key is the message)."""
 
 
-def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    """A JSON object, refusing a key written twice (``json``'s own keeps the last silently)."""
+def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object (``json.loads``'s ``object_pairs_hook``), refusing a key written twice
+    (``json``'s own keeps the last silently).
+
+    Raises:
+      RepeatedKey: the key."""
     out: dict[str, Any] = {}
     for key, value in pairs:
         if key in out:
-            raise _RepeatedKey(key)
+            raise RepeatedKey(key)
         out[key] = value
     return out
 
@@ -275,10 +279,10 @@ def read_json(path: PathLike) -> Any:
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
     try:  # from bytes: UTF-8 with or without a byte-order mark, or UTF-16/32, whatever the locale
-        return json.loads(path.read_bytes(), object_pairs_hook=_object)
+        return json.loads(path.read_bytes(), object_pairs_hook=unique_keys)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: malformed JSON ({e})") from None
-    except _RepeatedKey as e:
+    except RepeatedKey as e:
         raise DatasetError(
             f"{path}: key {str(e)!r} appears twice in one object; JSON keeps only the last, so "
             "the first's entries would be lost: merge them into one"
@@ -440,12 +444,18 @@ def refuse_repeats(names: Sequence[str], *, source: PathLike, what: str) -> None
         first[name] = i
 
 
+#: Bounds of a camera matrix's focal lengths (and the size of its entries), pixels: far beyond
+#: any camera's, and within what the pipeline's float32 arithmetic represents.
+FOCAL_RANGE_PX = (1e-3, 1e8)
+
+
 def check_camera_matrix(
     K: np.ndarray, *, file: PathLike, field: str, where: str = ""
 ) -> np.ndarray:
     """Check that ``K`` (``[3, 3]``, pixels) is a pinhole camera matrix and return it as float64.
 
-    Required: finite values, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0``; the
+    Required: finite values, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0`` (and
+    within :data:`FOCAL_RANGE_PX`, as every entry); the
     skew ``s`` may be anything (zero or not). A matrix whose last *column* is ``[0, 0, 1]``
     instead of its last row is reported as transposed (MATLAB's ``IntrinsicMatrix`` is Kᵀ).
     Whether the principal point lies inside the image is the caller's check (it needs the size).
@@ -476,6 +486,12 @@ def check_camera_matrix(
         raise bad(f"the bottom row is {K[2].tolist()}, expected [0, 0, 1]")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise bad(f"fx = {K[0, 0]:g} and fy = {K[1, 1]:g} must be > 0 (pixels)")
+    low, high = FOCAL_RANGE_PX
+    if not (low <= K[0, 0] <= high and low <= K[1, 1] <= high) or np.abs(K).max() > high:
+        raise bad(
+            f"fx = {K[0, 0]:g}, fy = {K[1, 1]:g} and every entry must lie within {low:g} to "
+            f"{high:g} pixels: no camera's focal length is outside (a unit other than pixels?)"
+        )
     if abs(K[1, 0]) > 1e-6 * K[1, 1]:
         raise bad(f"K[1][0] = {K[1, 0]:g}, expected 0: [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
     return K
