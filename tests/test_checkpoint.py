@@ -55,6 +55,13 @@ def test_empty_directory_and_bad_keep(tmp_path):
     ck.close()
     with pytest.raises(ValueError, match="keep_checkpoints"):
         Checkpointer(tmp_path / "bad", keep=0)
+    # a run killed while saving its first step leaves only orbax's temporary folder
+    (tmp_path / "killed" / "4.orbax-checkpoint-tmp-123").mkdir(parents=True)
+    reader = Checkpointer(tmp_path / "killed", keep=1, read_only=True)
+    with pytest.raises(FileNotFoundError, match=r"steps present: \[\]; unfinished saves, of a "
+                       r"run stopped while saving: \['4\.orbax-checkpoint-tmp-123'\]"):  # fmt: skip
+        reader.restore(_state(0))
+    reader.close()
 
 
 CHILD = textwrap.dedent(
@@ -282,7 +289,8 @@ def test_a_damaged_step_names_the_newest_older_step_that_restores(tmp_path):
     ck.close()
     shutil.rmtree(directory / "3" / "meta")
     reader = Checkpointer(directory, keep=3, read_only=True)
-    with pytest.raises(CheckpointDamaged, match=r"step 2 restores"):
+    with pytest.raises(CheckpointDamaged, match=r"step 2 restores: move .*ck/3 aside to use "
+                       r"it, or give --step 2 to bin/evaluate or bin/predict"):  # fmt: skip
         reader.restore(_state(0))
     state, meta = reader.restore(_state(0), step=1)
     assert meta == {"step": 1} and int(state["step"]) == 1

@@ -720,9 +720,8 @@ def test_another_focal_length_is_warned_and_the_virtual_camera_predicts_through_
         p(rgb, K_wide, "a.png, camera wide.json")
         p(rgb, K_wide, "b.png, camera wide.json")
     assert len(caplog.records) == 1
-    assert caplog.records[0].getMessage().startswith(  # the first image, and its camera file
-        "a.png, camera wide.json (and any other image of this camera): the camera's focal length"
-    )
+    first = "a.png, camera wide.json (and any other image of this camera): the camera's focal"
+    assert caplog.records[0].getMessage().startswith(first)  # the first image, its camera file
     assert re.search(r"focal length at the network's 64x48 input is 60.0 px, 0.60 times the "
                      r"100.0 px .*camera.json.* about 1.67 times the true ones; predict with "
                      r"--virtual-camera", caplog.records[0].getMessage())  # fmt: skip

@@ -180,18 +180,22 @@ class Checkpointer:
         if step is None:
             step = self.latest_step()
         if step is None or step not in self._manager.all_steps():
+            unfinished = sorted(p.name for p in self.directory.glob("*.orbax-checkpoint-tmp*"))
             raise FileNotFoundError(
                 f"no checkpoint{'' if step is None else f' at step {step}'} in {self.directory} "
-                f"(steps present: {self.all_steps()})"
-            )
+                f"(steps present: {self.all_steps()}"
+                + (f"; unfinished saves, of a run stopped while saving: {unfinished}"
+                   if unfinished else "") + ")"
+            )  # fmt: skip
         abstract = jax.tree.map(_abstract, abstract_state)
         try:
             return self._restore(step, abstract, only)
         except CheckpointDamaged as e:
             older = self._newest_intact(abstract, below=step, only=only)
             hint = (
-                f"step {older} restores: move {self.directory / str(step)} aside to use it "
-                "(rerunning the training command resumes from it by itself)"
+                f"step {older} restores: move {self.directory / str(step)} aside to use it, or "
+                f"give --step {older} to bin/evaluate or bin/predict (rerunning the training "
+                "command resumes from it by itself)"
                 if older is not None
                 else f"no older step restores either (steps present: {self.all_steps()})"
             )
