@@ -268,6 +268,16 @@ def test_principal_point_on_the_far_border_warns(tmp_path, caplog, cx, warned):
     assert ("lies outside the 64x48 image" in caplog.text) == warned
 
 
+@pytest.mark.parametrize("hw", [(1, 1), (2, 400), (400, 2)])
+def test_a_centred_principal_point_of_a_tiny_image_does_not_warn(tmp_path, caplog, hw):
+    """A 400x2 image's centred cy = 0.5 lay 0.5 px from h / 2, over a fifth of its 2 px."""
+    h, w = hw
+    path = _intrinsics(tmp_path, {"fx": 50.0, "fy": 50.0, "cx": (w - 1) / 2, "cy": (h - 1) / 2})
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.intrinsics"):
+        intrinsics.load_intrinsics(path, image_hw=hw)
+    assert not caplog.records
+
+
 def test_integer_keyed_entries_of_a_yaml_file(tmp_path):
     """A SIXD info.yml (BOP's scene_camera entries under YAML integer keys) said "no entry for
     image id 1" for its entry 1: the id was looked up as the string "1"."""

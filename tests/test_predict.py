@@ -572,7 +572,8 @@ def test_the_predictor_checks_its_image_and_camera_matrix():
     with pytest.raises(DatasetError, match=r"Predictor: image dtype is float64, expected uint8 "
                                            r"\(a float image in \[0, 1\]"):  # fmt: skip
         p(rgb / 255.0, K)
-    with pytest.raises(DatasetError, match=r"Predictor: image dtype is uint16, expected uint8$"):
+    with pytest.raises(DatasetError, match=r"Predictor: image dtype is uint16, expected uint8 "
+                                           r"\(16 bits a channel: \(image >> 8\)"):  # fmt: skip
         p(rgb.astype(np.uint16) * 256, K)
     with pytest.raises(DatasetError, match=r"Predictor: image has 2 channels, expected 3"):
         p(rgb[..., :2], K)
@@ -693,6 +694,22 @@ def test_a_photo_stored_turned_is_predicted_as_stored_with_a_warning(
         "stored, unturned, so --intrinsics must be the camera's for the stored pixels and the "
         "outputs show them unturned"
     ]
+
+
+def test_the_pages_of_a_tiff_after_its_first_are_named(tmp_path, monkeypatch, capsys):
+    """A multi-page TIFF had its first page predicted and the others dropped without a word."""
+    import cv2
+
+    (tmp_path / "cam.json").write_text('{"fx": 80, "fy": 80, "cx": 31.5, "cy": 23.5}')
+    (tmp_path / "in").mkdir()
+    pages = [np.full((48, 64, 3), 40 * i, np.uint8) for i in range(3)]
+    assert cv2.imwritemulti(str(tmp_path / "in" / "stack.tif"), pages)
+    code, out = _cli(tmp_path, monkeypatch, {"one.tif": pages[0]}, tmp_path / "cam.json", "out")
+    assert code == 0 and (out / "stack.json").is_file() and (out / "one.json").is_file()
+    warned = [line.split(" W transpose_jax.predict: ")[-1]
+              for line in capsys.readouterr().err.splitlines() if "TIFF" in line]  # fmt: skip
+    assert warned == ["stack.tif: a TIFF of 3 pages; its first is predicted, the others not "
+                      "(give them as images of their own)"]  # fmt: skip
 
 
 def _training_camera(p, K_train):
@@ -894,11 +911,11 @@ def test_ctrl_c_stops_after_whole_outputs(tmp_path, monkeypatch, capsys):
     stand_in = _stand_in_predictor()
     calls = []
 
-    def interrupted(image, K):
+    def interrupted(image, K, source=""):
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return PREDICTOR.__call__(stand_in, image, K)
+        return PREDICTOR.__call__(stand_in, image, K, source)
 
     class Interrupted:
         def __getattr__(self, name):

@@ -216,6 +216,7 @@ def test_camera_info_round_trips_and_a_damaged_file_is_named(tmp_path):
             r"camera\.json: field 'K' is not a valid camera matrix",
         ),
         (json.dumps({**json.loads(text), "image_size": [120]}), r"field 'image_size' is \[120\]"),
+        ("{}", r"camera\.json: missing field 'K'; .*camera\.json is written again"),
     ]:
         path.write_text(damaged)
         with pytest.raises(DatasetError, match=match):

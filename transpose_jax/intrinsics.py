@@ -214,8 +214,9 @@ def _check_size(
         log.warning("%s: the principal point (%g, %g) lies outside the %dx%d image: a camera "
                     "matrix for another resolution? (a crop of the image may be one)",
                     path, K[0, 2], K[1, 2], w, h)  # fmt: skip
-    elif abs(K[0, 2] - w / 2) > w / 5 or abs(K[1, 2] - h / 2) > h / 5:
-        # a K for half the resolution puts it a quarter of the image off centre
+    elif abs(K[0, 2] - (w - 1) / 2) > w / 5 + 0.5 or abs(K[1, 2] - (h - 1) / 2) > h / 5 + 0.5:
+        # a K for half the resolution puts it a quarter of the image off centre (the half pixel:
+        # centres at (W - 1) / 2 or W / 2, and images a few pixels across)
         log.warning("%s: the principal point (%g, %g) lies far from the centre of the %dx%d "
                     "image (more than a fifth of its size): a camera matrix for another "
                     "resolution? (a crop of the image may have one)",

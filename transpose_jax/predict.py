@@ -890,6 +890,10 @@ def _predict_images(
                     "and the outputs show them unturned",
                     path.name, turn, EXIF_ORIENTATIONS[turn],
                 )  # fmt: skip
+            pages = cv2.imcount(str(path)) if path.suffix.lower() in (".tif", ".tiff") else 1
+            if pages > 1:
+                log.warning("%s: a TIFF of %d pages; its first is predicted, the others not "
+                            "(give them as images of their own)", path.name, pages)  # fmt: skip
             note = _resize_note(image.shape[:2], predictor.image_size, predictor.resize_mode)
             try:
                 dets, depth = predictor(image, K, f"{path}, camera {camera}")

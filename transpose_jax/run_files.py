@@ -421,6 +421,8 @@ def load_camera_info(workdir: str | pathlib.Path) -> dict[str, Any] | None:
         raise DatasetError(f"{path}: truncated or invalid JSON ({e}); {hint}") from None
     if not isinstance(info, Mapping):
         raise DatasetError(f"{path}: expected an object with K and image_size; {hint}")
+    if "K" not in info:
+        raise DatasetError(f"{path}: missing field 'K'; {hint}")
     try:
         K = io.check_camera_matrix(np.asarray(info.get("K"), np.float64), file=path, field="K")
     except (DatasetError, TypeError, ValueError) as e:

@@ -135,9 +135,14 @@ def as_rgb(image: Any, *, what: str) -> np.ndarray:
     """
     image = np.asarray(image)
     if image.dtype != np.uint8:
-        hint = " (a float image in [0, 1]: (image * 255).round().astype(np.uint8))"
-        raise DatasetError(f"{what}: image dtype is {image.dtype}, expected uint8"
-                           + (hint if image.dtype.kind == "f" else ""))  # fmt: skip
+        hint = ""
+        if image.dtype.kind == "f":
+            hint = " (a float image in [0, 1]: (image * 255).round().astype(np.uint8))"
+        elif image.dtype == np.uint16:
+            hint = (" (16 bits a channel: (image >> 8).astype(np.uint8) keeps the top 8 bits, "
+                    "cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX, cv2.CV_8U) stretches "
+                    "the image's range)")  # fmt: skip
+        raise DatasetError(f"{what}: image dtype is {image.dtype}, expected uint8{hint}")
     if image.ndim == 2:
         image = image[..., None]
     if image.ndim != 3 or min(image.shape[:2]) < 1:
