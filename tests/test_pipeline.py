@@ -265,6 +265,34 @@ def test_state_restore_resumes_exactly(records):
         other.restore(state)
 
 
+class CountedDataset(ListDataset):
+    """Records with the readers' ``target_counts`` (their labels per class, of 4 classes)."""
+
+    def target_counts(self):
+        return np.bincount(np.concatenate([r["labels"] for r in self]), minlength=4)
+
+
+def test_a_resume_onto_other_images_of_the_same_count_is_refused(records):
+    """A training split regenerated (or replaced) with as many images resumed silently at the
+    saved position onto other data: the target objects per class now tell it apart."""
+    counted = CountedDataset(records)
+    with _loader(counted, train=True, seed=7) as loader:
+        next(loader)
+        state = json.loads(json.dumps(loader.state()))
+    assert state["targets"] == counted.target_counts().tolist() and sum(state["targets"]) > 0
+    with _loader(CountedDataset(records), train=True, seed=7) as same:
+        same.restore(state)  # the same records: resumes
+    other = CountedDataset(small_record(i, n=1 + (i + 1) % 4) for i in range(11))
+    with _loader(other, train=True, seed=7) as loader, pytest.raises(
+        ValueError, match=r"target objects per class were \[.*\] when the run was saved and are "
+        r"\[.*\] now: its images or their annotations changed",
+    ):  # fmt: skip
+        loader.restore(state)
+    with _loader(records, train=True, seed=7) as uncounted:  # a dataset that cannot count
+        uncounted.restore(state)
+        assert "targets" not in uncounted.state()
+
+
 def test_process_0s_state_resumes_every_process_on_its_own_shard(records):
     """A multi-host checkpoint holds process 0's loader state; process 1 resumes from it on its
     own shard (it refused: "process_index=0 does not match"), and another process count is

@@ -41,6 +41,26 @@ def test_resuming_with_more_steps_warns_that_the_schedule_restarts(caplog):
     assert float(lr[2]) == 0.0 and float(lr[1]) == pytest.approx(config.optimizer.lr / 2, rel=0.01)
 
 
+def test_the_schedule_warning_gives_the_saved_runs_rate_and_spares_a_constant_one(caplog):
+    """The saved schedule's rate was computed with the rerun's optimizer settings (a new lr read
+    as the old run's), and a constant rate was said to follow "neither schedule"."""
+    tiny_py = REPO / "configs" / "tiny.py"
+    saved = json.loads(load_config(tiny_py, ("train.steps=1000",)).to_json())
+    faster = load_config(tiny_py, ("train.steps=2000", "optimizer.lr=0.01"))
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.resume"):
+        resume.check_config_changes(saved, faster, 500, ("detector",), REPO)
+    (message,) = [r.getMessage() for r in caplog.records if "schedule is rebuilt" in r.getMessage()]
+    then = float(re.search(r"where the saved schedule had (\S+);", message)[1])
+    assert then == pytest.approx(saved["optimizer"]["lr"] / 2, rel=0.02)  # half-way down its cosine
+    caplog.clear()
+    constant = ("optimizer.schedule=constant",)
+    saved = json.loads(load_config(tiny_py, ("train.steps=1000", *constant)).to_json())
+    longer = load_config(tiny_py, ("train.steps=2000", *constant))
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.resume"):
+        resume.check_config_changes(saved, longer, 1000, ("detector",), REPO)
+    assert not [r for r in caplog.records if "schedule" in r.getMessage()]
+
+
 def test_resuming_with_other_network_settings_is_refused_naming_them(caplog):
     """The same weights under another ``model.rotation_frame`` or ``depth.max_depth`` mean other
     poses and depths: a resume (and the config.json it would rewrite) is refused for the trained

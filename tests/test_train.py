@@ -108,7 +108,10 @@ def _final_state(workdir: pathlib.Path, task, step: int):
 
 
 @pytest.mark.slow
-def test_interrupt_then_resume_equals_straight_run(tiny, two_devices, tmp_path):
+def test_interrupt_then_resume_equals_straight_run(tiny, two_devices, tmp_path, monkeypatch):
+    """Interrupted mid-run, resumed, interrupted again in the last step's validation (it used
+    to say it would stop, then calibrated anyway) and rerun to calibrate: the parameters, the
+    data position and the calibration of a straight run."""
     config, task = tiny  # two_devices: started here to compile alongside this test
     straight = train_lib.train(config, tmp_path / "a", task=task,
                                datasets=boxes_data())  # fmt: skip
@@ -121,9 +124,24 @@ def test_interrupt_then_resume_equals_straight_run(tiny, two_devices, tmp_path):
     assert 0 < stop < 20
     assert Checkpointer(tmp_path / "b" / "checkpoints", keep=3).latest_step() == stop
 
+    from transpose_jax import validation
+
+    validate = validation.validate
+
+    def validate_then_sigint(eval_step, state, *args, **kwargs):
+        row = validate(eval_step, state, *args, **kwargs)
+        if int(jax.device_get(state.step)) == 20:
+            os.kill(os.getpid(), signal.SIGINT)
+        return row
+
+    monkeypatch.setattr(validation, "validate", validate_then_sigint)
     resumed = train_lib.train(config, tmp_path / "b", task=task,
                               datasets=boxes_data())  # fmt: skip
-    assert resumed["status"] == "done" and resumed["step"] == 20
+    assert resumed["status"] == "interrupted" and resumed["step"] == 20
+    assert not (tmp_path / "b" / "calibration.json").exists()
+    monkeypatch.undo()
+    calibrated = train_lib.train(config, tmp_path / "b", task=task, datasets=boxes_data())
+    assert calibrated["status"] == "done" and calibrated["step"] == 20
 
     # networks assembled (train.steps=0) into a trained run's folder: refused, saying so
     assemble = (*OVERRIDES, "train.steps=0", f"train.init_detector={tmp_path / 'b'}",
@@ -233,6 +251,22 @@ def test_nan_in_a_batch_stops_and_keeps_last_checkpoint(tiny, tmp_path):
     ds = NaNDataset(index=5, on_read=2, field="t")  # the first epoch: before the first save
     with pytest.raises(train_lib.NonFiniteLossError, match="No checkpoint was saved yet in "):
         train_lib.train(config, tmp_path / "fresh", task=task, datasets=boxes_data(ds))
+    # saved every step: the newest checkpoint holds the weights that gave the non-finite loss,
+    # which may be the diverged ones: the message names the older step to resume from instead
+    every = load_config(
+        REPO / "configs" / "tiny.py",
+        (*OVERRIDES, "train.calibrate_bn=false", "train.checkpoint_every=1"),
+    )
+    ds = NaNDataset(index=5, on_read=4, field="t")
+    with pytest.raises(train_lib.NonFiniteLossError) as info:
+        train_lib.train(every, tmp_path / "every", task=task, datasets=boxes_data(ds))
+    failed = int(re.search(r"step (\d+): non-finite", str(info.value))[1])
+    assert (
+        f"step {failed - 1} in {tmp_path / 'every' / 'checkpoints'}, is kept (its weights "
+        f"gave this step's loss: if a resume with a lower lr fails again at once, they had "
+        f"diverged; move {tmp_path / 'every' / 'checkpoints' / str(failed - 1)} aside to "
+        f"resume from step {failed - 2})"
+    ) in str(info.value)
 
 
 def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, caplog):
@@ -489,6 +523,21 @@ def test_a_run_with_its_own_loss_term_loads_for_inference(tiny, tmp_path):
     with pytest.raises(FileNotFoundError, match="is --workdir a training run"):
         run_files.load_run(saved, tmp_path / "typo")
     assert not (tmp_path / "typo").exists()
+
+
+def test_ctrl_c_before_the_loop_exits_130_without_a_traceback(tmp_path, monkeypatch, capfd):
+    """Ctrl-C while the steps compile (before the loop watches for it) printed a
+    KeyboardInterrupt traceback and exited -2."""
+
+    def compiling(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_lib, "train", compiling)
+    argv = ["--config", str(REPO / "configs" / "tiny.py"), "--workdir", str(tmp_path / "run")]
+    assert train_lib.main(argv) == train_lib.EXIT_INTERRUPTED == 130
+    err = capfd.readouterr().err
+    assert f"interrupted before a step could be saved: {tmp_path / 'run'}/checkpoints" in err
+    assert "Traceback" not in err
 
 
 def test_sigterm_requests_a_save_like_ctrl_c(caplog):

@@ -44,3 +44,20 @@ def test_a_training_split_scored_as_held_out_is_warned_about(caplog):
         "config.data.splits: the training split 'train_real:0-47' shares images with the "
         "validation and test split, whose scores then measure images the networks trained on",
     ]
+
+
+def test_fewer_validation_batches_than_asked_are_noted(caplog):
+    """config.train.eval_batches=10 of a split of two batches scored two, without a word."""
+    from tiny_runs import OVERRIDES, REPO
+
+    from transpose_jax.config import load_config
+
+    config = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, "train.eval_batches=10"))
+    batch = int(config.data.batch_size)
+    data = {"train": BoxesDataset(), "val": BoxesDataset(n=2 * batch + 1, seed=1)}
+    with caplog.at_level(logging.INFO, logger="transpose_jax.train_data"):
+        train_data.build_datasets(config, data, ("detector",))
+    assert (
+        f"validation scores the 2 whole batches of {batch} images the validation split "
+        f"({2 * batch + 1} images) gives, fewer than config.train.eval_batches=10" in caplog.text
+    )

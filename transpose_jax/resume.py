@@ -17,6 +17,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import ml_collections
+import numpy as np
 
 from transpose_jax import config as config_lib
 from transpose_jax import optim
@@ -103,14 +104,23 @@ def check_config_changes(
     saved_steps = old.get("train.steps")
     if saved_steps is not None and saved_steps != new["train.steps"]:
         opt = config.optimizer.to_dict()
-        then = float(optim.learning_rate_schedule(opt, int(saved_steps))(min(step, saved_steps)))
-        now = float(optim.learning_rate_schedule(opt, int(new["train.steps"]))(step))
-        log.warning(
-            "resuming at step %d with config.train.steps=%d (the checkpoint's run: %d): the "
-            "learning-rate schedule is rebuilt for %d steps, lr %.3g from here where the saved "
-            "schedule had %.3g; the run follows neither schedule throughout",
-            step, new["train.steps"], saved_steps, new["train.steps"], now, then,
-        )  # fmt: skip
+        opt_then = {**opt, **saved.get("optimizer", {})}  # the run's own optimizer settings
+
+        def lr(settings: Mapping[str, Any], total: Any, at: float) -> float:
+            return float(optim.learning_rate_schedule(settings, int(total))(int(at)))
+
+        # a schedule that does not depend on its length (a constant rate) is not rebuilt
+        ahead = np.linspace(step, max(step, min(int(saved_steps), int(new["train.steps"]))), 5)
+        rebuilt = any(lr(opt, saved_steps, at) != lr(opt, new["train.steps"], at) for at in ahead)
+        then = lr(opt_then, saved_steps, min(step, saved_steps))
+        now = lr(opt, new["train.steps"], step)
+        if rebuilt:
+            log.warning(
+                "resuming at step %d with config.train.steps=%d (the checkpoint's run: %d): the "
+                "learning-rate schedule is rebuilt for %d steps, lr %.3g from here where the saved "
+                "schedule had %.3g; the run follows neither schedule throughout",
+                step, new["train.steps"], saved_steps, new["train.steps"], now, then,
+            )  # fmt: skip
     changed = _differences(old, new)
     if changed:
         log.warning(

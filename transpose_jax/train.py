@@ -940,6 +940,14 @@ def _train(
             kept = (f"The newest checkpoint, step {newest} in {ckpt.directory}, is kept"
                     if newest is not None else f"No checkpoint was saved yet in "
                     f"{ckpt.directory}")  # fmt: skip
+            older = [s for s in ckpt.all_steps() if newest is not None and s < newest]
+            if newest is not None and newest == pending.step - 1:  # this step's own weights
+                kept += (
+                    f" (its weights gave this step's loss: if a resume with a lower lr fails "
+                    f"again at once, they had diverged; move {ckpt.directory / str(newest)} "
+                    "aside to resume from "
+                    + (f"step {older[-1]})" if older else "the start: no older step is kept)")
+                )
             raise NonFiniteLossError(
                 f"step {pending.step}: non-finite {', '.join(bad)}{hint} (batch {pending.ids}); "
                 f"stopped without saving this step. {kept}: lower config.optimizer.lr, raise "
@@ -1023,7 +1031,17 @@ def _train(
                 else:
                     log.info("already trained to step %d (config.train.steps=%d)", start, steps)
                 calibration_file = workdir / "calibration.json"
-                if refinement and (start < steps or not calibration_file.is_file()):
+                calibrate = refinement and (start < steps or not calibration_file.is_file())
+                # a signal during the last step or its validation: stop before the calibration,
+                # which a rerun then makes alone (an older step's file, stale now, is removed
+                # for it); several processes calibrate, not having agreed on the stop
+                if calibrate and interrupt.requested and jax.process_count() == 1:
+                    calibration_file.unlink(missing_ok=True)
+                    status = "interrupted"
+                    log.warning("interrupted after the last step, %d: checkpoint saved in %s; run "
+                                "the same command again to calibrate the refinement", steps,
+                                ckpt.directory)  # fmt: skip
+                elif calibrate:
                     _write_calibration(config, eval_step, state, datasets["val"], models, mesh,
                                        calibration_file if primary else None)  # fmt: skip
         ckpt.wait()
@@ -1184,6 +1202,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if isinstance(e, config_lib.USER_ERRORS):  # with the loader's note naming the image
             parser.error("; ".join([str(e), *getattr(e, "__notes__", ())]))
         raise
+    except KeyboardInterrupt:  # Ctrl-C before the loop (compiling, reading), or a second one
+        log.warning("interrupted before a step could be saved: %s/checkpoints holds what was "
+                    "saved before; run the same command again to resume", args.workdir)  # fmt: skip
+        return EXIT_INTERRUPTED
     return EXIT_INTERRUPTED if result["status"] == "interrupted" else 0
 
 

@@ -96,6 +96,12 @@ def build_datasets(
             f"{len(datasets['val'])} images, fewer than one batch of config.data.batch_size="
             f"{global_batch}: validation and the refinement's calibration need at least one"
         )
+    if "val" in datasets and int(config.train.eval_every) > 0:
+        whole = len(datasets["val"]) // global_batch  # validation scores whole batches only
+        if whole < int(config.train.eval_batches):
+            log.info("validation scores the %d whole batches of %d images the validation split "
+                     "(%d images) gives, fewer than config.train.eval_batches=%d", whole,
+                     global_batch, len(datasets["val"]), config.train.eval_batches)  # fmt: skip
     if "depth" in networks and not getattr(train_ds, "has_depth", True):
         raise config_lib.ConfigError(
             f"the training split (config.data.splits[0]={data_cfg['splits'][0]!r}) has no "

@@ -726,6 +726,7 @@ class BOPDataset:
                 )
         self._scenes: dict[int, dict] = {}
         self._index: list[tuple[int, int]] = []
+        self._target_counts: np.ndarray | None = None
         for s in scene_ids:
             scene = self._load_scene(split_dir / f"{s:06d}")
             self._scenes[s] = scene
@@ -978,12 +979,18 @@ class BOPDataset:
 
     def target_counts(self) -> np.ndarray:
         """Target objects per class over every record (``int64 [C]``, class ``c``'s count of
-        ``ds[i]["labels"] == c``), from the scene JSON files alone (no image read).
+        ``ds[i]["labels"] == c``; counted at the first call, then kept), from the scene JSON
+        files alone (no image read).
 
         Raises:
           DatasetError: as reading the records would, for a malformed obj_id, visib_fract or
             bbox_visib.
         """
+        if self._target_counts is None:  # the split's files do not change while it is read
+            self._target_counts = self._count_targets()
+        return self._target_counts.copy()
+
+    def _count_targets(self) -> np.ndarray:
         counts = np.zeros(len(self.obj_ids), np.int64)
         for s, im in self._index:
             for _, obj_id, _ in self._selected(s, im):

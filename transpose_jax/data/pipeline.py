@@ -555,6 +555,7 @@ class Loader:
         self._queued: collections.deque = collections.deque()
         self._next_submit = (0, 0)
         self._orders: dict[int, np.ndarray] = {}
+        self._targets: list[int] | None = None  # the dataset's target counts, once asked
         self._warned: set[str] = set()
         if len(self) == 0:
             raise ValueError(
@@ -671,12 +672,17 @@ class Loader:
         return batch
 
     # ---- resume ------------------------------------------------------------------------------
-    def state(self) -> dict[str, int]:
+    def state(self) -> dict[str, Any]:
         """JSON-serialisable position: the next batch is batch ``batch`` of epoch ``epoch``.
 
         The same on every process of a multi-host run (they step together through shards of
         one permutation), so the state process 0 saves resumes each process on its own shard;
-        it holds ``process_count``, not this process's index."""
+        it holds ``process_count``, not this process's index. Where the dataset counts its
+        targets (``target_counts``: the BOP and YCB-Video readers), ``targets`` holds them per
+        class, so that a resume onto other images of the same count is told apart."""
+        if self._targets is None:
+            counts = getattr(self.dataset, "target_counts", None)
+            self._targets = [int(c) for c in counts()] if callable(counts) else []
         return dict(
             epoch=self._epoch,
             batch=self._batch,
@@ -684,17 +690,26 @@ class Loader:
             num_records=len(self.dataset),
             batch_size=self.batch_size,
             process_count=self.process_count,
+            **({"targets": self._targets} if self._targets else {}),
         )
 
-    def restore(self, state: Mapping[str, int]) -> None:
+    def restore(self, state: Mapping[str, Any]) -> None:
         """Resume at ``state`` (from :meth:`state`, of any process of the run); the same
-        settings are required."""
+        settings are required, and the same target objects per class where both count them
+        (a state saved before ``targets`` existed is not compared)."""
+        mine = self.state()
         for key in ("seed", "num_records", "batch_size", "process_count"):
-            mine = self.state()[key]
-            if key not in state or int(state[key]) != mine:
+            if key not in state or int(state[key]) != mine[key]:
                 raise ValueError(
-                    f"loader state {key}={state.get(key)!r} does not match this loader's {mine}"
+                    f"loader state {key}={state.get(key)!r} does not match this loader's "
+                    f"{mine[key]}"
                 )
+        if "targets" in state and "targets" in mine and list(state["targets"]) != mine["targets"]:
+            raise ValueError(
+                f"the training split's target objects per class were {list(state['targets'])} "
+                f"when the run was saved and are {mine['targets']} now: its images or their "
+                "annotations changed"
+            )
         epoch, batch = int(state["epoch"]), int(state["batch"])
         if not 0 <= batch < len(self):
             raise ValueError(f"loader state batch={batch} not in [0, {len(self)})")

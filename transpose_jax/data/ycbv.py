@@ -372,6 +372,7 @@ class YCBVideo:
         self._points: list[np.ndarray] | None = None
         self._spacing: list[float] | None = None
         self._hulls: list[np.ndarray] = []
+        self._target_counts: np.ndarray | None = None
         self._diameters: list[float] | None = None
         self._models: dict | None = None
 
@@ -502,7 +503,8 @@ class YCBVideo:
 
     def target_counts(self) -> np.ndarray:
         """Target objects per class over every record (``int64 [C]``, class ``c``'s count of
-        ``ds[i]["labels"] == c``), without decoding the colour or depth images.
+        ``ds[i]["labels"] == c``; counted at the first call, then kept), without decoding the
+        colour or depth images.
 
         YCB-Video stores no per-object visibility, so this reads every frame's ``-label.png``
         (whether an object has a visible pixel) and the ``cls_indexes`` of its ``-meta.mat``
@@ -517,6 +519,11 @@ class YCBVideo:
             ``cls_indexes`` does not list (with
             ``min_visib_fract > 0`` also for the other meta fields and the model points).
         """
+        if self._target_counts is None:  # the split's files do not change while it is read
+            self._target_counts = self._count_targets()
+        return self._target_counts.copy()
+
+    def _count_targets(self) -> np.ndarray:
         counts, hidden = np.zeros(len(self.class_names), np.int64), 0
         for frame in self._frames:
             base = self._data / frame
