@@ -269,6 +269,28 @@ def test_nan_in_a_batch_stops_and_keeps_last_checkpoint(tiny, tmp_path):
     ) in str(info.value)
 
 
+def test_regenerating_other_data_for_a_resume_is_refused_before_the_render(tiny, tmp_path):
+    """data.regenerate=True with another data.seed rendered a new dataset over the run's own,
+    then the resume was refused: the data the checkpoint trained on were gone."""
+    _, task = tiny
+    data = f"data.root={tmp_path / 'fruit'}"
+    saved = load_config(REPO / "configs" / "tiny.py", (*OVERRIDES, data))
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(saved.to_json_best_effort())
+    ck = Checkpointer(run / "checkpoints", keep=1, async_save=False)
+    ck.save(5, {"step": np.int32(5)}, {"step": 5})
+    ck.close()
+    other = load_config(REPO / "configs" / "tiny.py",
+                        (*OVERRIDES, data, "data.regenerate=True", "data.seed=1"))  # fmt: skip
+    with pytest.raises(train_lib.config_lib.ConfigError,
+                       match=r"config\.data\.regenerate=True would render data\.root anew for the "
+                       r"run at step 5 in .*run, which trained on other data \(data\.seed \(0 -> "
+                       r"1\)\)"):  # fmt: skip
+        train_lib.train(other, run, task=task)
+    assert not (tmp_path / "fruit").exists()  # nothing rendered
+
+
 def test_errors_mid_run_and_in_the_calibration_lose_no_training(tiny, tmp_path, caplog):
     """An unreadable training image mid-run: the last finished step is saved before the error
     propagates, and the rerun resumes there (or, with ``train.steps`` at that step, calibrates the

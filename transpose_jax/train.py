@@ -863,6 +863,8 @@ def _train(
         summary_writer_class()  # installed, or a ConfigError before the data are rendered
     if primary:  # refused before the data render, nothing made there
         run_folder.check_existing(workdir, lock)
+    if datasets is None:
+        _check_regenerate(config, workdir)
     datasets = train_data.build_datasets(config, datasets, networks)
     train_ds = datasets["train"]
     refinement = "detector" in networks and "depth" in networks
@@ -1059,6 +1061,35 @@ def _train(
     if status == "done" and last["train"]:
         log.info("training done at step %d: %s", final_step, _summary(last["train"]))
     return {"status": status, "step": final_step, **last}
+
+
+def _check_regenerate(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> None:
+    """Refuse ``data.regenerate=True`` with other rendering settings (``pipeline.RENDER_KEYS``)
+    than a run in ``workdir`` trained on: the render would replace its data before the resume
+    refuses them, and the data the checkpoint trained on would be gone.
+
+    Raises:
+      ConfigError: naming the keys, their saved and new values.
+    """
+    from transpose_jax.data.pipeline import RENDER_KEYS
+
+    data = config.data
+    if data.get("dataset") != "synthetic" or not data.get("regenerate"):
+        return
+    step = _latest_step(workdir / "checkpoints")
+    try:
+        saved = json.loads((workdir / "config.json").read_text())["data"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # no record of the run's data (resume checks what the checkpoint holds)
+    now = json.loads(config.to_json_best_effort())["data"]
+    changed = [k for k in RENDER_KEYS if saved.get(k) != now.get(k)]
+    if step is not None and changed:
+        shown = ", ".join(f"data.{k} ({saved.get(k)!r} -> {now.get(k)!r})" for k in changed)
+        raise config_lib.ConfigError(
+            f"config.data.regenerate=True would render data.root anew for the run at step "
+            f"{step} in {workdir}, which trained on other data ({shown}): its resume would be "
+            "refused after the data it trained on were replaced; train into a new --workdir"
+        )
 
 
 def _latest_step(directory: pathlib.Path) -> int | None:

@@ -761,6 +761,14 @@ def _missing_split(split: str, path: pathlib.Path, present: Sequence[str]) -> st
             f"found{have}{example}")  # fmt: skip
 
 
+#: ``config.data`` keys the synthetic generator takes beside the image counts, seed, size and
+#: preset or models (``synthetic.ensure``'s parameters).
+GENERATOR_KEYS = ("objects_per_image", "images_per_scene", "rgb_noise", "depth_noise", "textures",
+                  "poses", "cues", "intrinsics", "distance", "backgrounds")  # fmt: skip
+#: Every ``config.data`` key that decides what a synthetic dataset's images are.
+RENDER_KEYS = ("root", "preset", "models", "num_images", "seed", "render_size", *GENERATOR_KEYS)
+
+
 def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str, Any]]:
     """The dataset of config section ``data`` for ``split`` (a split / image-set name).
 
@@ -833,19 +841,7 @@ def build_dataset(data_cfg: Mapping[str, Any], split: str) -> Sequence[dict[str,
                 total = int(sum(num_images))
                 extra["split_fractions"] = tuple(n / total for n in num_images)
                 num_images = total
-            keys = (
-                "objects_per_image",
-                "images_per_scene",
-                "rgb_noise",
-                "depth_noise",
-                "textures",
-                "poses",
-                "cues",
-                "intrinsics",
-                "distance",
-                "backgrounds",
-            )
-            for key in keys:
+            for key in GENERATOR_KEYS:
                 if _cfg_get(data_cfg, key) is not None:
                     extra[key] = data_cfg[key]
             preset = data_cfg["preset"]
