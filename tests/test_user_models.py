@@ -26,11 +26,12 @@ RED, BLUE, GREEN = (255, 0, 0, 255), (0, 0, 255, 255), (0, 200, 0, 255)
 OFFSET = 200.0  # mm: the box's centre from its model origin, along x
 
 
-def _write_models(folder: pathlib.Path) -> pathlib.Path:
+def _write_models(folder: pathlib.Path, offset: float = OFFSET) -> pathlib.Path:
+    """A box (obj 3, ``offset`` mm from its model origin along x) and a can (obj 7) in mm."""
     folder.mkdir(parents=True)
     box = trimesh.creation.box(extents=(60.0, 40.0, 30.0))  # mm
-    box.apply_translation((OFFSET, 0.0, 0.0))  # the model origin far off the box
-    colours = np.where(box.vertices[:, :1] > OFFSET, [RED], [BLUE]).astype(np.uint8)
+    box.apply_translation((offset, 0.0, 0.0))  # the model origin far off the box
+    colours = np.where(box.vertices[:, :1] > offset, [RED], [BLUE]).astype(np.uint8)
     box.visual.vertex_colors = colours
     (folder / "obj_000003.ply").write_bytes(box.export(file_type="ply", encoding="ascii"))
     can = trimesh.creation.cylinder(radius=25.0, height=70.0, sections=32)
@@ -202,6 +203,25 @@ def test_uv_seams_are_closed_and_stray_vertices_dropped(tmp_path):
     np.testing.assert_allclose(mesh.bounds, [[-0.02] * 3, [0.02] * 3], atol=1e-7)
     _, probs = meshes.stable_poses(mesh)
     assert len(probs) == 6 and np.allclose(probs, 1 / 6)  # a cube's six faces
+
+
+def test_a_model_metres_from_its_origin_reads_back(tmp_path):
+    """The reader's depth check compared the depth in an object's mask with its origin's depth
+    (cam_t_m2c z), which for a model 3 m from its origin lies metres off the object: a correct
+    dataset was refused ("depth_scale = 0.1 disagrees with the poses"). It compares with the
+    model's centre at its pose now."""
+    far = _write_models(tmp_path / "models", offset=3000.0)
+    for path in far.glob("obj_000007.*"):  # the box alone: a centred can would pass each image
+        path.unlink()
+    info = json.loads((far / "models_info.json").read_text())
+    (far / "models_info.json").write_text(json.dumps({"3": info["3"]}))
+    (far / "classes.json").write_text(json.dumps({"3": "box"}))
+    settings = {**SMALL, "num_images": 12, "objects_per_image": (1, 1)}
+    root = synthetic.generate(tmp_path / "ds", models=far, **settings)
+    for split in ("train", "val", "test"):
+        for masks in (False, True):
+            ds = bop.BOPDataset(root, split, masks=masks)
+            assert sum(len(ds[i]["labels"]) for i in range(len(ds))) > 0 or len(ds) == 0
 
 
 def test_generated_dataset_reads_back_with_the_users_models(dataset, models_dir):

@@ -504,19 +504,21 @@ def _check_depth_scale(
 ) -> None:  # fmt: skip
     """The depth PNG, times ``depth_scale``, must put the image's objects about where their
     poses do. ``samples``: per target, its depths inside its visible region (m; 0 = invalid,
-    left out), its ``t_z`` and its diameter (m). Refused when every object with enough valid
+    left out), the depth of its model's centre (its bounding box's) at its pose and its
+    diameter (m). Refused when every object with enough valid
     depth disagrees (:func:`consistency.depth_ratios`): fewer than half of the depths inside its
     visible mask (``in_masks``), or fewer than 10 % of those inside its ``bbox_visib`` (masks
     unread: background and occluders may fill most of the box), lie in its depth range widened
     by :data:`consistency.DEPTH_TOLERANCE` (a ``depth_scale`` of 1 for 0.1 moves every object's
-    depth alike). The error gives each object's median depth / t_z."""
+    depth alike). The error gives each object's median depth / its centre's depth."""
     ratios = consistency.depth_ratios(samples, 0.5 if in_masks else 0.1)
     if ratios:
         region = "visible masks" if in_masks else "visible boxes (bbox_visib)"
         raise DatasetError(
             f"{file}: {where} field 'depth_scale' = {depth_scale:g} disagrees with the poses: "
             f"the median depth inside the objects' {region} is "
-            f"{', '.join(f'{r:.3g}' for r in ratios)} times their distance (cam_t_m2c z; "
+            f"{', '.join(f'{r:.3g}' for r in ratios)} times their distance (their models' "
+            "centres at cam_R_m2c, cam_t_m2c; "
             f"expected about 1 for at least one of the {len(ratios)} objects with valid depth): "
             "depth_scale is mm per depth PNG unit (0.1 in BOP's YCB-V, 1 in LM); about "
             f"{depth_scale / float(np.median(ratios)):.3g} would agree (or the depth PNG is not "
@@ -1107,7 +1109,10 @@ class BOPDataset:
                 x, y, bw, bh = visib
                 rows = slice(max(int(y), 0), int(np.ceil(y + bh)) + 1)
                 region = depth[rows, max(int(x), 0) : int(np.ceil(x + bw)) + 1].ravel()
-            depth_samples.append((region, t[2] / 1000.0, diameter_mm / 1000.0))
+            # the depth of the model's centre, not of its origin (a model need not be centred)
+            hull = self._hull_mm(obj_id)
+            centre_z = float((R @ ((hull.min(0) + hull.max(0)) / 2) + t)[2])
+            depth_samples.append((region, centre_z / 1000.0, diameter_mm / 1000.0))
             labels.append(self._class_of[obj_id])
             Rs.append(R)
             ts.append(t / 1000.0)
