@@ -946,3 +946,18 @@ def test_make_dataset_intrinsics_flag(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--intrinsics: " in err and "vga.json: the principal point (319.5, 239.5) lies " in err
     assert not (tmp_path / "b").exists()
+
+
+def test_ctrl_c_while_rendering_exits_130_naming_the_unfinished_folder(tmp_path, monkeypatch,
+                                                                      capfd):  # fmt: skip
+    """Ctrl-C printed a KeyboardInterrupt traceback; it says what was left and exits 130."""
+
+    def rendering(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(synthetic, "ensure", rendering)
+    out = tmp_path / "ds"
+    assert synthetic.main(["--no-progress", "--num-images", "3", "--out", str(out)]) == 130
+    err = capfd.readouterr().err
+    assert f"interrupted: {out}.partial left unfinished (the same command removes it" in err
+    assert "Traceback" not in err

@@ -477,3 +477,31 @@ def test_names_beside_the_folder_count_and_the_datasets_copy_stands_in(models_di
     ds = pipeline.build_dataset(data, "test")
     assert ds.class_names == ["widget", "tin"]
     assert (root / "synthetic.json").stat().st_mtime_ns == stamp  # reused, not rendered again
+
+
+def test_float_colours_on_the_0_255_scale_and_utf8_texture_names(tmp_path):
+    """``property float red`` = 200 rendered white (clipped to [0, 1]); a texture named in UTF-8
+    in the PLY header was read as Latin-1 and not found."""
+    scaled = user_models._unit_colours(np.array([[200.0, 30.0, 30.0], [0.0, 255.0, 0.0]]))
+    np.testing.assert_allclose(scaled, [[200 / 255, 30 / 255, 30 / 255], [0.0, 1.0, 0.0]])
+    unit = user_models._unit_colours(np.array([[0.8, 0.1, 0.1]]))
+    np.testing.assert_allclose(unit, [[0.8, 0.1, 0.1]], rtol=1e-6)
+    ply = tmp_path / "obj_000001.ply"
+    header = "ply\nformat ascii 1.0\ncomment TextureFile my tex é.png\nend_header\n"
+    ply.write_bytes(header.encode("utf-8"))
+    assert user_models.texture_files(ply) == ["my tex é.png"]
+    ply.write_bytes(header.encode("latin-1"))  # an older tool's Latin-1 header still reads
+    assert user_models.texture_files(ply) == ["my tex é.png"]
+
+
+def test_a_model_file_models_info_does_not_list_is_named(tmp_path, caplog):
+    """obj_000009.ply beside the listed models was left out of the dataset without a word."""
+    folder = _write_models(tmp_path / "models")
+    shutil.copy(folder / "obj_000003.ply", folder / "obj_000009.ply")
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.user_models"):
+        models = user_models.load_models(folder)
+    assert [m.obj_id for m in models] == [3, 7]
+    assert (
+        "1 model file(s) that models_info.json does not list, left out of the dataset: "
+        "obj_000009.ply"
+    ) in caplog.text

@@ -1221,6 +1221,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(_flag_names(str(e)))
     except OSError as e:  # a file that cannot be read or a folder that cannot be written
         parser.error(f"{e.filename or args.out}: {e.strerror or e}")
+    except KeyboardInterrupt:
+        log.warning("interrupted: %s left unfinished (the same command removes it and renders "
+                    "again); --out %s is as it was", _partial(pathlib.Path(args.out)),
+                    args.out)  # fmt: skip
+        return 130
     if args.preview:
         if not any((root / args.preview_split).glob("*/scene_gt.json")):
             parser.error(f"--preview-split: {args.preview_split} of {root} holds no images")

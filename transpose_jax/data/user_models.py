@@ -114,7 +114,10 @@ def texture_files(path: pathlib.Path) -> list[str]:
     names = []
     with open(path, "rb") as f:
         for raw in f:
-            line = raw.decode("latin-1").strip()
+            try:  # headers are ASCII by the format, UTF-8 where a tool wrote a name in it
+                line = raw.decode("utf-8").strip()
+            except UnicodeDecodeError:
+                line = raw.decode("latin-1").strip()
             if line == "end_header":
                 break
             parts = line.split(None, 2)
@@ -169,11 +172,15 @@ def _texture(path: pathlib.Path, faces: np.ndarray, triangles: np.ndarray) -> Me
 
 
 def _unit_colours(colours: np.ndarray) -> np.ndarray:
-    """PLY colours [n, 3 or 4] (uint8, or floats in [0, 1]) as float32 RGB in [0, 1]."""
+    """PLY colours [n, 3 or 4] (uint8, or floats in [0, 1]) as float32 RGB in [0, 1]; float
+    colours on the 0–255 scale (some exporters' ``property float red``), read as such."""
     colours = np.asarray(colours)[:, :3]
     if np.issubdtype(colours.dtype, np.integer):
         return colours.astype(np.float32) / 255.0
-    return np.clip(colours.astype(np.float32), 0.0, 1.0)
+    colours = colours.astype(np.float32)
+    if colours.size and colours.max() > 1.0:  # [0, 1] clipped them all to white
+        colours = colours / 255.0
+    return np.clip(colours, 0.0, 1.0)
 
 
 def model_files(models_dir: PathLike) -> list[pathlib.Path]:
@@ -248,6 +255,14 @@ def load_models(models_dir: PathLike) -> tuple[meshes.ObjectModel, ...]:
     if not info:
         raise DatasetError(f"{info_path}: lists no object")
     obj_ids = sorted(info)
+    unlisted = sorted(
+        p.name for p in models_dir.glob("obj_*.ply")
+        if p.stem[4:].isdecimal() and int(p.stem[4:]) not in info
+    )  # fmt: skip
+    if unlisted:
+        log.warning("%s: %d model file(s) that %s does not list, left out of the dataset: %s "
+                    "(add an entry with its diameter to render them)", models_dir,
+                    len(unlisted), info_path.name, ", ".join(unlisted[:10]))  # fmt: skip
     names = class_names(models_dir)
     out = []
     for o, name in zip(obj_ids, names, strict=True):
