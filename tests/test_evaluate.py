@@ -202,6 +202,13 @@ def test_result_files_are_strict_json_with_null_for_figures_of_no_object(tmp_pat
     with pytest.raises(ConfigError, match=r"--out .*my_scores\.txt: a file, not a folder"):
         eval_outputs.check_out_dir(out / "my_scores.txt", "--out")
     eval_outputs.check_out_dir(out, "--out")
+    # under a file, or a folder named as an output: failed after the whole evaluation
+    with pytest.raises(ConfigError, match=r"--out .*my_scores\.txt/sub: lies under .*my_scores"):
+        eval_outputs.check_out_dir(out / "my_scores.txt" / "sub", "--out")
+    (tmp_path / "other" / "results.json").mkdir(parents=True)
+    with pytest.raises(ConfigError, match=r"holds folders where the evaluation writes files: "
+                       r"results\.json"):  # fmt: skip
+        eval_outputs.check_out_dir(tmp_path / "other", "--out")
 
 
 @pytest.fixture(scope="module")
@@ -681,3 +688,18 @@ def test_depth_under_the_virtual_camera_scores_its_window_only():
     assert float(errs["abs_rel"]) == pytest.approx(0.0, abs=1e-6)
     _, whole = evaluate.native_depth_errors(pred, out["K"], (120, 160), gt, K, cfg)
     assert whole == pytest.approx(0.875, abs=0.01)  # what the padding gave before
+
+
+@pytest.mark.parametrize("split", ["../fruit2/test", "", "/data/test"])
+def test_a_split_that_is_a_path_is_refused(tmp_path, capsys, split):
+    """--split ../other/test read another folder and wrote eval_../other/test; "" scored the
+    default split silently."""
+    from transpose_jax import evaluate
+
+    with pytest.raises(SystemExit) as e:
+        evaluate.main(["--config", str(REPO / "configs" / "tiny.py"), "--workdir",
+                       str(tmp_path / "run"), "--split", split])  # fmt: skip
+    assert e.value.code == 2
+    assert f"--split {split!r}: a split's name (test, val, train_real:44-47), not a path" in (
+        capsys.readouterr().err
+    )

@@ -675,3 +675,16 @@ def test_keys_other_datasets_do_not_read_are_warned_about(caplog):
         with pytest.raises(DatasetError, match="data folder not found"):  # warned before
             pipeline.build_dataset(stray, "train")
     assert "config.data.split_files names ['trian'], no split of config.data.splits" in caplog.text
+
+
+def test_a_class_count_mismatch_points_a_trained_run_at_the_datasets_classes():
+    """bin/evaluate of a 5-class run on a 21-class dataset said to set model.num_classes=21,
+    which then failed on the checkpoint's shapes."""
+    from transpose_jax.config import ConfigError
+
+    models = {"names": [f"c{i}" for i in range(21)]}
+    with pytest.raises(ConfigError, match=r"set model\.num_classes=21, or choose"):
+        pipeline.check_classes(models, 5, "train")
+    with pytest.raises(ConfigError, match=r"num_classes=5; choose the run's 5 classes with "
+                       r"data\.obj_ids / data\.class_names \(a trained detector's"):  # fmt: skip
+        pipeline.check_classes(models, 5, "test", trained=True)

@@ -154,7 +154,9 @@ def _checkpoint_line(results: Mapping[str, Any]) -> list[str]:
 
 
 def check_out_dir(out_dir: pathlib.Path, what: str) -> None:
-    """Refuse, before the evaluation runs, an output folder that is a file.
+    """Refuse, before the evaluation runs, an output folder that is a file or lies under one,
+    or one where an output file's name (:data:`OUTPUT_FILES`, ``traces``) is taken by a folder
+    (a file): each would fail only after the whole evaluation.
 
     Raises:
       ConfigError: naming ``what`` (``--out``) and the path.
@@ -163,6 +165,18 @@ def check_out_dir(out_dir: pathlib.Path, what: str) -> None:
 
     if out_dir.exists() and not out_dir.is_dir():
         raise config_lib.ConfigError(f"{what} {out_dir}: a file, not a folder")
+    above = next((p for p in out_dir.absolute().parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise config_lib.ConfigError(f"{what} {out_dir}: lies under {above}, a file")
+    if (out_dir / "traces").exists() and not (out_dir / "traces").is_dir():
+        raise config_lib.ConfigError(
+            f"{what} {out_dir}: holds a file 'traces' where the per-class figures' folder goes"
+        )
+    taken = [n for n in OUTPUT_FILES if (out_dir / n).is_dir()]
+    if taken:
+        raise config_lib.ConfigError(
+            f"{what} {out_dir}: holds folders where the evaluation writes files: {', '.join(taken)}"
+        )
 
 
 #: The files an evaluation writes (besides ``traces/<class>.png``): those an earlier evaluation

@@ -427,7 +427,7 @@ def evaluate(
     stage = str(config.train.stage)
     has_detector, has_depth = stage in ("detector", "both"), stage in ("depth", "both")
     if has_detector:
-        pipeline.check_classes(dataset.models, int(config.model.num_classes), split)
+        pipeline.check_classes(dataset.models, int(config.model.num_classes), split, trained=True)
         _check_run_classes(workdir, list(dataset.models["names"]), split)
     if max_images is not None and max_images < len(dataset):
         dataset = _Subset(dataset, max_images)
@@ -794,6 +794,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, config = config_lib.parse_args(parser, argv)
     logs.setup_logging(args.verbosity)
     config_lib.warn_if_run_differs(args, config)
+    if args.split is not None:  # a split folder's name (or BOP's `folder:scenes`), not a path
+        parts = pathlib.PurePath(args.split).parts
+        if not args.split.strip() or len(parts) != 1 or parts[0] in (".", ".."):
+            parser.error(f"--split {args.split!r}: a split's name (test, val, train_real:44-47), "
+                         "not a path; give another dataset with --config.data.root")  # fmt: skip
     try:
         evaluate(config, args.workdir, split=args.split, max_images=args.max_images,
                  out_dir=args.out, step=args.step)  # fmt: skip

@@ -129,7 +129,9 @@ def split_scenes(split: str) -> tuple[str, list[int] | None]:
     return folder, scenes
 
 
-def check_classes(models: Mapping[str, Any], num_classes: int, split: str) -> None:
+def check_classes(
+    models: Mapping[str, Any], num_classes: int, split: str, trained: bool = False
+) -> None:
     """Refuse a dataset whose class count is not the detector's ``num_classes``: a label ≥ C
     would be scored as no-object (= C) or read out of range, and names would not line up.
 
@@ -137,15 +139,23 @@ def check_classes(models: Mapping[str, Any], num_classes: int, split: str) -> No
       models: the dataset's ``models`` (``names`` in class order).
       num_classes: ``config.model.num_classes``.
       split: the split's name, for the message.
+      trained: the detector is a trained run's (``bin/evaluate``): its class count cannot change,
+        so the message points at the dataset's classes alone.
     Raises:
       ConfigError: naming both counts and the keys that change either.
     """
     names = list(models["names"])
     if len(names) != int(num_classes):
+        fix = (
+            f"choose the run's {num_classes} classes with data.obj_ids / data.class_names (a "
+            "trained detector's class count is fixed)"
+            if trained
+            else f"set model.num_classes={len(names)}, or choose the classes with data.obj_ids / "
+            "data.class_names"
+        )
         raise ConfigError(
             f"split {split!r}: the dataset has {len(names)} classes ({', '.join(map(str, names))}) "
-            f"but config.model.num_classes={num_classes}; set model.num_classes={len(names)}, or "
-            "choose the classes with data.obj_ids / data.class_names"
+            f"but config.model.num_classes={num_classes}; {fix}"
         )
 
 
