@@ -371,5 +371,7 @@ def test_a_landscape_camera_matrix_does_not_fit_a_portrait_image(tmp_path):
     path = tmp_path / "camera.json"
     path.write_text(json.dumps(dict(fx=100.0, fy=100.0, cx=31.5, cy=23.5, width=64, height=48)))
     intrinsics.load_intrinsics(path, image_hw=(48, 64))
-    with pytest.raises(intrinsics.IntrinsicsError, match=r"for 64x48 images .*the image is 48x64"):
+    swapped = r"\(the two sizes swapped: bin/make-dataset's --image-size is H W"
+    with pytest.raises(intrinsics.IntrinsicsError,
+                       match=r"for 64x48 images .*the image is 48x64; .*" + swapped):  # fmt: skip
         intrinsics.load_intrinsics(path, image_hw=(64, 48))

@@ -505,3 +505,34 @@ def test_a_model_file_models_info_does_not_list_is_named(tmp_path, caplog):
         "1 model file(s) that models_info.json does not list, left out of the dataset: "
         "obj_000009.ply"
     ) in caplog.text
+
+
+def test_objects_rendered_too_small_to_see_are_warned_about(models_dir, tmp_path, caplog):
+    """--distance 200 300 (metres) wrote a dataset of objects a pixel across, without a word."""
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.synthetic"):
+        synthetic.generate(tmp_path / "far", models=models_dir, distance=(200.0, 300.0), **SMALL)
+    assert "rendered objects show fewer than 16 visible pixels" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="transpose_jax.data.synthetic"):
+        synthetic.generate(tmp_path / "near", models=models_dir, **SMALL)
+    assert "visible pixels" not in caplog.text
+
+
+def test_a_model_in_georeferenced_coordinates_is_refused(tmp_path):
+    """A 72 mm box at (4.5e8, 5.2e9, 1e5) mm became flat in float32 (512 mm steps) and was
+    refused as "a flat model"; the advice it gave rendered empty images."""
+    from transpose_jax.data.models import load_mesh
+
+    box = trimesh.creation.box(extents=(60.0, 40.0, 20.0))
+    far = np.array([4.5e8, 5.2e9, 1e5])  # mm
+    box.vertices = np.asarray(box.vertices, np.float64) + far
+    path = tmp_path / "obj_000001.ply"
+    path.write_bytes(box.export(file_type="ply", encoding="ascii"))
+    with pytest.raises(DatasetError, match=r"obj_000001\.ply: the model lies up to 5\.2e\+09 "
+                       r"\(its units\) from its origin but spans \d+: in float32.* move the "
+                       r"model's origin near it"):  # fmt: skip
+        load_mesh(path, scale=1e-3)
+    box.vertices = np.asarray(box.vertices) - far + np.array([1e5, 2e5, 0.0])  # 200 m: kept
+    path.write_bytes(box.export(file_type="ply", encoding="ascii"))
+    vertices, _ = load_mesh(path, scale=1e-3)
+    np.testing.assert_allclose(np.ptp(vertices, axis=0), [0.06, 0.04, 0.02], atol=1e-4)

@@ -205,10 +205,15 @@ def _check_size(
         except DatasetError as e:
             raise IntrinsicsError(str(e)) from None
         if size != [w, h]:
+            swapped = (
+                " (the two sizes swapped: bin/make-dataset's --image-size is H W, height first)"
+                if size == [h, w]
+                else ""
+            )
             raise IntrinsicsError(
                 f"{path}: the camera matrix is for {size[0]}x{size[1]} images (fields "
                 f"{where}{fw}, {where}{fh}), the image is {w}x{h}; give the intrinsics of this "
-                "resolution"
+                f"resolution{swapped}"
             )
     if not (-0.5 <= K[0, 2] <= w - 0.5 and -0.5 <= K[1, 2] <= h - 0.5):
         log.warning("%s: the principal point (%g, %g) lies outside the %dx%d image: a camera "

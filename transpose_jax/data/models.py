@@ -38,6 +38,11 @@ def _check_finite(points: np.ndarray, path: pathlib.Path, what: str) -> None:
         )
 
 
+#: Farthest a model may lie from its origin, in its own sizes: beyond, float32 coordinates step
+#: by more than 0.1 % of the model (6e-8 of the distance).
+MAX_ORIGIN_DISTANCE = 1e4
+
+
 def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
     """Read a triangle mesh (PLY/OBJ/STL) as ``(vertices float32 [V, 3], faces int32 [F, 3])``.
 
@@ -45,8 +50,9 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
       path: the mesh file.
       scale: multiplies the vertices (BOP models are in millimetres: pass 0.001 for metres).
     Raises:
-      DatasetError: the file is missing, unreadable, has a non-finite vertex or holds no
-        triangles of non-zero area.
+      DatasetError: the file is missing, unreadable, has a non-finite vertex, holds no
+        triangles of non-zero area, or lies farther from its origin than
+        :data:`MAX_ORIGIN_DISTANCE` times its size.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -69,6 +75,16 @@ def load_mesh(path: PathLike, *, scale: float = 1.0) -> Mesh:
     tri = vertices[faces]
     if not np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1).any():
         raise DatasetError(f"{path}: every triangle of the model has zero area")
+    used = vertices[np.unique(faces)]
+    extent, reach = float((used.max(0) - used.min(0)).max()), float(np.abs(used).max())
+    if reach > MAX_ORIGIN_DISTANCE * extent:
+        step = float(np.spacing(np.float32(reach)))
+        raise DatasetError(
+            f"{path}: the model lies up to {reach:.4g} (its units) from its origin but spans "
+            f"{extent:.4g}: in float32, which the pipeline computes in, its coordinates keep "
+            f"steps of {step:.3g}, {step / extent:.2%} of its size; move the model's origin near "
+            "it (georeferenced coordinates, say), its poses then refer to that frame"
+        )
     return (vertices * scale).astype(np.float32), faces.astype(np.int32)
 
 

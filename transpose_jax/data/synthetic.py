@@ -55,7 +55,7 @@ import logging
 import multiprocessing
 import pathlib
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import cv2
@@ -353,6 +353,24 @@ def _make_frame(job: _Job) -> tuple[dict, list[dict], list[dict]]:
         )
     camera = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": depth_scale}
     return camera, gt, info
+
+
+#: Visible pixels below which a rendered object gives the networks next to nothing to learn.
+MIN_VISIBLE_PX = 16
+
+
+def _warn_tiny_objects(infos: Sequence[Mapping[str, Any]]) -> None:
+    """Warn where most rendered objects (their ``scene_gt_info`` entries) show fewer than
+    :data:`MIN_VISIBLE_PX` visible pixels: a ``distance`` far beyond the objects' size, or
+    models in another unit than BOP's millimetres; the dataset is written all the same."""
+    counts = np.array([o["px_count_visib"] for o in infos])
+    tiny = int(np.sum(counts < MIN_VISIBLE_PX))
+    if counts.size and tiny > counts.size / 2:
+        log.warning("%d of the %d rendered objects show fewer than %d visible pixels (median %g):"
+                    " --distance far beyond the objects' size, or models in another unit than "
+                    "millimetres? The dataset is written; its detector would learn next to "
+                    "nothing", tiny, counts.size, MIN_VISIBLE_PX,
+                    float(np.median(counts)))  # fmt: skip
 
 
 def fitting_depth_scale(max_depth: float) -> float:
@@ -811,6 +829,8 @@ def generate(
         bar.close()
         if pool is not None:
             pool.shutdown()
+    _warn_tiny_objects([o for _, _, infos in entries.values() for im in infos.values()
+                        for o in im])  # fmt: skip
     for (split, scene_id), (cams, gts, infos) in entries.items():
         scene = tmp / split / f"{scene_id:06d}"
         for name, data in (("scene_camera", cams), ("scene_gt", gts), ("scene_gt_info", infos)):
